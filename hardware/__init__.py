@@ -1,0 +1,1 @@
+"""The car: the real PiCar-V drivers and the simulated car, behind the same interfaces."""

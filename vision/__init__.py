@@ -1,0 +1,1 @@
+"""The QR landmark sensor: camera frames in, range-bearing observations out."""
