@@ -1,0 +1,184 @@
+"""Motion models of the robot pose ``(x, y, theta)`` with analytic Jacobians.
+
+Every model has the same small interface (:class:`MotionModel`): ``step(pose, u, dt)`` returns
+the new pose (theta wrapped to (-pi, pi]) and the Jacobians with respect to the pose (3x3) and to
+the control (3xk). Process noise is given as a covariance on the control and mapped through the
+control Jacobian by the estimator.
+
+- :class:`BicycleModel`: the car. ``u = (v, gamma)``, speed of the rear-axle centre [m/s] and
+  front steering angle [rad]; yaw rate ``v tan(gamma) / L``; exact arc integration.
+- :class:`UnicycleModel`: ``u = (v, omega)`` [m/s, rad/s]; exact arc integration.
+- :class:`OdometryModel`: the increment model of Solà's course, ``u = (dx, dalpha)``:
+  ``x' = x + dx cos(a)``, ``y' = y + dx sin(a)``, ``a' = a + dalpha`` (``dt`` is ignored).
+
+The arc of length ``s`` turning by ``d`` is integrated in the chord form
+``x' = x + s * sinc(d/2) * cos(theta + d/2)`` (same for y with sin), which equals the textbook
+``(sin(theta + d) - sin(theta)) * s / d`` but has no division by zero on a straight line; near
+``d = 0`` ``sinc`` and its derivative come from their Taylor series, so the Jacobians stay exact.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from slam.geometry import wrap_angle
+
+FloatArray = NDArray[np.float64]
+
+# Below this |h| (h = half the turn angle) sinc(h) = sin(h)/h and its derivative are taken from
+# their Taylor series; the truncation error there is below 1e-21.
+_SERIES_LIMIT = 1e-2
+
+
+@runtime_checkable
+class MotionModel(Protocol):
+    """A motion model: ``name``, ``control_dim`` and ``step``."""
+
+    name: str
+    control_dim: int
+
+    def step(
+        self, pose: ArrayLike, u: ArrayLike, dt: float
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Return ``(new_pose (3,), F_x (3,3), F_u (3,k))``."""
+        ...
+
+
+def sinc_half(d: float) -> tuple[float, float]:
+    """``c(d) = sin(d/2) / (d/2)`` and ``dc/dd``, smooth through ``d = 0``."""
+    h = 0.5 * d
+    if abs(h) < _SERIES_LIMIT:
+        h2 = h * h
+        c = 1.0 - h2 / 6.0 + h2 * h2 / 120.0 - h2 * h2 * h2 / 5040.0
+        dc_dh = -h / 3.0 + h * h2 / 30.0 - h * h2 * h2 / 840.0
+    else:
+        sh, ch = math.sin(h), math.cos(h)
+        c = sh / h
+        dc_dh = (h * ch - sh) / (h * h)
+    return c, 0.5 * dc_dh
+
+
+def arc_step(pose: ArrayLike, s: float, d: float) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Move ``pose`` along a circular arc of length ``s`` [m] turning by ``d`` [rad].
+
+    Returns the new pose (theta wrapped), its Jacobian with respect to the pose (3x3) and with
+    respect to ``(s, d)`` (3x2). A straight line (``d = 0``) is the smooth limit.
+    """
+    x, y, th = (float(a) for a in np.asarray(pose, dtype=float))
+    c, dc = sinc_half(d)
+    phi = th + 0.5 * d
+    cp, sp = math.cos(phi), math.sin(phi)
+    sc = s * c
+    new = np.array([x + sc * cp, y + sc * sp, wrap_angle(th + d)])
+    F_x = np.array([[1.0, 0.0, -sc * sp], [0.0, 1.0, sc * cp], [0.0, 0.0, 1.0]])
+    # d/ds and d/dd of (x', y', theta')
+    F_sd = np.array(
+        [
+            [c * cp, s * dc * cp - 0.5 * sc * sp],
+            [c * sp, s * dc * sp + 0.5 * sc * cp],
+            [0.0, 1.0],
+        ]
+    )
+    return new, F_x, F_sd
+
+
+def _control(u: ArrayLike, k: int, name: str) -> FloatArray:
+    arr = np.asarray(u, dtype=float).reshape(-1)
+    if arr.shape != (k,):
+        raise ValueError(f"{name} model: control must have {k} values, got shape {arr.shape}")
+    return arr
+
+
+class BicycleModel:
+    """Kinematic bicycle (the car): ``u = (v, gamma)``, pose at the middle of the rear axle.
+
+    Over ``dt`` the rear-axle centre travels ``s = v dt`` along an arc of curvature
+    ``tan(gamma) / L`` (``L`` = wheelbase), so the heading turns by ``s tan(gamma) / L``.
+    """
+
+    name = "bicycle"
+    control_dim = 2
+
+    def __init__(self, wheelbase: float) -> None:
+        if not (math.isfinite(wheelbase) and wheelbase > 0.0):
+            raise ValueError(f"wheelbase must be a positive length in metres, got {wheelbase!r}")
+        self.wheelbase = float(wheelbase)
+
+    def __repr__(self) -> str:
+        return f"BicycleModel(wheelbase={self.wheelbase})"
+
+    def step(
+        self, pose: ArrayLike, u: ArrayLike, dt: float
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """One step of the exact arc; Jacobians with respect to pose and ``(v, gamma)``."""
+        v, gamma = _control(u, 2, self.name)
+        if abs(gamma) >= 0.5 * math.pi:
+            raise ValueError(f"steering angle must be inside (-pi/2, pi/2), got {gamma!r}")
+        t = math.tan(gamma)
+        s = v * dt
+        kappa = t / self.wheelbase
+        d = s * kappa
+        new, F_x, F_sd = arc_step(pose, s, d)
+        # s = v dt, d = v dt tan(gamma) / L
+        ds_du = np.array([dt, 0.0])
+        dd_du = np.array([dt * kappa, s * (1.0 + t * t) / self.wheelbase])
+        F_u = np.outer(F_sd[:, 0], ds_du) + np.outer(F_sd[:, 1], dd_du)
+        return new, F_x, F_u
+
+
+class UnicycleModel:
+    """Unicycle: ``u = (v, omega)``, forward speed and yaw rate, exact arc over ``dt``."""
+
+    name = "unicycle"
+    control_dim = 2
+
+    def __repr__(self) -> str:
+        return "UnicycleModel()"
+
+    def step(
+        self, pose: ArrayLike, u: ArrayLike, dt: float
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """One step of the exact arc; Jacobians with respect to pose and ``(v, omega)``."""
+        v, omega = _control(u, 2, self.name)
+        new, F_x, F_sd = arc_step(pose, v * dt, omega * dt)
+        return new, F_x, F_sd * dt
+
+
+class OdometryModel:
+    """Solà's increment model: ``u = (dx, dalpha)``; move ``dx`` along the old heading, then
+    turn by ``dalpha``. ``dt`` is ignored."""
+
+    name = "odometry"
+    control_dim = 2
+
+    def __repr__(self) -> str:
+        return "OdometryModel()"
+
+    def step(
+        self, pose: ArrayLike, u: ArrayLike, dt: float = 0.0
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """One increment; Jacobians with respect to pose and ``(dx, dalpha)``."""
+        dx, da = _control(u, 2, self.name)
+        x, y, a = (float(p) for p in np.asarray(pose, dtype=float))
+        ca, sa = math.cos(a), math.sin(a)
+        new = np.array([x + dx * ca, y + dx * sa, wrap_angle(a + da)])
+        F_x = np.array([[1.0, 0.0, -dx * sa], [0.0, 1.0, dx * ca], [0.0, 0.0, 1.0]])
+        F_u = np.array([[ca, 0.0], [sa, 0.0], [0.0, 1.0]])
+        return new, F_x, F_u
+
+
+def make_motion_model(name: str, wheelbase: float | None = None) -> MotionModel:
+    """Build a model by name: "bicycle" (needs ``wheelbase``), "unicycle" or "odometry"."""
+    if name == "bicycle":
+        if wheelbase is None:
+            raise ValueError("the bicycle model needs a wheelbase in metres")
+        return BicycleModel(wheelbase)
+    if name == "unicycle":
+        return UnicycleModel()
+    if name == "odometry":
+        return OdometryModel()
+    raise ValueError(f"unknown motion model {name!r}: use 'bicycle', 'unicycle' or 'odometry'")
