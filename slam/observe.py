@@ -79,3 +79,40 @@ def inverse_observe(
     G_z = np.array([[ca, -r * sa], [sa, r * ca]])
     G_pose = np.array([[1.0, 0.0, dsx - r * sa], [0.0, 1.0, dsy + r * ca]])
     return lm, G_pose, G_z
+
+
+def observe_many(
+    pose: ArrayLike, landmarks_xy: ArrayLike, sensor_offsets: ArrayLike
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Vectorised :func:`observe` of K landmarks from one pose.
+
+    ``landmarks_xy`` is (K, 2), ``sensor_offsets`` (K, 2) or (2,). Returns ``z (K, 2)``,
+    ``H_pose (K, 2, 3)`` and ``H_lm (K, 2, 2)``.
+    """
+    x, y, th = (float(a) for a in np.asarray(pose, dtype=float))
+    m = np.asarray(landmarks_xy, dtype=float).reshape(-1, 2)
+    off = np.broadcast_to(np.asarray(sensor_offsets, dtype=float), m.shape)
+    c, s = math.cos(th), math.sin(th)
+    f, left = off[:, 0], off[:, 1]
+    dx = m[:, 0] - (x + c * f - s * left)
+    dy = m[:, 1] - (y + s * f + c * left)
+    dsx = -s * f - c * left
+    dsy = c * f - s * left
+    q = dx * dx + dy * dy
+    r = np.sqrt(q)
+    if np.any(~(r > MIN_RANGE)):
+        raise DegenerateObservationError("a landmark is at the sensor: its bearing is undefined")
+    k = m.shape[0]
+    z = np.empty((k, 2))
+    z[:, 0] = r
+    z[:, 1] = wrap_angle(np.arctan2(dy, dx) - th)
+    H_lm = np.empty((k, 2, 2))
+    H_lm[:, 0, 0] = dx / r
+    H_lm[:, 0, 1] = dy / r
+    H_lm[:, 1, 0] = -dy / q
+    H_lm[:, 1, 1] = dx / q
+    H_pose = np.empty((k, 2, 3))
+    H_pose[:, :, :2] = -H_lm
+    H_pose[:, :, 2] = -(H_lm[:, :, 0] * dsx[:, None] + H_lm[:, :, 1] * dsy[:, None])
+    H_pose[:, 1, 2] -= 1.0
+    return z, H_pose, H_lm

@@ -1,0 +1,633 @@
+"""Landmark EKF-SLAM in Joan Solà's formulation: one Gaussian over the robot pose and the map.
+
+The state is ``(x, y, theta, l1x, l1y, l2x, l2y, ...)``; landmarks are points known by ID
+(data association is given: the QR payload). Cost per operation, N landmarks:
+
+- ``predict``: O(N) - only the robot's rows and columns of P change;
+- ``correct`` / ``update`` of one reading: O(N^2) - the gain is formed from the robot and the
+  landmark columns, then P gets one rank-2 update; no full-size Jacobian is ever built;
+- ``update_many`` of K readings: one stacked innovation and one rank-2K update;
+- ``add_landmark``: O(N) - the state lives in preallocated buffers that grow geometrically.
+
+P is kept exactly symmetric (every update is applied as ``P -= W W^T``, which numpy forms
+bit-symmetric, and cross blocks are written as transposes of each other) and guarded against
+losing positive semi-definiteness (a non-positive variance in the touched blocks gets diagonal
+loading, counted in ``stats.repaired``). Joseph form is not used: it is O(N^3).
+
+Public API, driven step by step::
+
+    from slam.ekf import EkfSlam
+    from slam.motion import BicycleModel
+
+    ekf = EkfSlam(pose=(0, 0, 0), pose_cov=np.diag([1e-4, 1e-4, 1e-4]))  # gate_chi2=13.8155
+    ekf.predict(BicycleModel(0.14), u=(v, gamma), U=np.diag([sv**2, sg**2]), dt=0.5)
+    c = ekf.update(landmark_id, z=(range, bearing), R=R, sensor_offset=(0.1, 0.0))
+    # update() adds an unseen landmark from the inverse model, else corrects; a correction
+    # answers Correction(accepted, mahalanobis2, innovation). Or explicitly:
+    ekf.add_landmark(7, z, R); ekf.correct(7, z, R)           # correct: KeyError if unknown
+    ekf.update_many(ids, zs (K,2), Rs (K,2,2), offsets (K,2))  # all readings of one step
+    ekf.pose, ekf.pose_cov, ekf.mean, ekf.cov                   # copies
+    ekf.landmark_ids, ekf.landmark_slot(7), ekf.landmark(7)     # order added; slot of x; (xy, cov)
+    ekf.stats                                                   # predictions, accepted, gated, ...
+    snap = ekf.snapshot(stamp)                                  # an immutable MapSnapshot
+
+Non-finite or malformed input (control, covariance, reading, dt) raises ``ValueError`` and
+leaves the state unchanged (counted in ``stats.refused``).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.linalg import solve_triangular
+
+from slam.geometry import wrap_angle
+from slam.motion import MotionModel
+from slam.observe import inverse_observe, observe, observe_many
+from slam.snapshot import MapSnapshot
+
+FloatArray = NDArray[np.float64]
+log = logging.getLogger(__name__)
+
+#: Default innovation gate: the 99.9 % quantile of chi-square with 2 degrees of freedom.
+DEFAULT_GATE_CHI2 = 13.815510557964274
+
+#: A variance in a touched block below this (after an update) is repaired by diagonal loading.
+VARIANCE_FLOOR = 1e-12
+
+
+class UnknownLandmarkError(KeyError):
+    """A correction named a landmark ID that is not in the map (add it first)."""
+
+    def __str__(self) -> str:  # KeyError would print the repr of the message
+        return str(self.args[0]) if self.args else "unknown landmark"
+
+
+class DuplicateLandmarkError(ValueError):
+    """``add_landmark`` was called for an ID that is already in the map."""
+
+
+@dataclass(frozen=True)
+class Correction:
+    """The answer to one correction.
+
+    ``accepted`` is False when the reading was gated (its squared Mahalanobis distance
+    ``mahalanobis2`` exceeded the gate); ``innovation`` is ``z - h(x)`` with the bearing wrapped.
+    """
+
+    accepted: bool
+    mahalanobis2: float
+    innovation: FloatArray
+    landmark_id: int = -1
+
+
+@dataclass
+class EkfStats:
+    """Counters of what the filter did (a copy is handed out)."""
+
+    predictions: int = 0
+    accepted: int = 0
+    gated: int = 0
+    added: int = 0
+    refused: int = 0
+    repaired: int = 0
+
+    def as_dict(self) -> dict[str, int]:
+        """The counters as a plain dict."""
+        return asdict(self)
+
+
+def _finite_vector(a: ArrayLike, n: int, what: str) -> FloatArray:
+    try:
+        arr = np.asarray(a, dtype=float).reshape(-1)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{what} must be {n} numbers: {exc}") from None
+    if arr.shape != (n,):
+        raise ValueError(f"{what} must have {n} values, got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{what} is not finite: {arr.tolist()}; refused, state unchanged")
+    return arr
+
+
+def _covariance(a: ArrayLike, n: int, what: str, allow_singular: bool = True) -> FloatArray:
+    try:
+        arr = np.asarray(a, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{what} must be a {n}x{n} matrix: {exc}") from None
+    if arr.shape != (n, n):
+        raise ValueError(f"{what} must be {n}x{n}, got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{what} is not finite; refused, state unchanged")
+    if not np.allclose(arr, arr.T, rtol=1e-9, atol=1e-15):
+        raise ValueError(f"{what} must be symmetric")
+    arr = 0.5 * (arr + arr.T)
+    w = np.linalg.eigvalsh(arr)
+    tol = 1e-12 * max(1.0, float(np.abs(w).max()))
+    if w.min() < -tol or (not allow_singular and w.min() <= 0.0):
+        kind = "positive semi-definite" if allow_singular else "positive definite"
+        raise ValueError(f"{what} must be {kind}, eigenvalues {w.tolist()}")
+    return arr
+
+
+class EkfSlam:
+    """EKF-SLAM over pose (x, y, theta) and 2D point landmarks identified by integer IDs.
+
+    ``gate_chi2`` is the bound on a reading's squared Mahalanobis distance (None: no gating);
+    ``initial_capacity`` the number of landmarks the buffers hold before they first grow.
+    """
+
+    def __init__(
+        self,
+        pose: ArrayLike,
+        pose_cov: ArrayLike,
+        gate_chi2: float | None = DEFAULT_GATE_CHI2,
+        initial_capacity: int = 16,
+    ) -> None:
+        p = _finite_vector(pose, 3, "initial pose")
+        C = _covariance(pose_cov, 3, "initial pose covariance")
+        if gate_chi2 is not None and not (math.isfinite(gate_chi2) and gate_chi2 > 0):
+            raise ValueError(f"gate_chi2 must be a positive number or None, got {gate_chi2!r}")
+        if initial_capacity < 0:
+            raise ValueError("initial_capacity must be >= 0")
+        self.gate_chi2 = None if gate_chi2 is None else float(gate_chi2)
+        size = 3 + 2 * max(int(initial_capacity), 1)
+        self._x = np.zeros(size)
+        self._P = np.zeros((size, size))
+        self._n = 3
+        self._x[:3] = p
+        self._x[2] = wrap_angle(p[2])
+        self._P[:3, :3] = C
+        self._ids: list[int] = []
+        self._slots: dict[int, int] = {}
+        self._stats = EkfStats()
+
+    # ------------------------------------------------------------------ construction helpers
+    @classmethod
+    def from_landmarks(
+        cls,
+        pose: ArrayLike,
+        pose_cov: ArrayLike,
+        landmark_ids: Sequence[int],
+        landmark_means: ArrayLike,
+        landmark_covs: ArrayLike,
+        gate_chi2: float | None = DEFAULT_GATE_CHI2,
+        covariance: ArrayLike | None = None,
+    ) -> EkfSlam:
+        """A filter that starts with a known map (e.g. a saved one).
+
+        Without ``covariance`` the landmarks are independent of each other and of the pose
+        (block-diagonal P); with it (full (n, n), state order pose then landmarks) P is restored
+        exactly, except that its pose block is replaced by ``pose_cov`` and pose cross terms
+        are dropped when ``pose``/``pose_cov`` are a new start.
+        """
+        ids = [int(i) for i in landmark_ids]
+        means = np.asarray(landmark_means, dtype=float).reshape(-1, 2)
+        covs = np.asarray(landmark_covs, dtype=float).reshape(-1, 2, 2)
+        if len(set(ids)) != len(ids):
+            raise ValueError("landmark IDs must be unique")
+        if means.shape[0] != len(ids) or covs.shape[0] != len(ids):
+            raise ValueError("landmark_ids, landmark_means and landmark_covs differ in length")
+        if not (np.all(np.isfinite(means)) and np.all(np.isfinite(covs))):
+            raise ValueError("landmark means and covariances must be finite")
+        ekf = cls(pose, pose_cov, gate_chi2=gate_chi2, initial_capacity=max(len(ids), 16))
+        n = 3 + 2 * len(ids)
+        ekf._reserve(n)
+        ekf._x[3:n] = means.reshape(-1)
+        if covariance is not None:
+            full = _covariance(covariance, n, "map covariance")
+            ekf._P[3:n, 3:n] = full[3:, 3:]
+        else:
+            for i in range(len(ids)):
+                s = 3 + 2 * i
+                ekf._P[s : s + 2, s : s + 2] = _covariance(covs[i], 2, f"landmark {ids[i]} cov")
+        ekf._n = n
+        ekf._ids = ids
+        ekf._slots = {lid: 3 + 2 * i for i, lid in enumerate(ids)}
+        return ekf
+
+    def copy(self) -> EkfSlam:
+        """An independent deep copy (same capacity, same counters)."""
+        other = object.__new__(EkfSlam)
+        other.gate_chi2 = self.gate_chi2
+        other._x = self._x.copy()
+        other._P = self._P.copy()
+        other._n = self._n
+        other._ids = list(self._ids)
+        other._slots = dict(self._slots)
+        other._stats = EkfStats(**self._stats.as_dict())
+        return other
+
+    # ------------------------------------------------------------------ reading the estimate
+    @property
+    def dim(self) -> int:
+        """Size of the state vector (3 + 2 N)."""
+        return self._n
+
+    @property
+    def capacity(self) -> int:
+        """Number of landmarks the buffers hold before the next growth."""
+        return (self._x.shape[0] - 3) // 2
+
+    @property
+    def n_landmarks(self) -> int:
+        """Number of landmarks in the map."""
+        return len(self._ids)
+
+    @property
+    def pose(self) -> FloatArray:
+        """Robot pose (x, y, theta), a copy."""
+        return self._x[:3].copy()
+
+    @property
+    def pose_cov(self) -> FloatArray:
+        """3x3 covariance of the pose, a copy."""
+        return self._P[:3, :3].copy()
+
+    @property
+    def mean(self) -> FloatArray:
+        """The whole state vector (n,), a copy."""
+        return self._x[: self._n].copy()
+
+    @property
+    def cov(self) -> FloatArray:
+        """The whole covariance (n, n), a copy."""
+        return self._P[: self._n, : self._n].copy()
+
+    @property
+    def landmark_ids(self) -> list[int]:
+        """Landmark IDs in the order they were added (= order of their slots)."""
+        return list(self._ids)
+
+    @property
+    def stats(self) -> EkfStats:
+        """A copy of the counters."""
+        return EkfStats(**self._stats.as_dict())
+
+    def has_landmark(self, landmark_id: int) -> bool:
+        """Whether ``landmark_id`` is in the map."""
+        return int(landmark_id) in self._slots
+
+    def landmark_slot(self, landmark_id: int) -> int:
+        """Index of the landmark's x in ``mean`` (its y follows); UnknownLandmarkError if absent."""
+        try:
+            return self._slots[int(landmark_id)]
+        except KeyError:
+            raise UnknownLandmarkError(f"landmark {landmark_id} is not in the map") from None
+
+    def landmark(self, landmark_id: int) -> tuple[FloatArray, FloatArray]:
+        """``(xy (2,), cov (2, 2))`` of one landmark (copies)."""
+        s = self.landmark_slot(landmark_id)
+        return self._x[s : s + 2].copy(), self._P[s : s + 2, s : s + 2].copy()
+
+    def landmark_means(self) -> FloatArray:
+        """All landmark positions (N, 2) in the order added."""
+        return self._x[3 : self._n].reshape(-1, 2).copy()
+
+    def landmark_covs(self) -> FloatArray:
+        """All marginal landmark covariances (N, 2, 2) in the order added."""
+        i = 3 + 2 * np.arange(len(self._ids))
+        P = self._P
+        out = np.empty((len(i), 2, 2))
+        out[:, 0, 0] = P[i, i]
+        out[:, 0, 1] = P[i, i + 1]
+        out[:, 1, 0] = P[i + 1, i]
+        out[:, 1, 1] = P[i + 1, i + 1]
+        return out
+
+    def snapshot(self, stamp: float = 0.0) -> MapSnapshot:
+        """An immutable copy of pose, landmarks and their covariances."""
+        return MapSnapshot(
+            stamp=stamp,
+            pose=self._x[:3],
+            pose_cov=self._P[:3, :3],
+            landmark_ids=tuple(self._ids),
+            landmark_means=self._x[3 : self._n].reshape(-1, 2),
+            landmark_covs=self.landmark_covs(),
+        )
+
+    def is_psd(self, tol: float = 1e-9) -> bool:
+        """Full check that P is symmetric positive semi-definite (O(N^3): for tests)."""
+        P = self._P[: self._n, : self._n]
+        if not np.array_equal(P, P.T) and not np.allclose(P, P.T, rtol=0, atol=tol):
+            return False
+        w = np.linalg.eigvalsh(P)
+        return bool(w.min() >= -tol * max(1.0, float(w.max())))
+
+    # ------------------------------------------------------------------ prediction
+    def predict(
+        self,
+        model: MotionModel,
+        u: ArrayLike,
+        U: ArrayLike,
+        dt: float,
+        pose_noise: ArrayLike | None = None,
+    ) -> None:
+        """Move the robot with ``model`` under control ``u`` (covariance ``U``) over ``dt``.
+
+        ``pose_noise`` (optional 3x3) is extra process noise added directly to the pose.
+        O(N): only the robot's rows and columns of P change. ValueError on bad input, with the
+        state unchanged.
+        """
+        try:
+            k = int(model.control_dim)
+            uu = _finite_vector(u, k, f"{model.name} control")
+            UU = _covariance(U, k, f"{model.name} control covariance")
+            if not (isinstance(dt, int | float) and math.isfinite(dt) and dt >= 0.0):
+                raise ValueError(f"dt must be a finite number >= 0, got {dt!r}")
+            Q = None if pose_noise is None else _covariance(pose_noise, 3, "pose_noise")
+            new, F_x, F_u = model.step(self._x[:3], uu, float(dt))
+            if not (np.all(np.isfinite(new)) and np.all(np.isfinite(F_x))):
+                raise ValueError("motion model produced a non-finite pose; refused")
+        except ValueError:
+            self._stats.refused += 1
+            raise
+        n = self._n
+        P = self._P
+        Prr = F_x @ P[:3, :3] @ F_x.T + F_u @ UU @ F_u.T
+        if Q is not None:
+            Prr += Q
+        P[:3, :3] = 0.5 * (Prr + Prr.T)
+        if n > 3:
+            Prm = F_x @ P[:3, 3:n]
+            P[:3, 3:n] = Prm
+            P[3:n, :3] = Prm.T
+        self._x[:3] = new
+        self._stats.predictions += 1
+
+    # ------------------------------------------------------------------ landmarks
+    def _reserve(self, n_needed: int) -> None:
+        size = self._x.shape[0]
+        if n_needed <= size:
+            return
+        new_size = 3 + 2 * max(2 * ((size - 3) // 2), (n_needed - 3 + 1) // 2)
+        n = self._n
+        x = np.zeros(new_size)
+        x[:n] = self._x[:n]
+        P = np.zeros((new_size, new_size))
+        P[:n, :n] = self._P[:n, :n]
+        self._x, self._P = x, P
+        log.debug("state buffers grown to %d landmarks", (new_size - 3) // 2)
+
+    def _check_reading(
+        self, z: ArrayLike, R: ArrayLike, sensor_offset: ArrayLike
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        try:
+            zz = _finite_vector(z, 2, "reading (range, bearing)")
+            if not zz[0] > 0.0:
+                raise ValueError(f"range must be > 0, got {zz[0]!r}")
+            RR = _covariance(R, 2, "reading covariance R", allow_singular=False)
+            off = _finite_vector(sensor_offset, 2, "sensor_offset")
+        except ValueError:
+            self._stats.refused += 1
+            raise
+        zz[1] = wrap_angle(zz[1])
+        return zz, RR, off
+
+    def add_landmark(
+        self,
+        landmark_id: int,
+        z: ArrayLike,
+        R: ArrayLike,
+        sensor_offset: ArrayLike = (0.0, 0.0),
+    ) -> None:
+        """Initialise a new landmark from its first reading with the inverse model (O(N))."""
+        lid = int(landmark_id)
+        if lid in self._slots:
+            raise DuplicateLandmarkError(f"landmark {lid} is already in the map")
+        zz, RR, off = self._check_reading(z, R, sensor_offset)
+        n = self._n
+        lm, G_p, G_z = inverse_observe(self._x[:3], zz, off)
+        self._reserve(n + 2)
+        P = self._P
+        Plx = G_p @ P[:3, :n]  # (2, n)
+        Pll = G_p @ P[:3, :3] @ G_p.T + G_z @ RR @ G_z.T
+        P[n : n + 2, :n] = Plx
+        P[:n, n : n + 2] = Plx.T
+        P[n : n + 2, n : n + 2] = 0.5 * (Pll + Pll.T)
+        self._x[n : n + 2] = lm
+        self._n = n + 2
+        self._ids.append(lid)
+        self._slots[lid] = n
+        self._stats.added += 1
+
+    # ------------------------------------------------------------------ corrections
+    def correct(
+        self,
+        landmark_id: int,
+        z: ArrayLike,
+        R: ArrayLike,
+        sensor_offset: ArrayLike = (0.0, 0.0),
+    ) -> Correction:
+        """Correct with one reading of a known landmark (O(N^2), one rank-2 update of P).
+
+        Returns the :class:`Correction`; a gated reading changes nothing but is counted.
+        UnknownLandmarkError if the ID is not in the map.
+        """
+        s = self.landmark_slot(landmark_id)
+        zz, RR, off = self._check_reading(z, R, sensor_offset)
+        n = self._n
+        x = self._x
+        P = self._P[:n, :n]
+        try:
+            z_hat, H_r, H_l = observe(x[:3], x[s : s + 2], off)
+        except ValueError:
+            self._stats.refused += 1
+            raise
+        y = zz - z_hat
+        y[1] = wrap_angle(y[1])
+        PHt = P[:, :3] @ H_r.T
+        PHt += P[:, s : s + 2] @ H_l.T  # (n, 2) = P H^T
+        S = H_r @ PHt[:3] + H_l @ PHt[s : s + 2] + RR
+        # 2x2 Cholesky in closed form: S = L L^T
+        a = S[0, 0]
+        b = 0.5 * (S[0, 1] + S[1, 0])
+        if not a > 0.0 or not S[1, 1] - b * b / a > 0.0:
+            self._stats.refused += 1
+            raise ValueError("innovation covariance is not positive definite; refused")
+        l11 = math.sqrt(a)
+        l21 = b / l11
+        l22 = math.sqrt(S[1, 1] - l21 * l21)
+        nu0 = y[0] / l11
+        nu1 = (y[1] - l21 * nu0) / l22
+        d2 = float(nu0 * nu0 + nu1 * nu1)
+        lid = int(landmark_id)
+        if self.gate_chi2 is not None and d2 > self.gate_chi2:
+            self._stats.gated += 1
+            log.debug("landmark %d reading gated: mahalanobis2 %.2f", lid, d2)
+            return Correction(False, d2, y, lid)
+        # W = PHt L^-T, so that K = W L^-1, K y = W nu and K S K^T = W W^T
+        W = np.empty((n, 2))
+        W[:, 0] = PHt[:, 0] / l11
+        W[:, 1] = (PHt[:, 1] - l21 * W[:, 0]) / l22
+        x[:n] += W @ np.array([nu0, nu1])
+        x[2] = wrap_angle(x[2])
+        P -= W @ W.T
+        self._guard((0, 1, 2, s, s + 1))
+        self._stats.accepted += 1
+        return Correction(True, d2, y, lid)
+
+    def update(
+        self,
+        landmark_id: int,
+        z: ArrayLike,
+        R: ArrayLike,
+        sensor_offset: ArrayLike = (0.0, 0.0),
+    ) -> Correction:
+        """Add the landmark if it is new (answering accepted, distance 0), else correct."""
+        if int(landmark_id) not in self._slots:
+            self.add_landmark(landmark_id, z, R, sensor_offset)
+            return Correction(True, 0.0, np.zeros(2), int(landmark_id))
+        return self.correct(landmark_id, z, R, sensor_offset)
+
+    def _check_batch(
+        self, k: int, zs: ArrayLike, Rs: ArrayLike, sensor_offsets: ArrayLike
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        try:
+            try:
+                Z = np.array(zs, dtype=float).reshape(k, 2)
+                RR = np.array(Rs, dtype=float).reshape(k, 2, 2)
+                off = np.array(np.broadcast_to(np.asarray(sensor_offsets, dtype=float), (k, 2)))
+            except (TypeError, ValueError) as exc:
+                raise ValueError(
+                    f"readings must be (K, 2), covariances (K, 2, 2), offsets (K, 2) or (2,)"
+                    f" for K = {k}: {exc}"
+                ) from None
+            finite = np.isfinite(Z).all() and np.isfinite(RR).all() and np.isfinite(off).all()
+            if not finite:
+                raise ValueError("a reading, covariance or offset is not finite; refused")
+            if not np.all(Z[:, 0] > 0):
+                raise ValueError("ranges must be > 0")
+            det = RR[:, 0, 0] * RR[:, 1, 1] - RR[:, 0, 1] * RR[:, 1, 0]
+            if not (np.all(RR[:, 0, 0] > 0) and np.all(det > 0)):
+                raise ValueError("every reading covariance R must be positive definite")
+            if not np.allclose(RR, RR.transpose(0, 2, 1), rtol=1e-9, atol=1e-15):
+                raise ValueError("every reading covariance R must be symmetric")
+        except ValueError:
+            self._stats.refused += 1
+            raise
+        Z[:, 1] = wrap_angle(Z[:, 1])
+        return Z, RR, off
+
+    def correct_many(
+        self,
+        landmark_ids: Sequence[int],
+        zs: ArrayLike,
+        Rs: ArrayLike,
+        sensor_offsets: ArrayLike = (0.0, 0.0),
+    ) -> list[Correction]:
+        """Correct with K readings of known landmarks at once (stacked innovation, one gain).
+
+        Each reading is gated on its own (individual Mahalanobis distance against
+        ``gate_chi2``); the accepted ones then update the state together with one rank-2A
+        update of P. All inputs are checked first: any bad one raises and changes nothing.
+        """
+        ids = [int(i) for i in landmark_ids]
+        k = len(ids)
+        if k == 0:
+            return []
+        slots = np.array([self.landmark_slot(i) for i in ids])
+        Z, RR, off = self._check_batch(k, zs, Rs, sensor_offsets)
+        n = self._n
+        x = self._x
+        P = self._P[:n, :n]
+        try:
+            z_hat, H_r, H_l = observe_many(x[:3], x[slots[:, None] + np.array([0, 1])], off)
+        except ValueError:
+            self._stats.refused += 1
+            raise
+        y = Z - z_hat
+        y[:, 1] = wrap_angle(y[:, 1])
+        cols = (slots[:, None] + np.array([0, 1])).reshape(-1)  # (2K,)
+        # PHt (n, 2K): robot part by one product, landmark part block by block
+        PHt = P[:, :3] @ H_r.reshape(2 * k, 3).T
+        PL = P[:, cols].reshape(n, k, 1, 2)
+        PHt += (PL * H_l[None, :, :, :]).sum(axis=-1).reshape(n, 2 * k)
+        # S = H P H^T + R
+        HPHt = H_r.reshape(2 * k, 3) @ PHt[:3]
+        rows = PHt[cols].reshape(k, 2, 2 * k)
+        HPHt += np.einsum("kij,kjm->kim", H_l, rows).reshape(2 * k, 2 * k)
+        S = 0.5 * (HPHt + HPHt.T)
+        idx = np.arange(k)
+        S4 = S.reshape(k, 2, k, 2)
+        S4[idx, :, idx, :] += RR
+        # individual gating on the 2x2 diagonal blocks
+        Sd = S4[idx, :, idx, :]  # (K, 2, 2)
+        d2 = np.einsum("ki,kij,kj->k", y, np.linalg.inv(Sd), y)
+        ok = np.ones(k, dtype=bool) if self.gate_chi2 is None else d2 <= self.gate_chi2
+        out = [Correction(bool(ok[i]), float(d2[i]), y[i].copy(), ids[i]) for i in range(k)]
+        n_ok = int(ok.sum())
+        self._stats.gated += k - n_ok
+        if n_ok == 0:
+            return out
+        sel = np.repeat(ok, 2)
+        if n_ok < k:
+            S = S[np.ix_(sel, sel)]
+            PHt = PHt[:, sel]
+        ya = y[ok].reshape(-1)
+        L = np.linalg.cholesky(S)
+        W = solve_triangular(L, PHt.T, lower=True, check_finite=False).T  # (n, 2A)
+        nu = solve_triangular(L, ya, lower=True, check_finite=False)
+        x[:n] += W @ nu
+        x[2] = wrap_angle(x[2])
+        P -= W @ W.T  # numpy forms W W^T with syrk: bit-symmetric, so P stays symmetric
+        self._guard(tuple(np.concatenate(([0, 1, 2], cols[sel])).tolist()))
+        self._stats.accepted += n_ok
+        return out
+
+    def update_many(
+        self,
+        landmark_ids: Sequence[int],
+        zs: ArrayLike,
+        Rs: ArrayLike,
+        sensor_offsets: ArrayLike = (0.0, 0.0),
+    ) -> list[Correction]:
+        """All readings of one step: known landmarks are corrected together
+        (:meth:`correct_many`), then new ones are added from their first reading. Returns one
+        Correction per reading, in input order (new landmarks: accepted, distance 0)."""
+        ids = [int(i) for i in landmark_ids]
+        k = len(ids)
+        Z, RR, off = self._check_batch(k, zs, Rs, sensor_offsets)
+        known = [i for i in range(k) if ids[i] in self._slots]
+        seen: set[int] = set()
+        new = []
+        for i in range(k):
+            if ids[i] not in self._slots and ids[i] not in seen:
+                seen.add(ids[i])
+                new.append(i)
+        result: list[Correction | None] = [None] * k
+        if known:
+            res = self.correct_many([ids[i] for i in known], Z[known], RR[known], off[known])
+            for i, c in zip(known, res, strict=True):
+                result[i] = c
+        for i in new:
+            self.add_landmark(ids[i], Z[i], RR[i], off[i])
+            result[i] = Correction(True, 0.0, np.zeros(2), ids[i])
+        # a second reading of a landmark first seen in this step corrects it
+        for i in range(k):
+            if result[i] is None:
+                result[i] = self.correct(ids[i], Z[i], RR[i], off[i])
+        return [c for c in result if c is not None]
+
+    # ------------------------------------------------------------------ guard
+    def _guard(self, touched: tuple[int, ...]) -> None:
+        """Diagonal loading where an update left a touched variance non-positive."""
+        P = self._P
+        idx = np.asarray(touched)
+        d = P[idx, idx]
+        bad = d < VARIANCE_FLOOR
+        if np.any(bad):
+            fix = idx[bad]
+            P[fix, fix] += VARIANCE_FLOOR - d[bad]
+            self._stats.repaired += 1
+            log.warning("covariance lost positivity at %s: diagonal loading applied", fix)
+        R = P[:3, :3]
+        w = np.linalg.eigvalsh(R)
+        if w[0] < 0.0:
+            P[:3, :3] += (VARIANCE_FLOOR - w[0]) * np.eye(3)
+            self._stats.repaired += 1
+            log.warning("pose covariance lost positivity: diagonal loading applied")
