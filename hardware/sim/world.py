@@ -1,0 +1,419 @@
+"""The simulated world: arena bounds, QR landmarks on cardboard stands, and extra obstacles.
+
+A world file is JSON (``.json``) or TOML (``.toml``). Units are metres and radians; angles may
+instead be given in degrees under a ``_deg`` key (``facing_deg``, ``theta_deg``). Example::
+
+    {
+      "format": "picar-slam-world",
+      "version": 1,
+      "name": "test loop",
+      "bounds": [-2.0, -1.5, 2.0, 1.5],
+      "stand_radius": 0.15,
+      "tag_size_m": 0.20,
+      "tag_height": 0.22,
+      "start": {"x": 0.0, "y": -0.8, "theta_deg": 0},
+      "landmarks": [
+        {"id": 1, "x": 1.75, "y": 0.0, "facing_deg": 180},
+        {"id": 2, "x": 0.9, "y": 1.3, "facing_deg": -110, "size_m": 0.15, "height": 0.2}
+      ],
+      "obstacles": [[[0.1, 0.1], [0.4, 0.1], [0.4, 0.3]]]
+    }
+
+Keys (top level; unknown keys are refused):
+
+``format``, ``version``
+    optional; when present must be ``"picar-slam-world"`` and ``1``.
+``name``
+    optional free text.
+``bounds``
+    ``[xmin, ymin, xmax, ymax]`` of the arena in the ``map`` frame (required). The arena's edge is
+    a wall for the simulated car.
+``stand_radius``
+    radius (m) of every landmark's cardboard stand, a disc centred on the landmark. Default 0.15.
+``tag_size_m``, ``tag_height``
+    defaults for the landmarks: the printed code's outer square side (m, without the quiet zone)
+    and the height of the code's centre above the ground (m). Defaults 0.20 and 0.22.
+``start``
+    the car's initial true pose ``{x, y, theta | theta_deg}`` (base_link = rear-axle centre).
+    Default ``(0, 0, 0)``.
+``landmarks``
+    list of ``{id, x, y, facing | facing_deg, size_m?, height?}``: ``id`` is the integer the code
+    encodes; ``(x, y)`` the code's centre in the map frame (the point SLAM estimates); ``facing``
+    the yaw of the printed face's outward normal (a landmark facing the arena's centre from
+    ``(x, y)`` has ``facing = atan2(-y, -x)``). IDs are unique; stands lie inside the bounds and do
+    not overlap each other or an obstacle.
+``obstacles``
+    optional list of polygons, each a list of at least three ``[x, y]`` vertices, inside the
+    bounds. They stop the simulated car; they are not drawn into camera frames and do not hide
+    codes.
+
+Validation errors are :class:`WorldFileError` and name the offending key (``landmarks[2].x``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import tomllib
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+WORLD_FORMAT = "picar-slam-world"
+WORLD_VERSION = 1
+DEFAULT_STAND_RADIUS = 0.15
+DEFAULT_TAG_SIZE = 0.20
+DEFAULT_TAG_HEIGHT = 0.22
+
+_TOP_KEYS = {
+    "format",
+    "version",
+    "name",
+    "bounds",
+    "stand_radius",
+    "tag_size_m",
+    "tag_height",
+    "start",
+    "landmarks",
+    "obstacles",
+}
+_LANDMARK_KEYS = {"id", "x", "y", "facing", "facing_deg", "size_m", "height"}
+_START_KEYS = {"x", "y", "theta", "theta_deg"}
+
+
+class WorldFileError(ValueError):
+    """A world file or world value is invalid. ``key`` names the offending entry."""
+
+    def __init__(self, key: str, message: str, source: str | None = None) -> None:
+        self.key = key
+        self.source = source
+        where = f"world file {source}: " if source else "world: "
+        super().__init__(f"{where}{key}: {message}")
+
+
+@dataclass(frozen=True)
+class WorldLandmark:
+    """One QR code on its stand: ID, centre (x, y) in map, facing yaw, code size, centre height."""
+
+    tag_id: int
+    x: float
+    y: float
+    facing: float
+    size_m: float = DEFAULT_TAG_SIZE
+    height: float = DEFAULT_TAG_HEIGHT
+
+    @property
+    def xy(self) -> NDArray[np.float64]:
+        return np.array([self.x, self.y])
+
+
+@dataclass(frozen=True)
+class World:
+    """The arena the simulated car drives in.
+
+    ``bounds`` = (xmin, ymin, xmax, ymax); ``obstacles`` are (K, 2) polygons; ``start`` is the
+    car's initial true pose (x, y, theta).
+    """
+
+    bounds: tuple[float, float, float, float]
+    landmarks: list[WorldLandmark]
+    obstacles: list[NDArray[np.float64]] = field(default_factory=list)
+    stand_radius: float = DEFAULT_STAND_RADIUS
+    start: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    name: str = ""
+
+    def __post_init__(self) -> None:
+        validate_world(self)
+
+    def landmark(self, tag_id: int) -> WorldLandmark:
+        for lm in self.landmarks:
+            if lm.tag_id == tag_id:
+                return lm
+        raise KeyError(f"no landmark with id {tag_id} in the world")
+
+    def landmark_positions(self) -> dict[int, NDArray[np.float64]]:
+        """Landmark ID -> (x, y) in the map frame."""
+        return {lm.tag_id: lm.xy for lm in self.landmarks}
+
+    def to_dict(self) -> dict[str, Any]:
+        """The world as a JSON-ready dictionary (the world file format, radians)."""
+        return {
+            "format": WORLD_FORMAT,
+            "version": WORLD_VERSION,
+            "name": self.name,
+            "bounds": list(self.bounds),
+            "stand_radius": self.stand_radius,
+            "start": {"x": self.start[0], "y": self.start[1], "theta": self.start[2]},
+            "landmarks": [
+                {
+                    "id": lm.tag_id,
+                    "x": lm.x,
+                    "y": lm.y,
+                    "facing": lm.facing,
+                    "size_m": lm.size_m,
+                    "height": lm.height,
+                }
+                for lm in self.landmarks
+            ],
+            "obstacles": [np.asarray(p).tolist() for p in self.obstacles],
+        }
+
+
+# ----------------------------------------------------------------------------- geometry helpers
+
+
+def point_polygon_distance(p: NDArray[np.float64], poly: NDArray[np.float64]) -> float:
+    """Distance from point ``p`` to polygon ``poly`` (0 when inside)."""
+    if point_in_polygon(p, poly):
+        return 0.0
+    a = poly
+    b = np.roll(poly, -1, axis=0)
+    ab = b - a
+    denom = np.einsum("ij,ij->i", ab, ab)
+    s = np.clip(np.einsum("ij,ij->i", p - a, ab) / np.where(denom > 0, denom, 1.0), 0.0, 1.0)
+    closest = a + s[:, None] * ab
+    return float(np.min(np.linalg.norm(closest - p, axis=1)))
+
+
+def point_in_polygon(p: NDArray[np.float64], poly: NDArray[np.float64]) -> bool:
+    """Even-odd rule point-in-polygon test."""
+    x, y = float(p[0]), float(p[1])
+    inside = False
+    n = len(poly)
+    for i in range(n):
+        x1, y1 = poly[i]
+        x2, y2 = poly[(i + 1) % n]
+        if (y1 > y) != (y2 > y):
+            xc = x1 + (y - y1) * (x2 - x1) / (y2 - y1)
+            if x < xc:
+                inside = not inside
+    return inside
+
+
+# ----------------------------------------------------------------------------- validation
+
+
+def validate_world(world: World) -> None:
+    """Check a world's consistency; raises :class:`WorldFileError` naming the key."""
+    xmin, ymin, xmax, ymax = world.bounds
+    if not (xmin < xmax and ymin < ymax):
+        raise WorldFileError("bounds", f"need xmin < xmax and ymin < ymax, got {world.bounds}")
+    r = world.stand_radius
+    if not (math.isfinite(r) and r >= 0.0):
+        raise WorldFileError("stand_radius", f"must be a finite number >= 0, got {r}")
+    seen: dict[int, int] = {}
+    for i, lm in enumerate(world.landmarks):
+        key = f"landmarks[{i}]"
+        if lm.tag_id in seen:
+            raise WorldFileError(
+                f"{key}.id", f"id {lm.tag_id} is used twice (also landmarks[{seen[lm.tag_id]}])"
+            )
+        seen[lm.tag_id] = i
+        if lm.tag_id < 0:
+            raise WorldFileError(f"{key}.id", f"must be >= 0, got {lm.tag_id}")
+        if not (lm.size_m > 0.0 and math.isfinite(lm.size_m)):
+            raise WorldFileError(f"{key}.size_m", f"must be > 0, got {lm.size_m}")
+        if not (lm.height >= lm.size_m / 2.0 and math.isfinite(lm.height)):
+            raise WorldFileError(
+                f"{key}.height",
+                f"the code's centre height {lm.height} m puts its lower edge below the ground "
+                f"(size {lm.size_m} m): use a height >= {lm.size_m / 2.0}",
+            )
+        if not (xmin + r <= lm.x <= xmax - r):
+            raise WorldFileError(
+                f"{key}.x", f"{lm.x} puts the stand (radius {r}) outside the bounds {xmin}..{xmax}"
+            )
+        if not (ymin + r <= lm.y <= ymax - r):
+            raise WorldFileError(
+                f"{key}.y", f"{lm.y} puts the stand (radius {r}) outside the bounds {ymin}..{ymax}"
+            )
+        for j in range(i):
+            other = world.landmarks[j]
+            d = math.hypot(lm.x - other.x, lm.y - other.y)
+            if d < 2.0 * r:
+                raise WorldFileError(
+                    key,
+                    f"stand of id {lm.tag_id} overlaps the stand of id {other.tag_id} "
+                    f"(centres {d:.3f} m apart, need >= {2.0 * r:.3f} m)",
+                )
+    for k, poly in enumerate(world.obstacles):
+        key = f"obstacles[{k}]"
+        p = np.asarray(poly, dtype=float)
+        if p.ndim != 2 or p.shape[0] < 3 or p.shape[1] != 2 or not np.all(np.isfinite(p)):
+            raise WorldFileError(key, "must be a list of at least three finite [x, y] vertices")
+        if (
+            p[:, 0].min() < xmin
+            or p[:, 0].max() > xmax
+            or p[:, 1].min() < ymin
+            or (p[:, 1].max() > ymax)
+        ):
+            raise WorldFileError(key, f"has vertices outside the bounds {world.bounds}")
+        for i, lm in enumerate(world.landmarks):
+            if point_polygon_distance(lm.xy, p) < r:
+                raise WorldFileError(
+                    f"landmarks[{i}]", f"stand of id {lm.tag_id} overlaps obstacles[{k}]"
+                )
+    sx, sy, _ = world.start
+    if not (xmin < sx < xmax and ymin < sy < ymax):
+        raise WorldFileError("start", f"({sx}, {sy}) is outside the bounds {world.bounds}")
+
+
+# ----------------------------------------------------------------------------- parsing
+
+
+def _number(value: Any, key: str, source: str | None) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise WorldFileError(key, f"must be a number, got {value!r}", source)
+    v = float(value)
+    if not math.isfinite(v):
+        raise WorldFileError(key, f"must be finite, got {value!r}", source)
+    return v
+
+
+def _angle(d: Mapping[str, Any], name: str, key: str, source: str | None, default: float | None):
+    rad, deg = name, f"{name}_deg"
+    if rad in d and deg in d:
+        raise WorldFileError(f"{key}.{rad}", f"give either {rad} or {deg}, not both", source)
+    if rad in d:
+        return _number(d[rad], f"{key}.{rad}", source)
+    if deg in d:
+        return math.radians(_number(d[deg], f"{key}.{deg}", source))
+    if default is None:
+        raise WorldFileError(f"{key}.{rad}", f"missing (give {rad} in rad or {deg})", source)
+    return default
+
+
+def _check_keys(d: Any, allowed: set[str], key: str, source: str | None) -> None:
+    if not isinstance(d, Mapping):
+        raise WorldFileError(key or "(top level)", "must be an object / table", source)
+    unknown = sorted(set(d) - allowed)
+    if unknown:
+        where = f"{key}." if key else ""
+        raise WorldFileError(
+            f"{where}{unknown[0]}",
+            f"unknown key (allowed: {', '.join(sorted(allowed))})",
+            source,
+        )
+
+
+def world_from_dict(data: Any, source: str | None = None) -> World:
+    """Build and validate a :class:`World` from a parsed world file."""
+    _check_keys(data, _TOP_KEYS, "", source)
+    if "format" in data and data["format"] != WORLD_FORMAT:
+        raise WorldFileError(
+            "format", f"expected {WORLD_FORMAT!r}, got {data['format']!r}: not a world file", source
+        )
+    if "version" in data and data["version"] != WORLD_VERSION:
+        raise WorldFileError(
+            "version", f"version {data['version']!r} is not supported (this reads 1)", source
+        )
+    name = data.get("name", "")
+    if not isinstance(name, str):
+        raise WorldFileError("name", f"must be text, got {name!r}", source)
+    if "bounds" not in data:
+        raise WorldFileError("bounds", "missing: give [xmin, ymin, xmax, ymax] in metres", source)
+    b = data["bounds"]
+    if not isinstance(b, Sequence) or isinstance(b, str) or len(b) != 4:
+        raise WorldFileError("bounds", f"must be [xmin, ymin, xmax, ymax], got {b!r}", source)
+    bounds = tuple(_number(v, f"bounds[{i}]", source) for i, v in enumerate(b))
+    stand_radius = _number(data.get("stand_radius", DEFAULT_STAND_RADIUS), "stand_radius", source)
+    size_default = _number(data.get("tag_size_m", DEFAULT_TAG_SIZE), "tag_size_m", source)
+    height_default = _number(data.get("tag_height", DEFAULT_TAG_HEIGHT), "tag_height", source)
+    if size_default <= 0:
+        raise WorldFileError("tag_size_m", f"must be > 0, got {size_default}", source)
+
+    start = (0.0, 0.0, 0.0)
+    if "start" in data:
+        s = data["start"]
+        _check_keys(s, _START_KEYS, "start", source)
+        start = (
+            _number(s.get("x", 0.0), "start.x", source),
+            _number(s.get("y", 0.0), "start.y", source),
+            _angle(s, "theta", "start", source, 0.0),
+        )
+
+    raw_lms = data.get("landmarks", [])
+    if not isinstance(raw_lms, Sequence) or isinstance(raw_lms, str):
+        raise WorldFileError("landmarks", "must be a list of landmark objects", source)
+    landmarks = []
+    for i, d in enumerate(raw_lms):
+        key = f"landmarks[{i}]"
+        _check_keys(d, _LANDMARK_KEYS, key, source)
+        for req in ("id", "x", "y"):
+            if req not in d:
+                raise WorldFileError(f"{key}.{req}", "missing", source)
+        tag_id = d["id"]
+        if isinstance(tag_id, bool) or not isinstance(tag_id, int):
+            raise WorldFileError(f"{key}.id", f"must be an integer, got {tag_id!r}", source)
+        landmarks.append(
+            WorldLandmark(
+                tag_id=tag_id,
+                x=_number(d["x"], f"{key}.x", source),
+                y=_number(d["y"], f"{key}.y", source),
+                facing=_angle(d, "facing", key, source, None),
+                size_m=_number(d.get("size_m", size_default), f"{key}.size_m", source),
+                height=_number(d.get("height", height_default), f"{key}.height", source),
+            )
+        )
+
+    raw_obs = data.get("obstacles", [])
+    if not isinstance(raw_obs, Sequence) or isinstance(raw_obs, str):
+        raise WorldFileError("obstacles", "must be a list of polygons", source)
+    obstacles = []
+    for k, poly in enumerate(raw_obs):
+        try:
+            p = np.asarray(poly, dtype=float)
+        except (TypeError, ValueError):
+            raise WorldFileError(
+                f"obstacles[{k}]", "must be a list of [x, y] vertices", source
+            ) from None
+        obstacles.append(p)
+
+    try:
+        return World(
+            bounds=bounds,  # type: ignore[arg-type]
+            landmarks=landmarks,
+            obstacles=obstacles,
+            stand_radius=stand_radius,
+            start=start,
+            name=name,
+        )
+    except WorldFileError as e:
+        if source is None or e.source is not None:
+            raise
+        raise WorldFileError(e.key, str(e).split(": ", 2)[-1], source) from None
+
+
+def load_world(path: str | Path) -> World:
+    """Read a world file (``.json`` or ``.toml``); errors name the file and the key."""
+    p = Path(path)
+    src = str(p)
+    try:
+        raw = p.read_bytes()
+    except OSError as e:
+        raise WorldFileError("(file)", f"cannot read: {e.strerror or e}", src) from None
+    try:
+        if p.suffix.lower() == ".toml":
+            data = tomllib.loads(raw.decode("utf-8"))
+        else:
+            data = json.loads(raw.decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError, tomllib.TOMLDecodeError) as e:
+        kind = p.suffix.lstrip(".") or "JSON"
+        raise WorldFileError("(file)", f"not valid {kind}: {e}", src) from None
+    return world_from_dict(data, src)
+
+
+def save_world(world: World, path: str | Path) -> None:
+    """Write a world as JSON (radians)."""
+    Path(path).write_text(json.dumps(world.to_dict(), indent=2) + "\n", encoding="utf-8")
+
+
+def default_world() -> World:
+    """The default arena (``hardware/sim/default_world.json``): see the README there."""
+    text = resources.files("hardware.sim").joinpath("default_world.json").read_text("utf-8")
+    return world_from_dict(json.loads(text), "default_world.json")
