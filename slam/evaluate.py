@@ -1,0 +1,588 @@
+"""Run EKF-SLAM over an MRCLAM recording and score it against the ground truth.
+
+One robot at a time (`run_robot`): the filter starts at the robot's ground-truth pose at the
+first odometry sample, predicts with the unicycle model on the robot's odometry and corrects
+with its landmark readings in time order (readings of other robots and of unknown barcodes were
+already skipped and counted by `slam.mrclam`). The score (`RobotResult`):
+
+- landmark RMSE of the final map against the surveyed landmarks, raw and after the best 2D rigid
+  alignment (rotation + translation, no scale: Kabsch/Umeyama) of the estimated map onto the true
+  one;
+- ATE: RMSE of the estimated robot position against the ground truth interpolated at the
+  estimate times (every odometry boundary and every reading time inside the ground truth span);
+- mean pose NEES (3 dof, heading error wrapped) of the posterior after each reading time;
+- readings used (accepted), gated (rejected by the Mahalanobis gate or by the range limits of
+  the setting) and skipped (other robots and unknown barcodes), and the run time in seconds.
+
+How the robot is modelled is one small value, `MrclamSetting`; its defaults are the chosen
+setting (one for all robots) and its docstring says why each value.
+
+Prediction is done from pre-integrated odometry (`Preintegration`): the odometry samples
+between two reading times are integrated, each with the exact unicycle arc, into one SE(2)
+increment whose covariance is the first-order propagation of every sample's control noise
+(vectorised in numpy). One filter prediction with that increment (`IncrementModel`) gives the
+same mean and, to first order, the same covariance as one `UnicycleModel` prediction per sample
+(``MrclamSetting.merge_predictions = False`` does exactly that, for comparison) at a small
+fraction of the Python cost.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Iterable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import TextIO
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from slam.geometry import wrap_angle, yaw_to_xyzw
+from slam.mrclam import GroundTruth, MrclamDataset, Odometry, RobotRecording
+
+FloatArray = NDArray[np.float64]
+
+logger = logging.getLogger(__name__)
+
+RESULT_KEYS = (
+    "landmark_rmse_m",
+    "landmark_rmse_aligned_m",
+    "ate_m",
+    "nees_mean",
+    "readings_used",
+    "readings_gated",
+    "readings_skipped",
+    "seconds",
+)
+
+
+@dataclass(frozen=True)
+class MrclamSetting:
+    """How the MRCLAM robots and their sensor are modelled (one setting for all robots).
+
+    Defaults are the chosen setting; the reasons, measured on Dataset 6:
+
+    (filled in by the tuning; see the field comments)
+    """
+
+    # --- the odometry (it reports the commanded velocity, not the measured one)
+    odometry_delay_s: float = 0.05
+    control_time_constant_s: float = 0.15
+    speed_scale: float = 1.0
+    yaw_rate_scale: float = 1.0
+    # --- process noise: std of the control over 1 s, per unit of |control| plus a floor
+    speed_noise_per_speed: float = 0.1
+    speed_noise_floor: float = 0.005
+    yaw_noise_per_yaw_rate: float = 0.1
+    yaw_noise_per_speed: float = 0.2
+    yaw_noise_floor: float = 0.005
+    # --- the camera's range-bearing readings
+    range_noise_floor_m: float = 0.02
+    range_noise_per_m: float = 0.04
+    bearing_noise_rad: float = 0.015
+    min_range_m: float = 0.0
+    max_range_m: float = math.inf
+    gate_chi2: float | None = 13.8155
+    # --- start and mechanics
+    initial_position_std_m: float = 0.01
+    initial_heading_std_rad: float = 0.01
+    merge_predictions: bool = True
+
+    def replace(self, **changes: object) -> MrclamSetting:
+        """A copy with some fields changed (unknown names raise TypeError)."""
+        values = asdict(self)
+        for key in changes:
+            if key not in values:
+                raise TypeError(f"MrclamSetting has no field {key!r}")
+        values.update(changes)
+        return MrclamSetting(**values)  # type: ignore[arg-type]
+
+    def range_std(self, range_m: FloatArray | float) -> FloatArray | float:
+        """Range noise std [m] of a reading at ``range_m``."""
+        return self.range_noise_floor_m + self.range_noise_per_m * np.asarray(range_m)
+
+
+# ---------------------------------------------------------------------------------------------
+# Controls
+
+
+@dataclass(frozen=True)
+class Controls:
+    """Piecewise-constant controls: ``v[k], omega[k]`` hold on ``[t[k], t[k+1])``."""
+
+    t: FloatArray
+    v: FloatArray
+    omega: FloatArray
+
+
+def condition_controls(odometry: Odometry, setting: MrclamSetting) -> Controls:
+    """The odometry as the controls the filter uses.
+
+    Each sample holds until the next one. The velocity the robot really drives follows the
+    reported (commanded) one through a first-order lag of ``control_time_constant_s`` (applied
+    exactly for a held input, then held at its mean over each interval) and a dead time of
+    ``odometry_delay_s``; then it is scaled by ``speed_scale`` / ``yaw_rate_scale``.
+    """
+    t = odometry.t.astype(float)
+    v = odometry.v.astype(float)
+    w = odometry.omega.astype(float)
+    tau = setting.control_time_constant_s
+    if tau > 0.0 and t.size > 1:
+        dt = np.diff(t)
+        v, w = _first_order_lag(v, dt, tau), _first_order_lag(w, dt, tau)
+    t_end = t[-1] + (np.median(np.diff(t)) if t.size > 1 else 0.01)
+    bounds = np.append(t, t_end) + setting.odometry_delay_s
+    return Controls(t=bounds, v=v * setting.speed_scale, omega=w * setting.yaw_rate_scale)
+
+
+def _first_order_lag(u: FloatArray, dt: FloatArray, tau: float) -> FloatArray:
+    """Mean over each interval of ``y' = (u - y) / tau`` with ``u`` held, starting at ``u[0]``.
+
+    Returns (n,) values for the n intervals (the last one has the median interval length).
+    """
+    dts = np.append(dt, np.median(dt))
+    a = np.exp(-dts / tau)
+    # mean of y over an interval of length h starting at y0 toward u: u + (y0 - u) * m
+    x = dts / tau
+    # tau / h * (1 - exp(-h / tau)), -> 1 as h -> 0 (repeated time stamps)
+    m = np.where(x > 1e-9, -np.expm1(-x) / np.where(x > 1e-9, x, 1.0), 1.0)
+    y0 = np.empty_like(u)
+    y = float(u[0])
+    # sequential recursion: a plain loop over floats is fast enough (~60k samples, ~20 ms)
+    for k in range(u.size):
+        y0[k] = y
+        y = u[k] + (y - u[k]) * a[k]
+    return u + (y0 - u) * m
+
+
+# ---------------------------------------------------------------------------------------------
+# Pre-integration of the unicycle over many held controls
+
+
+def _unicycle_increments(v: FloatArray, w: FloatArray, dt: FloatArray) -> tuple[FloatArray, ...]:
+    """Exact-arc increments (dx, dy, dth) in each step's start frame and their Jacobians.
+
+    Returns ``dx, dy, dth`` (n,) and ``G`` (n, 3, 2) = d(dx, dy, dth) / d(v, omega).
+    """
+    s = v * dt
+    d = w * dt
+    h = 0.5 * d
+    small = np.abs(h) < 1e-2
+    hs = np.where(small, 1.0, h)
+    h2 = h * h
+    c = np.where(small, 1.0 - h2 / 6.0 + h2 * h2 / 120.0, np.sin(hs) / hs)
+    dc_dh = np.where(small, -h / 3.0 + h * h2 / 30.0, (hs * np.cos(hs) - np.sin(hs)) / (hs * hs))
+    dc = 0.5 * dc_dh  # dc/dd
+    ch, sh = np.cos(h), np.sin(h)
+    dx = s * c * ch
+    dy = s * c * sh
+    # d/ds and d/dd of (dx, dy)
+    dxs, dys = c * ch, c * sh
+    dxd = s * (dc * ch - 0.5 * c * sh)
+    dyd = s * (dc * sh + 0.5 * c * ch)
+    G = np.zeros((v.size, 3, 2))
+    G[:, 0, 0] = dxs * dt
+    G[:, 1, 0] = dys * dt
+    G[:, 0, 1] = dxd * dt
+    G[:, 1, 1] = dyd * dt
+    G[:, 2, 1] = dt
+    return dx, dy, d, G
+
+
+def _shear(p: FloatArray) -> FloatArray:
+    """(n, 3, 3) matrices moving a heading perturbation at the origin to lever arms ``p``."""
+    S = np.zeros((p.shape[0], 3, 3))
+    S[:, 0, 0] = S[:, 1, 1] = S[:, 2, 2] = 1.0
+    S[:, 0, 2] = -p[:, 1]
+    S[:, 1, 2] = p[:, 0]
+    return S
+
+
+class Preintegration:
+    """Dead reckoning of held controls on a time grid, with increments between grid times.
+
+    ``times`` (m,) are the grid (sorted, unique): every control change plus every time at which
+    the filter needs a pose. Over ``[times[j], times[j+1])`` the control is the one holding at
+    ``times[j]`` (zero before the first control and after the last). The control noise of each
+    piece has covariance ``diag(sv^2, sw^2) * (1 s) / dt`` (a white velocity noise of std ``sv``,
+    ``sw`` over 1 s), with ``sv = speed_noise_per_speed |v| + speed_noise_floor`` and
+    ``sw = yaw_noise_per_yaw_rate |omega| + yaw_noise_per_speed |v| + yaw_noise_floor``.
+
+    `increment(i, j)` gives the SE(2) motion from grid time i to grid time j in the frame of the
+    pose at i, and its covariance; `poses_from(i, j, pose)` the poses on the grid from i to j
+    starting at ``pose``.
+    """
+
+    def __init__(self, controls: Controls, times: ArrayLike, setting: MrclamSetting) -> None:
+        grid = np.unique(np.concatenate([np.asarray(times, dtype=float), controls.t]))
+        self.times = grid
+        m = grid.size
+        dt = np.diff(grid)
+        idx = np.searchsorted(controls.t, grid[:-1], side="right") - 1
+        inside = (idx >= 0) & (idx < controls.v.size)
+        idx_c = np.clip(idx, 0, controls.v.size - 1)
+        v = np.where(inside, controls.v[idx_c], 0.0)
+        w = np.where(inside, controls.omega[idx_c], 0.0)
+        self.v, self.omega, self.dt = v, w, dt
+        dx, dy, dth, G = _unicycle_increments(v, w, dt)
+        theta = np.concatenate([[0.0], np.cumsum(dth)])
+        c0, s0 = np.cos(theta[:-1]), np.sin(theta[:-1])
+        X = np.zeros((m, 2))
+        X[1:, 0] = np.cumsum(c0 * dx - s0 * dy)
+        X[1:, 1] = np.cumsum(s0 * dx + c0 * dy)
+        self.theta, self.X = theta, X
+        # control noise per piece
+        sv = setting.speed_noise_per_speed * np.abs(v) + setting.speed_noise_floor
+        sw = (
+            setting.yaw_noise_per_yaw_rate * np.abs(w)
+            + setting.yaw_noise_per_speed * np.abs(v)
+            + setting.yaw_noise_floor
+        )
+        safe_dt = np.where(dt > 0, dt, 1.0)
+        self.U = np.zeros((m - 1, 2, 2))
+        self.U[:, 0, 0] = np.where(dt > 0, sv * sv / safe_dt, 0.0)
+        self.U[:, 1, 1] = np.where(dt > 0, sw * sw / safe_dt, 0.0)
+        # N_k = S(-X_{k+1}) blkdiag(R(theta_k), 1) G_k; C_j = sum_{k<j} N_k U_k N_k^T
+        RG = np.empty_like(G)
+        RG[:, 0, :] = c0[:, None] * G[:, 0, :] - s0[:, None] * G[:, 1, :]
+        RG[:, 1, :] = s0[:, None] * G[:, 0, :] + c0[:, None] * G[:, 1, :]
+        RG[:, 2, :] = G[:, 2, :]
+        N = _shear(-X[1:]) @ RG
+        Q = N @ self.U @ N.transpose(0, 2, 1)
+        self.C = np.concatenate([np.zeros((1, 3, 3)), np.cumsum(Q, axis=0)])
+
+    def index(self, t: float) -> int:
+        """Grid index of time ``t`` (which must be a grid time)."""
+        j = int(np.searchsorted(self.times, t))
+        if j >= self.times.size or self.times[j] != t:
+            raise ValueError(f"time {t!r} is not on the pre-integration grid")
+        return j
+
+    def increment(self, i: int, j: int) -> tuple[FloatArray, FloatArray]:
+        """SE(2) increment (dx, dy, dth) from grid i to j in frame i, and its 3x3 covariance."""
+        ta = self.theta[i]
+        ca, sa = math.cos(ta), math.sin(ta)
+        d = self.X[j] - self.X[i]
+        u = np.array([ca * d[0] + sa * d[1], -sa * d[0] + ca * d[1], self.theta[j] - ta])
+        S = _shear(self.X[j][None, :])[0]
+        cov_world = S @ (self.C[j] - self.C[i]) @ S.T
+        T = np.array([[ca, sa, 0.0], [-sa, ca, 0.0], [0.0, 0.0, 1.0]])
+        U = T @ cov_world @ T.T
+        return u, 0.5 * (U + U.T)
+
+    def poses_from(self, i: int, j: int, pose: ArrayLike) -> FloatArray:
+        """Poses (j - i + 1, 3) at grid times i..j, moving from ``pose`` at grid time i."""
+        x, y, th = (float(a) for a in np.asarray(pose, dtype=float))
+        rot = th - self.theta[i]
+        c, s = math.cos(rot), math.sin(rot)
+        d = self.X[i : j + 1] - self.X[i]
+        out = np.empty((j - i + 1, 3))
+        out[:, 0] = x + c * d[:, 0] - s * d[:, 1]
+        out[:, 1] = y + s * d[:, 0] + c * d[:, 1]
+        out[:, 2] = wrap_angle(th + self.theta[i : j + 1] - self.theta[i])
+        return out
+
+
+class IncrementModel:
+    """Motion model for a pre-integrated SE(2) increment ``u = (dx, dy, dth)`` in the robot
+    frame: ``pose' = pose (+) u``. ``dt`` is ignored. Implements `slam.motion.MotionModel`."""
+
+    name = "increment"
+    control_dim = 3
+
+    def step(
+        self, pose: ArrayLike, u: ArrayLike, dt: float = 0.0
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """``pose (+) u`` and its Jacobians with respect to the pose and to ``u``."""
+        x, y, th = (float(a) for a in np.asarray(pose, dtype=float))
+        dx, dy, dth = (float(a) for a in np.asarray(u, dtype=float).reshape(3))
+        c, s = math.cos(th), math.sin(th)
+        new = np.array([x + c * dx - s * dy, y + s * dx + c * dy, wrap_angle(th + dth)])
+        F_x = np.array([[1.0, 0.0, -s * dx - c * dy], [0.0, 1.0, c * dx - s * dy], [0, 0, 1.0]])
+        F_u = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        return new, F_x, F_u
+
+
+# ---------------------------------------------------------------------------------------------
+# Metrics
+
+
+def rigid_align_2d(source: ArrayLike, target: ArrayLike) -> tuple[FloatArray, FloatArray]:
+    """Rotation R (2,2) and translation t (2,) minimising sum |R p + t - q|^2 (no scale).
+
+    Kabsch / Umeyama without scale; needs at least two distinct point pairs.
+    """
+    P = np.asarray(source, dtype=float).reshape(-1, 2)
+    Q = np.asarray(target, dtype=float).reshape(-1, 2)
+    if P.shape != Q.shape or P.shape[0] < 2:
+        raise ValueError("rigid alignment needs two equal-length lists of at least 2 points")
+    mp, mq = P.mean(axis=0), Q.mean(axis=0)
+    H = (P - mp).T @ (Q - mq)
+    U, _, Vt = np.linalg.svd(H)
+    D = np.diag([1.0, float(np.sign(np.linalg.det(Vt.T @ U.T))) or 1.0])
+    R = Vt.T @ D @ U.T
+    return R, mq - R @ mp
+
+
+def landmark_errors(
+    estimated: dict[int, FloatArray], truth: dict[int, tuple[float, float]]
+) -> tuple[float, float]:
+    """(raw RMSE, RMSE after rigid alignment) of the landmarks in both maps [m]."""
+    ids = sorted(i for i in estimated if i in truth)
+    if not ids:
+        return math.nan, math.nan
+    est = np.array([estimated[i] for i in ids], dtype=float)
+    tru = np.array([truth[i] for i in ids], dtype=float)
+    raw = float(np.sqrt(np.mean(np.sum((est - tru) ** 2, axis=1))))
+    if len(ids) < 2:
+        return raw, raw
+    R, t = rigid_align_2d(est, tru)
+    aligned = est @ R.T + t
+    return raw, float(np.sqrt(np.mean(np.sum((aligned - tru) ** 2, axis=1))))
+
+
+def position_ate(times: FloatArray, positions: FloatArray, truth: GroundTruth) -> float:
+    """RMSE [m] of ``positions`` (n, 2) against the ground truth interpolated at ``times``."""
+    inside = truth.covers(times)
+    if not np.any(inside):
+        return math.nan
+    true = truth.interpolate(times[inside])[:, :2]
+    return float(np.sqrt(np.mean(np.sum((positions[inside] - true) ** 2, axis=1))))
+
+
+def pose_nees(poses: FloatArray, covs: FloatArray, truth_poses: FloatArray) -> FloatArray:
+    """NEES e^T P^-1 e per pose (3 dof, heading error wrapped); (n,) values."""
+    e = np.asarray(poses, dtype=float) - np.asarray(truth_poses, dtype=float)
+    e[:, 2] = wrap_angle(e[:, 2])
+    sol = np.linalg.solve(np.asarray(covs, dtype=float), e[:, :, None])[:, :, 0]
+    return np.einsum("ij,ij->i", e, sol)
+
+
+# ---------------------------------------------------------------------------------------------
+# Running a robot
+
+
+@dataclass
+class RobotResult:
+    """The score of one robot (keys of `as_dict` as the ``eval --json`` output) and its run."""
+
+    robot: int
+    landmark_rmse_m: float
+    landmark_rmse_aligned_m: float
+    ate_m: float
+    nees_mean: float
+    readings_used: int
+    readings_gated: int
+    readings_skipped: int
+    seconds: float
+    trajectory_t: FloatArray = field(repr=False)
+    trajectory: FloatArray = field(repr=False)
+    landmarks: dict[int, FloatArray] = field(repr=False)
+    nees: FloatArray = field(repr=False)
+
+    def as_dict(self) -> dict[str, float | int]:
+        """The figures as a plain dict: ``robot`` and `RESULT_KEYS`."""
+        out: dict[str, float | int] = {"robot": self.robot}
+        for key in RESULT_KEYS:
+            out[key] = getattr(self, key)
+        return out
+
+
+def _new_filter(pose: FloatArray, cov: FloatArray, gate: float | None):  # noqa: ANN202
+    from slam.ekf import EkfSlam  # imported late: evaluate's reader and metrics work without it
+
+    return EkfSlam(pose, cov, gate_chi2=gate)
+
+
+def run_robot(
+    recording: RobotRecording,
+    landmarks: dict[int, tuple[float, float]],
+    setting: MrclamSetting | None = None,
+    window: tuple[float, float] | None = None,
+    slam: bool = True,
+) -> RobotResult:
+    """Run the filter (or, with ``slam=False``, dead reckoning) over one robot's recording.
+
+    ``window`` = (start, end) in seconds after the robot's first odometry sample limits the run
+    to part of the recording (the start pose is then the ground truth at the window's start).
+    """
+    setting = setting or MrclamSetting()
+    started = time.perf_counter()
+    controls = condition_controls(recording.odometry, setting)
+    rd = recording.readings
+    t0 = float(recording.odometry.t[0])
+    t_start, t_end = t0, float(max(controls.t[-1], rd.t[-1] if len(rd) else t0))
+    if window is not None:
+        t_start, t_end = t0 + window[0], min(t_end, t0 + window[1])
+    keep = (rd.t > t_start) & (rd.t <= t_end)
+    r_t, r_id = rd.t[keep], rd.subject[keep]
+    r_range, r_bearing = rd.range_m[keep], rd.bearing_rad[keep]
+    in_range = (r_range >= setting.min_range_m) & (r_range <= setting.max_range_m)
+    stamps = np.unique(r_t)
+    pre = Preintegration(controls, np.concatenate([[t_start, t_end], stamps]), setting)
+    i_start, i_end = pre.index(t_start), pre.index(t_end)
+    start_pose = recording.groundtruth.interpolate(np.array([t_start]))[0]
+    start_cov = np.diag(
+        [setting.initial_position_std_m**2] * 2 + [setting.initial_heading_std_rad**2]
+    )
+
+    traj_t: list[FloatArray] = []
+    traj: list[FloatArray] = []
+    post_t: list[float] = []
+    post_pose: list[FloatArray] = []
+    post_cov: list[FloatArray] = []
+    used = gated = 0
+    estimated: dict[int, FloatArray] = {}
+
+    if not slam:
+        poses = pre.poses_from(i_start, i_end, start_pose)
+        traj_t.append(pre.times[i_start : i_end + 1])
+        traj.append(poses)
+    else:
+        ekf = _new_filter(start_pose, start_cov, setting.gate_chi2)
+        unicycle = None
+        if not setting.merge_predictions:
+            from slam.motion import UnicycleModel
+
+            unicycle = UnicycleModel()
+        increment_model = IncrementModel()
+        R_of = _reading_covariance(setting)
+        i_prev = i_start
+        k = 0
+        n_read = r_t.size
+        boundaries = [pre.index(float(s)) for s in stamps] + [i_end]
+        for i_next in boundaries:
+            if i_next > i_prev:
+                traj_t.append(pre.times[i_prev:i_next])
+                traj.append(pre.poses_from(i_prev, i_next, ekf.pose)[:-1])
+                if unicycle is None:
+                    u, U = pre.increment(i_prev, i_next)
+                    ekf.predict(increment_model, u, U, float(pre.times[i_next] - pre.times[i_prev]))
+                else:
+                    for j in range(i_prev, i_next):
+                        if pre.dt[j] > 0:
+                            ekf.predict(
+                                unicycle, (pre.v[j], pre.omega[j]), pre.U[j], float(pre.dt[j])
+                            )
+            i_prev = i_next
+            t_now = pre.times[i_next]
+            while k < n_read and r_t[k] == t_now:
+                if in_range[k]:
+                    z = np.array([r_range[k], r_bearing[k]])
+                    result = ekf.update(int(r_id[k]), z, R_of(r_range[k]))
+                    if result.accepted:
+                        used += 1
+                    else:
+                        gated += 1
+                else:
+                    gated += 1
+                k += 1
+            post_t.append(float(t_now))
+            post_pose.append(ekf.pose)
+            post_cov.append(ekf.pose_cov)
+        traj_t.append(np.array([pre.times[i_end]]))
+        traj.append(ekf.pose[None, :])
+        for lm_id in ekf.landmark_ids:
+            estimated[int(lm_id)] = ekf.landmark(lm_id)[0]
+
+    # replace the prior at each reading time by the posterior there
+    times = np.concatenate(traj_t)
+    poses = np.concatenate(traj)
+    if post_t:
+        pt = np.asarray(post_t)
+        pos = np.searchsorted(times, pt)
+        poses[pos] = np.asarray(post_pose)
+    ate = position_ate(times, poses[:, :2], recording.groundtruth)
+    if post_t:
+        pt = np.asarray(post_t)
+        inside = recording.groundtruth.covers(pt)
+        nees = pose_nees(
+            np.asarray(post_pose)[inside],
+            np.asarray(post_cov)[inside],
+            recording.groundtruth.interpolate(pt[inside]),
+        )
+    else:
+        nees = np.zeros(0)
+    raw, aligned = landmark_errors(estimated, landmarks)
+    return RobotResult(
+        robot=recording.robot,
+        landmark_rmse_m=raw,
+        landmark_rmse_aligned_m=aligned,
+        ate_m=ate,
+        nees_mean=float(np.mean(nees)) if nees.size else math.nan,
+        readings_used=used,
+        readings_gated=gated,
+        readings_skipped=rd.skipped,
+        seconds=time.perf_counter() - started,
+        trajectory_t=times,
+        trajectory=poses,
+        landmarks=estimated,
+        nees=nees,
+    )
+
+
+def _reading_covariance(setting: MrclamSetting):  # noqa: ANN202
+    """Function range -> 2x2 reading covariance of the setting."""
+    sb2 = setting.bearing_noise_rad**2
+
+    def cov(range_m: float) -> FloatArray:
+        sr = float(setting.range_std(range_m))
+        return np.array([[sr * sr, 0.0], [0.0, sb2]])
+
+    return cov
+
+
+def evaluate_dataset(
+    dataset: MrclamDataset,
+    robots: Iterable[int] | None = None,
+    setting: MrclamSetting | None = None,
+    window: tuple[float, float] | None = None,
+    slam: bool = True,
+) -> list[RobotResult]:
+    """`run_robot` for each robot of ``dataset`` (default all it holds), in robot order."""
+    chosen = sorted(dataset.robots) if robots is None else list(robots)
+    return [
+        run_robot(dataset.robots[r], dataset.landmarks, setting, window=window, slam=slam)
+        for r in chosen
+    ]
+
+
+def mean_result(results: Sequence[RobotResult]) -> dict[str, float]:
+    """Mean over robots of each figure in `RESULT_KEYS`."""
+    return {key: float(np.mean([getattr(r, key) for r in results])) for key in RESULT_KEYS}
+
+
+# ---------------------------------------------------------------------------------------------
+# TUM trajectories
+
+
+def write_tum(stream: TextIO, times: ArrayLike, poses: ArrayLike) -> None:
+    """Write poses (n, 3) as TUM lines ``timestamp tx ty tz qx qy qz qw`` (z = 0)."""
+    t = np.asarray(times, dtype=float)
+    p = np.asarray(poses, dtype=float)
+    for ti, (x, y, th) in zip(t, p, strict=True):
+        qx, qy, qz, qw = yaw_to_xyzw(float(th))
+        stream.write(f"{ti:.6f} {x:.6f} {y:.6f} 0.000000 {qx:.9f} {qy:.9f} {qz:.9f} {qw:.9f}\n")
+
+
+def write_tum_pair(
+    directory: str | Path, result: RobotResult, truth: GroundTruth
+) -> tuple[Path, Path]:
+    """Write ``robotN_estimate.tum`` and ``robotN_groundtruth.tum`` into ``directory``.
+
+    The ground truth is interpolated at the estimate's times inside its span, so both files
+    hold the same timestamps (evo associates them exactly).
+    """
+    out = Path(directory)
+    out.mkdir(parents=True, exist_ok=True)
+    inside = truth.covers(result.trajectory_t)
+    times = result.trajectory_t[inside]
+    est_path = out / f"robot{result.robot}_estimate.tum"
+    gt_path = out / f"robot{result.robot}_groundtruth.tum"
+    with est_path.open("w", encoding="ascii") as f:
+        write_tum(f, times, result.trajectory[inside])
+    with gt_path.open("w", encoding="ascii") as f:
+        write_tum(f, times, truth.interpolate(times))
+    return est_path, gt_path
