@@ -1,0 +1,73 @@
+"""Covariance ellipses of 2D Gaussians (landmarks, the robot position) for display and planning."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.stats import chi2
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class Ellipse:
+    """A confidence ellipse: ``center`` (2,), semi-axes [m], ``angle`` [rad] of the major axis
+    (counter-clockwise from x, in (-pi/2, pi/2]), and ``points`` (n_points, 2) on its outline."""
+
+    center: FloatArray
+    semi_major: float
+    semi_minor: float
+    angle: float
+    points: FloatArray
+
+    @property
+    def area(self) -> float:
+        """Area of the ellipse [m^2]."""
+        return math.pi * self.semi_major * self.semi_minor
+
+
+def chi2_scale(confidence: float, dof: int = 2) -> float:
+    """The square root of the chi-square quantile: the ellipse's axes in standard deviations."""
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence must be inside (0, 1), got {confidence!r}")
+    return math.sqrt(float(chi2.ppf(confidence, dof)))
+
+
+def covariance_ellipse(
+    mean: ArrayLike, cov: ArrayLike, confidence: float = 0.95, n_points: int = 64
+) -> Ellipse:
+    """The ellipse holding ``confidence`` of the probability of N(mean, cov) in 2D.
+
+    Semi-axes are ``sqrt(chi2.ppf(confidence, 2) * eigenvalue)``. ``cov`` must be a symmetric
+    positive semi-definite 2x2 matrix (tiny negative eigenvalues from rounding count as zero).
+    """
+    c = np.asarray(mean, dtype=float).reshape(-1)
+    C = np.asarray(cov, dtype=float)
+    if c.shape != (2,) or C.shape != (2, 2):
+        raise ValueError(f"need a 2-vector mean and a 2x2 covariance, got {c.shape}, {C.shape}")
+    if not (np.all(np.isfinite(c)) and np.all(np.isfinite(C))):
+        raise ValueError("mean and covariance must be finite")
+    if not np.allclose(C, C.T, rtol=1e-9, atol=1e-15):
+        raise ValueError("covariance must be symmetric")
+    if n_points < 3:
+        raise ValueError("n_points must be at least 3")
+    w, V = np.linalg.eigh(0.5 * (C + C.T))
+    if w[0] < -1e-12 * max(1.0, abs(w[1])):
+        raise ValueError(f"covariance is not positive semi-definite: eigenvalues {w.tolist()}")
+    w = np.clip(w, 0.0, None)
+    k = chi2_scale(confidence)
+    a, b = k * math.sqrt(w[1]), k * math.sqrt(w[0])
+    major = V[:, 1]
+    angle = math.atan2(major[1], major[0])
+    if angle > math.pi / 2:
+        angle -= math.pi
+    elif angle <= -math.pi / 2:
+        angle += math.pi
+    t = np.linspace(0.0, 2.0 * math.pi, n_points, endpoint=False)
+    ca, sa = math.cos(angle), math.sin(angle)
+    ex, ey = a * np.cos(t), b * np.sin(t)
+    pts = np.column_stack([c[0] + ca * ex - sa * ey, c[1] + sa * ex + ca * ey])
+    return Ellipse(center=c.copy(), semi_major=a, semi_minor=b, angle=angle, points=pts)

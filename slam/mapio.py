@@ -1,0 +1,237 @@
+"""Saving and loading a landmark map (JSON with a format name and version).
+
+A file looks like::
+
+    {"format": "picar-slam-map", "version": 1, "frame": "map", "stamp": 12.5,
+     "pose": [x, y, theta], "pose_cov": [[...3x3...]],
+     "landmarks": [{"id": 7, "x": 1.2, "y": -0.4, "cov": [[sxx, sxy], [sxy, syy]]}, ...],
+     "covariance": null or the full (3 + 2N) x (3 + 2N) matrix, "metadata": {...}}
+
+``load_map`` checks everything and raises :class:`MapFileError` with a message that says what is
+wrong (not JSON, not a picar-slam map, a newer version, a missing or malformed key).
+:func:`ekf_from_map` starts a new :class:`~slam.ekf.EkfSlam` on a saved map, so a mapped room can
+be reused.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from slam.ekf import DEFAULT_GATE_CHI2, EkfSlam
+from slam.snapshot import MapSnapshot
+
+FloatArray = NDArray[np.float64]
+
+MAP_FORMAT = "picar-slam-map"
+MAP_VERSION = 1
+
+
+class MapFileError(ValueError):
+    """A map file could not be read: the message names the file and what is wrong with it."""
+
+
+@dataclass(frozen=True)
+class SavedMap:
+    """A map read from a file: the snapshot's fields, the optional full covariance, metadata."""
+
+    stamp: float
+    pose: FloatArray
+    pose_cov: FloatArray
+    landmark_ids: tuple[int, ...]
+    landmark_means: FloatArray
+    landmark_covs: FloatArray
+    covariance: FloatArray | None = None
+    metadata: dict[str, Any] = field(default_factory=dict)
+
+    def snapshot(self) -> MapSnapshot:
+        """The map as a :class:`MapSnapshot`."""
+        return MapSnapshot(
+            self.stamp,
+            self.pose,
+            self.pose_cov,
+            self.landmark_ids,
+            self.landmark_means,
+            self.landmark_covs,
+        )
+
+
+def save_map(
+    path: str | os.PathLike[str],
+    source: EkfSlam | MapSnapshot,
+    *,
+    full_covariance: bool = False,
+    metadata: dict[str, Any] | None = None,
+) -> None:
+    """Write the map of an :class:`EkfSlam` or a :class:`MapSnapshot` to ``path`` (atomically).
+
+    With ``full_covariance`` (only for an EkfSlam) the whole P is stored too, so that the
+    correlations between landmarks survive the round trip.
+    """
+    if isinstance(source, EkfSlam):
+        snap = source.snapshot()
+        full = source.cov if full_covariance else None
+    elif isinstance(source, MapSnapshot):
+        if full_covariance:
+            raise ValueError("a MapSnapshot has no full covariance: pass the EkfSlam")
+        snap, full = source, None
+    else:
+        raise TypeError(f"save_map needs an EkfSlam or a MapSnapshot, got {type(source).__name__}")
+    doc = {
+        "format": MAP_FORMAT,
+        "version": MAP_VERSION,
+        "frame": "map",
+        "stamp": snap.stamp,
+        "pose": snap.pose.tolist(),
+        "pose_cov": snap.pose_cov.tolist(),
+        "landmarks": [
+            {
+                "id": lid,
+                "x": float(snap.landmark_means[i, 0]),
+                "y": float(snap.landmark_means[i, 1]),
+                "cov": snap.landmark_covs[i].tolist(),
+            }
+            for i, lid in enumerate(snap.landmark_ids)
+        ],
+        "covariance": None if full is None else full.tolist(),
+        "metadata": dict(metadata or {}),
+    }
+    target = Path(path)
+    text = json.dumps(doc, indent=1, allow_nan=False)
+    fd, tmp = tempfile.mkstemp(dir=target.parent or Path("."), prefix=target.name, suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(text + "\n")
+        os.replace(tmp, target)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _matrix(value: Any, shape: tuple[int, ...], key: str, where: str) -> FloatArray:
+    try:
+        arr = np.array(value, dtype=float)
+    except (TypeError, ValueError):
+        raise MapFileError(f"{where}: '{key}' must be numbers of shape {shape}") from None
+    if arr.shape != shape:
+        raise MapFileError(f"{where}: '{key}' must have shape {shape}, got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise MapFileError(f"{where}: '{key}' holds a non-finite number")
+    if len(shape) == 2 and shape[0] == shape[1]:
+        if not np.allclose(arr, arr.T, rtol=1e-9, atol=1e-12):
+            raise MapFileError(f"{where}: '{key}' must be a symmetric matrix")
+        w = np.linalg.eigvalsh(0.5 * (arr + arr.T))
+        if w.size and w.min() < -1e-9 * max(1.0, float(np.abs(w).max())):
+            raise MapFileError(f"{where}: '{key}' is not positive semi-definite")
+    return arr
+
+
+def load_map(path: str | os.PathLike[str]) -> SavedMap:
+    """Read and check a map file; :class:`MapFileError` says what is wrong with a bad one."""
+    where = f"map file {os.fspath(path)}"
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise MapFileError(f"{where}: no such file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise MapFileError(f"{where}: cannot be read ({exc})") from None
+    try:
+        doc = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise MapFileError(
+            f"{where}: not valid JSON (line {exc.lineno}, column {exc.colno}: {exc.msg});"
+            " the file is corrupt or not a map"
+        ) from None
+    if not isinstance(doc, dict) or doc.get("format") != MAP_FORMAT:
+        found = doc.get("format") if isinstance(doc, dict) else type(doc).__name__
+        raise MapFileError(
+            f"{where}: not a picar-slam map (format is {found!r}, expected {MAP_FORMAT!r})"
+        )
+    version = doc.get("version")
+    if not isinstance(version, int) or isinstance(version, bool):
+        raise MapFileError(f"{where}: 'version' must be an integer, got {version!r}")
+    if version != MAP_VERSION:
+        newer = " (written by a newer picar-slam: upgrade)" if version > MAP_VERSION else ""
+        raise MapFileError(
+            f"{where}: map format version {version}, this program reads version {MAP_VERSION}"
+            + newer
+        )
+    for key in ("pose", "pose_cov", "landmarks"):
+        if key not in doc:
+            raise MapFileError(f"{where}: missing key '{key}'")
+    stamp = doc.get("stamp", 0.0)
+    if not isinstance(stamp, int | float) or isinstance(stamp, bool) or not math.isfinite(stamp):
+        raise MapFileError(f"{where}: 'stamp' must be a finite number")
+    pose = _matrix(doc["pose"], (3,), "pose", where)
+    pose_cov = _matrix(doc["pose_cov"], (3, 3), "pose_cov", where)
+    lms = doc["landmarks"]
+    if not isinstance(lms, list):
+        raise MapFileError(f"{where}: 'landmarks' must be a list")
+    ids: list[int] = []
+    means = np.zeros((len(lms), 2))
+    covs = np.zeros((len(lms), 2, 2))
+    for i, lm in enumerate(lms):
+        key = f"landmarks[{i}]"
+        if not isinstance(lm, dict):
+            raise MapFileError(f"{where}: '{key}' must be an object with id, x, y, cov")
+        for k in ("id", "x", "y", "cov"):
+            if k not in lm:
+                raise MapFileError(f"{where}: '{key}' has no '{k}'")
+        lid = lm["id"]
+        if not isinstance(lid, int) or isinstance(lid, bool):
+            raise MapFileError(f"{where}: '{key}.id' must be an integer, got {lid!r}")
+        if lid in ids:
+            raise MapFileError(f"{where}: landmark id {lid} appears twice")
+        ids.append(lid)
+        means[i] = _matrix([lm["x"], lm["y"]], (2,), f"{key}.x/y", where)
+        covs[i] = _matrix(lm["cov"], (2, 2), f"{key}.cov", where)
+    full = doc.get("covariance")
+    if full is not None:
+        n = 3 + 2 * len(ids)
+        full = _matrix(full, (n, n), "covariance", where)
+    metadata = doc.get("metadata") or {}
+    if not isinstance(metadata, dict):
+        raise MapFileError(f"{where}: 'metadata' must be an object")
+    return SavedMap(
+        stamp=float(stamp),
+        pose=pose,
+        pose_cov=pose_cov,
+        landmark_ids=tuple(ids),
+        landmark_means=means,
+        landmark_covs=covs,
+        covariance=full,
+        metadata=metadata,
+    )
+
+
+def ekf_from_map(
+    saved: SavedMap | MapSnapshot,
+    pose: ArrayLike | None = None,
+    pose_cov: ArrayLike | None = None,
+    gate_chi2: float | None = DEFAULT_GATE_CHI2,
+) -> EkfSlam:
+    """A new filter whose map is ``saved`` and whose pose is ``pose`` (default: the saved one).
+
+    The landmark covariances (and, when the file has the full covariance, the correlations
+    between landmarks) are kept; the new pose starts uncorrelated with the map.
+    """
+    p = saved.pose if pose is None else pose
+    C = saved.pose_cov if pose_cov is None else pose_cov
+    full = saved.covariance if isinstance(saved, SavedMap) else None
+    return EkfSlam.from_landmarks(
+        p,
+        C,
+        saved.landmark_ids,
+        saved.landmark_means,
+        saved.landmark_covs,
+        gate_chi2=gate_chi2,
+        covariance=full,
+    )

@@ -1,0 +1,111 @@
+import json
+import math
+
+import numpy as np
+import pytest
+
+from slam.ekf import EkfSlam
+from slam.mapio import MAP_FORMAT, MapFileError, ekf_from_map, load_map, save_map
+from slam.motion import UnicycleModel
+
+R = np.diag([0.01, 0.001])
+
+
+def _ekf() -> EkfSlam:
+    ekf = EkfSlam((0.5, -0.2, 0.4), np.diag([0.01, 0.01, 0.003]))
+    for i, z in enumerate([(1.0, 0.2), (2.0, -0.5), (1.5, 1.1)]):
+        ekf.add_landmark(10 + i, z, R, (0.1, 0.0))
+    ekf.predict(UnicycleModel(), (0.3, 0.2), np.diag([1e-4, 1e-4]), 0.5)
+    ekf.correct(11, (1.8, -0.6), R, (0.1, 0.0))
+    return ekf
+
+
+def test_round_trip_of_an_ekf_and_restart(tmp_path) -> None:
+    ekf = _ekf()
+    path = tmp_path / "room.json"
+    save_map(path, ekf, full_covariance=True, metadata={"room": "kitchen"})
+    saved = load_map(path)
+    snap = ekf.snapshot()
+    assert saved.landmark_ids == (10, 11, 12)
+    np.testing.assert_array_equal(saved.pose, snap.pose)
+    np.testing.assert_array_equal(saved.pose_cov, snap.pose_cov)
+    np.testing.assert_array_equal(saved.landmark_means, snap.landmark_means)
+    np.testing.assert_array_equal(saved.landmark_covs, snap.landmark_covs)
+    np.testing.assert_array_equal(saved.covariance, ekf.cov)
+    assert saved.metadata == {"room": "kitchen"}
+    assert saved.snapshot().landmark_ids == snap.landmark_ids
+    # a new filter on the saved map, from a new start pose
+    new = ekf_from_map(saved, pose=(0, 0, 0), pose_cov=np.eye(3) * 1e-4)
+    assert new.landmark_ids == [10, 11, 12]
+    np.testing.assert_array_equal(new.cov[3:, 3:], ekf.cov[3:, 3:])
+    np.testing.assert_array_equal(new.pose, [0, 0, 0])
+    assert np.all(new.cov[:3, 3:] == 0)
+    c = new.correct(10, (1.0, 0.0), R)
+    assert c.mahalanobis2 > 0
+
+
+def test_snapshot_round_trip(tmp_path) -> None:
+    snap = _ekf().snapshot(3.25)
+    save_map(tmp_path / "m.json", snap)
+    saved = load_map(tmp_path / "m.json")
+    assert saved.stamp == 3.25 and saved.covariance is None
+    np.testing.assert_array_equal(saved.landmark_covs, snap.landmark_covs)
+    new = ekf_from_map(saved)
+    np.testing.assert_array_equal(new.landmark_covs(), snap.landmark_covs)
+    with pytest.raises(ValueError, match="full covariance"):
+        save_map(tmp_path / "x.json", snap, full_covariance=True)
+
+
+def _write(tmp_path, content) -> str:
+    p = tmp_path / "bad.json"
+    p.write_text(content if isinstance(content, str) else json.dumps(content))
+    return str(p)
+
+
+def _good() -> dict:
+    return {
+        "format": MAP_FORMAT,
+        "version": 1,
+        "stamp": 0.0,
+        "pose": [0, 0, 0],
+        "pose_cov": np.eye(3).tolist(),
+        "landmarks": [{"id": 1, "x": 1.0, "y": 2.0, "cov": [[0.1, 0], [0, 0.1]]}],
+    }
+
+
+@pytest.mark.parametrize(
+    ("mutate", "message"),
+    [
+        (lambda d: '{"format": "picar-slam-map", "vers', "not valid JSON"),
+        (lambda d: "\x00\x01binary", "not valid JSON"),
+        (lambda d: {"type": "FeatureCollection", "features": []}, "not a picar-slam map"),
+        (lambda d: [1, 2, 3], "not a picar-slam map"),
+        (lambda d: {**d, "format": "rtabmap"}, "not a picar-slam map"),
+        (lambda d: {**d, "version": 2}, "version 2.*newer"),
+        (lambda d: {**d, "version": "1"}, "'version' must be an integer"),
+        (lambda d: {k: v for k, v in d.items() if k != "pose"}, "missing key 'pose'"),
+        (lambda d: {**d, "pose": [0, 0]}, "'pose' must have shape"),
+        (lambda d: {**d, "pose_cov": [[1, 2, 3], [4, 5, 6], [7, 8, 9]]}, "symmetric"),
+        (lambda d: {**d, "landmarks": [{"id": 1, "x": 1.0, "y": 2.0}]}, "has no 'cov'"),
+        (lambda d: {**d, "landmarks": d["landmarks"] * 2}, "appears twice"),
+        (
+            lambda d: {**d, "landmarks": [{"id": 1, "x": 1, "y": 2, "cov": [[-1, 0], [0, 1]]}]},
+            "positive semi-definite",
+        ),
+        (lambda d: {**d, "covariance": np.eye(3).tolist()}, "'covariance' must have shape"),
+    ],
+)
+def test_bad_files_give_clear_errors(tmp_path, mutate, message) -> None:
+    path = _write(tmp_path, mutate(_good()))
+    with pytest.raises(MapFileError, match=message) as info:
+        load_map(path)
+    assert "bad.json" in str(info.value)
+
+
+def test_missing_file_and_nan(tmp_path) -> None:
+    with pytest.raises(MapFileError, match="no such file"):
+        load_map(tmp_path / "nope.json")
+    text = json.dumps(_good()).replace('"x": 1.0', '"x": NaN')
+    with pytest.raises(MapFileError, match="non-finite"):
+        load_map(_write(tmp_path, text))
+    assert math.isfinite(load_map(_write(tmp_path, _good())).landmark_means[0, 0])
