@@ -1,0 +1,431 @@
+"""Render camera frames of QR landmark tags placed in the world, with exact corner ground truth.
+
+A tag is a white card standing upright (its face vertical) that carries a version-1 QR code
+(21x21 modules) of side ``size_m`` with a white quiet zone of :data:`QUIET_MODULES` modules around
+it. ``facing`` is the yaw (in ``map``) of the printed face's outward normal.
+
+Method. The undistorted (pinhole) image of a planar card is a homography of its texture, so each
+card is warped with ``cv2.warpPerspective`` onto a background in *undistorted* pixel space (a
+canvas large enough to hold everything the distorted image sees), and the lens distortion is then
+applied to the whole canvas with one ``cv2.remap`` through a map computed once per camera (kept
+in ``camera.cache()``). Cards are drawn far to near. Card textures come from a mip-map pyramid
+(1..16 pixels per module, area-averaged) so that far codes are not aliased. Then Gaussian blur
+(the lens / focus), then Gaussian pixel noise (independent per colour channel, drawn from a
+precomputed bank at an offset chosen by ``rng``, which is much faster than fresh normals).
+
+Ground truth. ``Render.corners[tag_id]`` are the exact distorted pixel coordinates (OpenCV's
+convention: pixel centres at integer coordinates) of the code's outer square, i.e. the outer
+boundary of the 21x21 modules, in the order the symbol is read: TL, TR, BR, BL (top = the side
+with two finder patterns). In the tag frame (x right, y up on the printed face, z out of the
+face) these are (-s/2, +s/2, 0), (+s/2, +s/2, 0), (+s/2, -s/2, 0), (-s/2, -s/2, 0): the object
+points ``cv2.SOLVEPNP_IPPE_SQUARE`` wants. A code is *visible* (reported) when it is drawn
+readable, its four corners are inside the image, and no nearer card overlaps it. Not drawn as a
+readable code: back faces (a blank card back is drawn), cards seen within
+:data:`EDGE_ON_DEG` of edge-on (a blank card is drawn), and cards with any corner behind or
+within :data:`NEAR_M` of the camera (not drawn at all).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from functools import lru_cache
+
+import cv2
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from vision.camera import CameraModel
+from vision.payload import QR_MODULES, encode_payload, qr_modules
+
+log = logging.getLogger(__name__)
+
+QUIET_MODULES = 4  # the quiet zone the QR standard asks for
+EDGE_ON_DEG = 80.0  # viewing angle from the card's normal past which the code is not drawn
+NEAR_M = 0.02  # cards with a corner closer than this (along the optical axis) are not drawn
+WHITE = 225  # grey level of the card's white
+BLACK = 30  # grey level of the printed dark modules
+CARD_BACK = 190  # grey level of the card's back
+MIP_LEVELS = (1, 2, 4, 8, 16)  # texture pixels per module
+MAX_CANVAS_FACTOR = 4.0  # the undistorted canvas has at most this many times the image's pixels
+_BG_MARGIN = 64
+
+
+@dataclass(frozen=True)
+class TagPlacement:
+    """A tag in the ``map`` frame: centre (x, y, z) in metres (z = height of the code's centre),
+    ``facing`` = yaw of the printed face's outward normal, ``size_m`` = side of the code's outer
+    square (21 modules). ``text`` overrides the payload (e.g. a foreign code); by default it is
+    ``encode_payload(tag_id, size_m)``."""
+
+    tag_id: int
+    x: float
+    y: float
+    z: float
+    facing: float
+    size_m: float = 0.10
+    text: str | None = None
+
+    @property
+    def payload(self) -> str:
+        return self.text if self.text is not None else encode_payload(self.tag_id, self.size_m)
+
+    def axes(self) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """The face's (right, up, normal) unit vectors in ``map``, right/up as a reader sees it."""
+        c, s = math.cos(self.facing), math.sin(self.facing)
+        return np.array([-s, c, 0.0]), np.array([0.0, 0.0, 1.0]), np.array([c, s, 0.0])
+
+    def pose(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """``(R_world_tag, t_world_tag)``: tag frame x right, y up, z out of the printed face."""
+        right, up, normal = self.axes()
+        return np.column_stack([right, up, normal]), np.array([self.x, self.y, self.z])
+
+    def square_corners(self, side: float | None = None) -> NDArray[np.float64]:
+        """World corners (4, 3) of a centred square of ``side`` (default: the code), TL TR BR BL."""
+        h = (self.size_m if side is None else side) / 2.0
+        R, t = self.pose()
+        local = np.array([[-h, h, 0.0], [h, h, 0.0], [h, -h, 0.0], [-h, -h, 0.0]])
+        return local @ R.T + t
+
+    @property
+    def card_side_m(self) -> float:
+        return self.size_m * (QR_MODULES + 2 * QUIET_MODULES) / QR_MODULES
+
+
+@dataclass(frozen=True)
+class Render:
+    """A rendered frame: ``image`` (H, W, 3) uint8 BGR; ``corners`` tag_id -> (4, 2) exact
+    distorted pixel corners of each visible code (TL, TR, BR, BL); ``visible`` their ids (sorted);
+    ``poses`` tag_id -> (R_optical_tag, t_optical_tag) for every visible code; ``drawn`` the ids of
+    every card drawn at all (readable or not, fully in view or not)."""
+
+    image: NDArray[np.uint8]
+    corners: dict[int, NDArray[np.float64]]
+    visible: tuple[int, ...]
+    poses: dict[int, tuple[NDArray[np.float64], NDArray[np.float64]]] = field(default_factory=dict)
+    drawn: tuple[int, ...] = ()
+
+
+# --------------------------------------------------------------------------- cached resources
+@lru_cache(maxsize=256)
+def card_pyramid(text: str, ecc: str = "Q") -> tuple[NDArray[np.uint8], ...]:
+    """The card texture (code + quiet zone, BGR) at 1, 2, 4, 8, 16 pixels per module."""
+    n = QR_MODULES + 2 * QUIET_MODULES
+    card = np.full((n, n), WHITE, np.uint8)
+    card[QUIET_MODULES:-QUIET_MODULES, QUIET_MODULES:-QUIET_MODULES] = np.where(
+        qr_modules(text, ecc), BLACK, WHITE
+    )
+    top = cv2.resize(
+        card, None, fx=MIP_LEVELS[-1], fy=MIP_LEVELS[-1], interpolation=cv2.INTER_NEAREST
+    )
+    levels = []
+    for ppm in MIP_LEVELS:
+        f = MIP_LEVELS[-1] // ppm
+        lvl = top if f == 1 else cv2.resize(top, (n * ppm, n * ppm), interpolation=cv2.INTER_AREA)
+        bgr = cv2.cvtColor(lvl, cv2.COLOR_GRAY2BGR)
+        bgr.setflags(write=False)
+        levels.append(bgr)
+    return tuple(levels)
+
+
+@lru_cache(maxsize=8)
+def _background(height: int, width: int) -> NDArray[np.uint8]:
+    """A fixed, cluttered colour texture (seeded): smooth blobs, rectangles, lines, fine grain."""
+    rng = np.random.default_rng(20240611)
+    h, w = height + _BG_MARGIN, width + _BG_MARGIN
+    low = rng.uniform(60, 190, size=(max(2, h // 60), max(2, w // 60), 3)).astype(np.float32)
+    img = cv2.resize(low, (w, h), interpolation=cv2.INTER_CUBIC)
+    n_shapes = int(h * w / 6000) + 10
+    for _ in range(n_shapes):
+        color = tuple(float(c) for c in rng.uniform(20, 235, size=3))
+        x0, y0 = int(rng.integers(0, w)), int(rng.integers(0, h))
+        if rng.random() < 0.5:
+            x1, y1 = x0 + int(rng.integers(4, 80)), y0 + int(rng.integers(4, 80))
+            cv2.rectangle(img, (x0, y0), (x1, y1), color, -1 if rng.random() < 0.7 else 2)
+        else:
+            x1, y1 = int(rng.integers(0, w)), int(rng.integers(0, h))
+            cv2.line(img, (x0, y0), (x1, y1), color, int(rng.integers(1, 4)), cv2.LINE_AA)
+    img += rng.normal(0.0, 6.0, size=img.shape).astype(np.float32)
+    img = cv2.GaussianBlur(img, (0, 0), 0.8)
+    out = np.clip(img, 0, 255).astype(np.uint8)
+    out.setflags(write=False)
+    return out
+
+
+@lru_cache(maxsize=8)
+def _noise_bank(height: int, width: int) -> NDArray[np.float32]:
+    n = height * width * 3
+    bank = np.random.default_rng(7).standard_normal(2 * n, dtype=np.float32)
+    bank.setflags(write=False)
+    return bank
+
+
+@dataclass(frozen=True)
+class _Canvas:
+    """Undistorted drawing space: pixels ``q = s * u_undistorted + offset``."""
+
+    K: NDArray[np.float64]  # projection of optical-frame points onto the canvas
+    width: int
+    height: int
+    map1: NDArray | None  # remap maps from output pixel to canvas pixel (None: identity)
+    map2: NDArray | None
+    map_x: NDArray[np.float32] | None = None  # the same maps in float, for point look-ups
+    map_y: NDArray[np.float32] | None = None
+
+    def lookup(self, px: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Canvas position of distorted output pixels (N, 2) through the map (bilinear)."""
+        if self.map_x is None or self.map_y is None:
+            return px.copy()
+        h, w = self.map_x.shape
+        x = np.clip(px[:, 0], 0, w - 1.001)
+        y = np.clip(px[:, 1], 0, h - 1.001)
+        x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
+        ax, ay = x - x0, y - y0
+        out = np.empty((len(px), 2))
+        for j, m in enumerate((self.map_x, self.map_y)):
+            top = m[y0, x0] * (1 - ax) + m[y0, x0 + 1] * ax
+            bot = m[y0 + 1, x0] * (1 - ax) + m[y0 + 1, x0 + 1] * ax
+            out[:, j] = top * (1 - ay) + bot * ay
+        return out
+
+
+def _canvas(camera: CameraModel) -> _Canvas:
+    cache = camera.cache()
+    found = cache.get("render_canvas")
+    if found is not None:
+        return found
+    if not camera.has_distortion:
+        canvas = _Canvas(np.array(camera.K), camera.width, camera.height, None, None)
+        cache["render_canvas"] = canvas
+        return canvas
+    W, H = camera.width, camera.height
+    # Undistort a grid (every STEP px) and interpolate: the map is smooth.
+    step = 4
+    gx = np.arange(0, W + step, step, dtype=np.float64)
+    gy = np.arange(0, H + step, step, dtype=np.float64)
+    gx[-1], gy[-1] = max(gx[-1], W - 1), max(gy[-1], H - 1)
+    X, Y = np.meshgrid(gx, gy)
+    und = camera.undistort_pixels(np.c_[X.ravel(), Y.ravel()]).reshape(len(gy), len(gx), 2)
+    valid = np.all(np.isfinite(und), axis=2)
+    if not np.any(valid):
+        raise ValueError("the camera's distortion model maps no pixel to a ray")
+    lo = np.nanmin(und[valid], axis=0) - 2.0
+    hi = np.nanmax(und[valid], axis=0) + 2.0
+    area = float(np.prod(hi - lo))
+    s = min(1.0, math.sqrt(MAX_CANVAS_FACTOR * W * H / area))
+    cw, ch = int(math.ceil((hi[0] - lo[0]) * s)) + 1, int(math.ceil((hi[1] - lo[1]) * s)) + 1
+    offset = -lo * s
+    K = np.array(camera.K, dtype=float)
+    Kc = np.array(
+        [
+            [s * K[0, 0], s * K[0, 1], s * K[0, 2] + offset[0]],
+            [0.0, s * K[1, 1], s * K[1, 2] + offset[1]],
+            [0.0, 0.0, 1.0],
+        ]
+    )
+    q = und * s + offset
+    q[~valid] = -1000.0
+    # Bilinear upsampling of the grid map to every output pixel.
+    px = np.arange(W, dtype=np.float64)
+    py = np.arange(H, dtype=np.float64)
+    fx = np.interp(px, gx, np.arange(len(gx))).astype(np.float32)
+    fy = np.interp(py, gy, np.arange(len(gy))).astype(np.float32)
+    FX, FY = np.meshgrid(fx, fy)
+    mx = cv2.remap(q[..., 0].astype(np.float32), FX, FY, cv2.INTER_LINEAR)
+    my = cv2.remap(q[..., 1].astype(np.float32), FX, FY, cv2.INTER_LINEAR)
+    map1, map2 = cv2.convertMaps(mx, my, cv2.CV_16SC2)
+    canvas = _Canvas(Kc, cw, ch, map1, map2, mx, my)
+    cache["render_canvas"] = canvas
+    log.debug("render canvas %dx%d (scale %.3f) for a %dx%d camera", cw, ch, s, W, H)
+    return canvas
+
+
+# --------------------------------------------------------------------------- rendering
+def _project(K: NDArray[np.float64], P: NDArray[np.float64]) -> NDArray[np.float64]:
+    uvw = P @ K.T
+    return uvw[:, :2] / uvw[:, 2:3]
+
+
+def _warp_card(
+    canvas_img: NDArray[np.uint8], tex: NDArray[np.uint8], quad: NDArray[np.float64]
+) -> None:
+    """Warp ``tex`` (its continuous outline) onto ``quad`` (TL TR BR BL) of ``canvas_img``."""
+    ch, cw = canvas_img.shape[:2]
+    x0 = max(int(math.floor(quad[:, 0].min())) - 1, 0)
+    y0 = max(int(math.floor(quad[:, 1].min())) - 1, 0)
+    x1 = min(int(math.ceil(quad[:, 0].max())) + 2, cw)
+    y1 = min(int(math.ceil(quad[:, 1].max())) + 2, ch)
+    if x1 <= x0 or y1 <= y0:
+        return
+    n = tex.shape[0]
+    src = np.array([[-0.5, -0.5], [n - 0.5, -0.5], [n - 0.5, n - 0.5], [-0.5, n - 0.5]], np.float32)
+    dst = (quad - [x0, y0]).astype(np.float32)
+    H = cv2.getPerspectiveTransform(src, dst)
+    roi = np.ascontiguousarray(canvas_img[y0:y1, x0:x1])
+    cv2.warpPerspective(
+        tex,
+        H,
+        (x1 - x0, y1 - y0),
+        dst=roi,
+        flags=cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_TRANSPARENT,
+    )
+    canvas_img[y0:y1, x0:x1] = roi
+
+
+def _choose_level(quad: NDArray[np.float64], side_modules: int) -> int:
+    """Index of the finest mip level whose texels are no smaller than the image's pixels.
+
+    Bilinear sampling of texels at least a pixel wide spreads each edge over about a pixel, as a
+    camera's pixel area does; finer texels would be point-sampled (aliased, edges snapped to the
+    pixel grid).
+    """
+    edges = np.linalg.norm(np.roll(quad, -1, axis=0) - quad, axis=1)
+    px_per_module = float(edges.max()) / side_modules
+    level = 0
+    for i, ppm in enumerate(MIP_LEVELS):
+        if ppm <= px_per_module:
+            level = i
+    return level
+
+
+def render_frame(
+    camera: CameraModel,
+    R_world_optical: ArrayLike,
+    t_world_optical: ArrayLike,
+    tags: Sequence[TagPlacement],
+    rng: np.random.Generator,
+    blur_sigma: float = 0.6,
+    noise_sigma: float = 3.0,
+    background: bool = True,
+) -> Render:
+    """Render what ``camera`` at pose (R, t) (``p_world = R @ p_optical + t``) sees of ``tags``.
+
+    ``blur_sigma`` (px, Gaussian, 0 = none) and ``noise_sigma`` (grey levels per channel, 0 =
+    none); ``background=False`` gives a plain mid-grey background. ``rng`` drives the background
+    crop and the noise, so the same seed gives the same image. Tag ids must be unique.
+    """
+    R = np.asarray(R_world_optical, dtype=float)
+    t = np.asarray(t_world_optical, dtype=float).reshape(-1)
+    if (
+        R.shape != (3, 3)
+        or not np.allclose(R.T @ R, np.eye(3), atol=1e-6)
+        or not (np.linalg.det(R) > 0)
+    ):
+        raise ValueError("R_world_optical must be a 3x3 rotation matrix")
+    if t.shape != (3,) or not np.all(np.isfinite(t)):
+        raise ValueError("t_world_optical must be 3 finite numbers")
+    if (
+        blur_sigma < 0
+        or noise_sigma < 0
+        or not (math.isfinite(blur_sigma) and math.isfinite(noise_sigma))
+    ):
+        raise ValueError("blur_sigma and noise_sigma must be finite and >= 0")
+    ids = [tag.tag_id for tag in tags]
+    if len(set(ids)) != len(ids):
+        raise ValueError(f"tag ids must be unique within one render, got {ids}")
+
+    W, H = camera.width, camera.height
+    canvas = _canvas(camera)
+    if background:
+        bg = _background(canvas.height, canvas.width)
+        ox, oy = (int(v) for v in rng.integers(0, _BG_MARGIN + 1, size=2))
+        img = bg[oy : oy + canvas.height, ox : ox + canvas.width].copy()
+    else:
+        img = np.full((canvas.height, canvas.width, 3), 128, np.uint8)
+
+    # Place every card in the optical frame and decide how to draw it.
+    items = []
+    for tag in tags:
+        if not (tag.size_m > 0 and math.isfinite(tag.size_m)):
+            raise ValueError(f"tag {tag.tag_id}: size_m must be positive, got {tag.size_m}")
+        card_w = tag.square_corners(tag.card_side_m)
+        card_o = (card_w - t) @ R
+        if np.any(card_o[:, 2] < NEAR_M):
+            continue
+        _, _, normal = tag.axes()
+        view = t - np.array([tag.x, tag.y, tag.z])
+        cos_view = float(view @ normal) / max(float(np.linalg.norm(view)), 1e-12)
+        quad = _project(canvas.K, card_o)
+        if (
+            quad[:, 0].max() < 0
+            or quad[:, 1].max() < 0
+            or quad[:, 0].min() > canvas.width
+            or quad[:, 1].min() > canvas.height
+        ):
+            continue
+        if cos_view <= 0.0:
+            mode = "back"
+        elif cos_view < math.cos(math.radians(EDGE_ON_DEG)):
+            mode = "blank"
+        else:
+            mode = "code"
+        depth = float(card_o[:, 2].mean())
+        items.append((depth, tag, quad, mode))
+    items.sort(key=lambda item: -item[0])
+
+    for _, tag, quad, mode in items:
+        if mode == "code":
+            pyramid = card_pyramid(tag.payload)
+            level = _choose_level(quad, QR_MODULES + 2 * QUIET_MODULES)
+            _warp_card(img, pyramid[level], quad)
+        else:
+            grey = CARD_BACK if mode == "back" else WHITE
+            pts = np.round(quad * 16).astype(np.int32)
+            cv2.fillConvexPoly(img, pts, (grey, grey, grey), cv2.LINE_AA, shift=4)
+
+    if canvas.map1 is not None:
+        img = cv2.remap(
+            img,
+            canvas.map1,
+            canvas.map2,
+            cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=(0, 0, 0),
+        )
+
+    # Ground truth for the readable codes.
+    corners: dict[int, NDArray[np.float64]] = {}
+    poses: dict[int, tuple[NDArray[np.float64], NDArray[np.float64]]] = {}
+    quads = [(depth, quad) for depth, _, quad, _ in items]
+    for depth, tag, _quad, mode in items:
+        if mode != "code":
+            continue
+        code_o = (tag.square_corners() - t) @ R
+        px = camera.project(code_o)
+        if not np.all(np.isfinite(px)):
+            continue
+        if np.any(px < -0.5) or np.any(px[:, 0] > W - 0.5) or np.any(px[:, 1] > H - 0.5):
+            continue
+        code_quad = _project(canvas.K, code_o)
+        # Inside the lens model's valid region the distortion map takes the distorted corners
+        # back onto the pinhole ones (beyond a fold of the polynomial it does not).
+        if not np.allclose(canvas.lookup(px), code_quad, atol=0.5):
+            continue
+        code_quad = code_quad.astype(np.float32)
+        if any(
+            d < depth and cv2.intersectConvexConvex(code_quad, q.astype(np.float32))[0] > 0
+            for d, q in quads
+        ):
+            continue
+        corners[tag.tag_id] = px
+        R_wt, t_wt = tag.pose()
+        poses[tag.tag_id] = (R.T @ R_wt, R.T @ (t_wt - t))
+
+    if blur_sigma > 0:
+        img = cv2.GaussianBlur(img, (0, 0), blur_sigma)
+    if noise_sigma > 0:
+        bank = _noise_bank(H, W)
+        n = H * W * 3
+        start = int(rng.integers(0, bank.size - n + 1))
+        noise = bank[start : start + n].reshape(H, W, 3)
+        img = cv2.addWeighted(img, 1.0, noise, float(noise_sigma), 0.0, dtype=cv2.CV_8U)
+    return Render(
+        image=img,
+        corners=corners,
+        visible=tuple(sorted(corners)),
+        poses=poses,
+        drawn=tuple(sorted(tag.tag_id for _, tag, _, _ in items)),
+    )
