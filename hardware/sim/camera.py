@@ -1,0 +1,259 @@
+"""The simulated pan/tilt head and the simulated camera.
+
+:class:`SimCamera` implements :class:`hardware.interfaces.Camera`. Frames exist at the times
+``t0 + k / fps`` (k = 1, 2, ...) and are rendered only when asked for, from the TRUE pose at each
+frame's own time (interpolated between physics ticks) and the pan/tilt the head had then, through
+:func:`vision.render.render_frame` with the camera model (``CameraModel.default()`` or the
+``camera_file``). The camera's pose in the map is ``map <- base_link`` (the true pose, z = 0)
+composed with ``CameraMounting.transform(pan, tilt)``. Each frame's image noise is seeded by
+``(seed, k)``, so a frame looks the same whenever it is rendered.
+
+Like the real camera, only the newest ``camera_buffer`` frames can be had: ``frames_since(t)``
+returns the frames with stamps in ``(t, now]`` that are still in that window, oldest first.
+
+Fault injection: :meth:`SimCamera.drop_frames` makes the camera deliver nothing for a while (a
+dropped USB stream), so ``staleness()`` grows; :meth:`SimCamera.resume` ends it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from hardware.interfaces import Frame
+from hardware.sim.config import SimConfig
+from hardware.sim.physics import SimPhysics
+from hardware.sim.world import World
+from vision.camera import CameraModel
+from vision.render import Render, TagPlacement, render_frame
+
+FloatArray = NDArray[np.float64]
+
+
+class SimMount:
+    """Implements :class:`hardware.interfaces.CameraMount`: angles clamped to the configured
+    limits, effective at once; remembers when each setting was made, so a frame rendered later
+    uses the pan/tilt of its own time."""
+
+    def __init__(self, physics: SimPhysics) -> None:
+        self._clock = physics.clock
+        cfg = physics.config
+        self._pan_limit = cfg.pan_limit
+        self._tilt_range = (cfg.tilt_min, cfg.tilt_max)
+        self._history: list[tuple[float, float, float]] = [(-math.inf, 0.0, 0.0)]
+        self._max = 256
+
+    def set_pan_tilt(self, pan: float, tilt: float) -> None:
+        if not (math.isfinite(pan) and math.isfinite(tilt)):
+            raise ValueError(f"pan and tilt must be finite, got pan={pan!r}, tilt={tilt!r}")
+        p = min(max(float(pan), -self._pan_limit), self._pan_limit)
+        t = min(max(float(tilt), self._tilt_range[0]), self._tilt_range[1])
+        now = self._clock.now()
+        while len(self._history) > 1 and self._history[-1][0] >= now:
+            self._history.pop()  # a later setting at the same instant replaces the earlier
+        self._history.append((now, p, t))
+        if len(self._history) > self._max:
+            del self._history[: -self._max // 2]
+
+    def at(self, t: float) -> tuple[float, float]:
+        """(pan, tilt) in effect at clock time ``t``."""
+        for stamp, p, tl in reversed(self._history):
+            if stamp <= t:
+                return p, tl
+        return self._history[0][1], self._history[0][2]
+
+    @property
+    def pan(self) -> float:
+        return self._history[-1][1]
+
+    @property
+    def tilt(self) -> float:
+        return self._history[-1][2]
+
+
+def tag_placements(world: World) -> list[TagPlacement]:
+    """The world's landmarks as the renderer's tags."""
+    return [
+        TagPlacement(
+            tag_id=lm.tag_id, x=lm.x, y=lm.y, z=lm.height, facing=lm.facing, size_m=lm.size_m
+        )
+        for lm in world.landmarks
+    ]
+
+
+def camera_pose_in_map(
+    pose: FloatArray, R_base_optical: FloatArray, t_base_optical: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """``(R_world_optical, t_world_optical)`` for base_link at planar ``pose`` (z = 0)."""
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    R_mb = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    R = R_mb @ R_base_optical
+    t = R_mb @ t_base_optical + np.array([pose[0], pose[1], 0.0])
+    return R, t
+
+
+@dataclass(frozen=True)
+class SimFrameInfo:
+    """What the simulator knows about a rendered frame (for tests and the "show truth" view)."""
+
+    index: int
+    stamp: float
+    pose: FloatArray
+    pan: float
+    tilt: float
+    render: Render
+
+
+class SimCamera:
+    """Implements :class:`hardware.interfaces.Camera` for the simulated car."""
+
+    def __init__(
+        self,
+        physics: SimPhysics,
+        mount: SimMount,
+        config: SimConfig,
+        camera: CameraModel | None = None,
+        seed: int = 0,
+    ) -> None:
+        self.physics = physics
+        self.mount = mount
+        self.config = config
+        if camera is None:
+            camera = (
+                CameraModel.load(config.camera_file)
+                if config.camera_file is not None
+                else CameraModel.default()
+            )
+        self.model = camera
+        self._tags = tag_placements(physics.world)
+        self._seed = int(seed)
+        self._period = 1.0 / config.camera_fps
+        self._t0 = physics.clock.now()
+        self._cache: dict[int, SimFrameInfo] = {}
+        self._drops: list[tuple[float, float]] = []
+        self._closed = False
+        self._blank_render: Render | None = None
+        self.rendered = 0  # frames rendered so far (each at most once while in the buffer)
+
+    # ------------------------------------------------------------------ frame bookkeeping
+    def stamp_of(self, k: int) -> float:
+        return self._t0 + k * self._period
+
+    def _last_index(self, now: float) -> int:
+        return math.floor((now - self._t0) / self._period + 1e-9)
+
+    def _dropped(self, stamp: float) -> bool:
+        return any(a <= stamp < b for a, b in self._drops)
+
+    def _render(self, k: int) -> SimFrameInfo:
+        info = self._cache.get(k)
+        if info is not None:
+            return info
+        stamp = self.stamp_of(k)
+        pose = self.physics.pose_at(stamp)
+        pan, tilt = self.mount.at(stamp)
+        R_bo, t_bo = self.config.mounting.transform(pan, tilt)
+        R, t = camera_pose_in_map(pose, R_bo, t_bo)
+        if not self.config.render_frames:
+            info = SimFrameInfo(k, stamp, pose, pan, tilt, self._blank())
+            self._cache[k] = info
+            return info
+        rng = np.random.default_rng([self._seed, k])
+        render = render_frame(
+            self.model,
+            R,
+            t,
+            self._tags,
+            rng,
+            blur_sigma=self.config.blur_sigma,
+            noise_sigma=self.config.image_noise_sigma,
+            background=self.config.background,
+        )
+        info = SimFrameInfo(k, stamp, pose, pan, tilt, render)
+        self._cache[k] = info
+        self.rendered += 1
+        return info
+
+    def _blank(self) -> Render:
+        if self._blank_render is None:
+            img = np.full((self.model.height, self.model.width, 3), 128, np.uint8)
+            img.setflags(write=False)
+            self._blank_render = Render(image=img, corners={}, visible=[])
+        return self._blank_render
+
+    def _window(self) -> tuple[int, int]:
+        """Indices (first, last) of the frames still in the ring buffer now."""
+        self.physics.advance()
+        k_last = self._last_index(self.physics.clock.now())
+        k_first = max(1, k_last - self.config.camera_buffer + 1)
+        for k in [k for k in self._cache if k < k_first]:
+            del self._cache[k]
+        return k_first, k_last
+
+    # ------------------------------------------------------------------ Camera
+    def frames_since(self, t: float) -> list[Frame]:
+        return [Frame(i.stamp, i.render.image) for i in self.frame_infos_since(t)]
+
+    def frame_infos_since(self, t: float) -> list[SimFrameInfo]:
+        """Like :meth:`frames_since`, with the truth of each frame (pose, pan/tilt, corners)."""
+        if self._closed:
+            return []
+        k_first, k_last = self._window()
+        if math.isfinite(t):
+            k_first = max(k_first, math.floor((t - self._t0) / self._period + 1e-9) + 1)
+        out = []
+        for k in range(k_first, k_last + 1):
+            stamp = self.stamp_of(k)
+            if stamp <= t or self._dropped(stamp):
+                continue
+            out.append(self._render(k))
+        return out
+
+    def _newest_index(self) -> int | None:
+        k_first, k_last = self._window()
+        k = k_last
+        while k >= 1:
+            stamp = self.stamp_of(k)
+            hit = next(((a, b) for a, b in self._drops if a <= stamp < b), None)
+            if hit is None:
+                return k
+            k = math.ceil((hit[0] - self._t0) / self._period - 1e-9) - 1
+        return None
+
+    def latest(self) -> Frame | None:
+        if self._closed:
+            return None
+        k_first, _ = self._window()
+        k = self._newest_index()
+        if k is None or k < k_first:
+            return None
+        info = self._render(k)
+        return Frame(info.stamp, info.render.image)
+
+    def staleness(self) -> float:
+        if self._closed:
+            return math.inf
+        k = self._newest_index()
+        if k is None:
+            return math.inf
+        return max(0.0, self.physics.clock.now() - self.stamp_of(k))
+
+    def close(self) -> None:
+        self._closed = True
+        self._cache.clear()
+
+    # ------------------------------------------------------------------ fault injection
+    def drop_frames(self, duration: float = math.inf, start: float | None = None) -> None:
+        """Deliver no frames with stamps in ``[start, start + duration)`` (default from now on)."""
+        if not duration > 0.0:
+            raise ValueError(f"drop duration must be > 0, got {duration!r}")
+        a = self.physics.clock.now() if start is None else float(start)
+        self._drops.append((a, a + duration))
+
+    def resume(self) -> None:
+        """End every drop now (frames from now on are delivered again)."""
+        now = self.physics.clock.now()
+        self._drops = [(a, min(b, now)) for a, b in self._drops if a < now]

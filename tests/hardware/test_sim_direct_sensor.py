@@ -1,0 +1,135 @@
+"""The direct range-bearing sensor: truth without noise, the noise it is given, visibility."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+from hardware.sim.car import make_sim_car
+from hardware.sim.config import SimConfig
+from hardware.sim.direct_sensor import DirectSensor, DirectSensorConfig
+from hardware.sim.world import World, WorldLandmark, default_world
+from slam.observe import observe
+from vision.mounting import CameraMounting
+
+EXACT = DirectSensorConfig(range_sigma_rel=0.0, range_sigma_min=0.0, bearing_sigma=0.0)
+
+
+def _world(*lms: WorldLandmark) -> World:
+    return World(bounds=(-5.0, -5.0, 5.0, 5.0), landmarks=list(lms), stand_radius=0.1)
+
+
+def _facing_origin(tag_id: int, x: float, y: float, turn: float = 0.0) -> WorldLandmark:
+    return WorldLandmark(tag_id, x, y, math.atan2(-y, -x) + turn)
+
+
+def test_noise_free_readings_are_the_observation_model() -> None:
+    world = _world(_facing_origin(1, 1.5, 0.3), _facing_origin(2, 1.3, -0.25))
+    sensor = DirectSensor(world, EXACT)
+    pose = np.array([0.1, -0.05, 0.05])
+    obs = sensor.observe(pose, stamp=2.5)
+    assert [o.landmark_id for o in obs] == [1, 2]
+    off = sensor.sensor_offset()
+    assert off == pytest.approx((0.12, 0.0))  # pivot 0.10 + lens 0.02 ahead
+    for o in obs:
+        z, _, _ = observe(pose, world.landmark(o.landmark_id).xy, off)
+        assert (o.range_m, o.bearing_rad) == pytest.approx((z[0], z[1]), abs=1e-12)
+        assert o.sensor_offset == off and o.stamp == 2.5 and o.tag_size_m == 0.2
+        lm = world.landmark(o.landmark_id)
+        assert o.facing_rad == pytest.approx(math.remainder(lm.facing - pose[2], 2 * math.pi))
+
+
+def test_sensor_offset_follows_pan() -> None:
+    sensor = DirectSensor(_world(), EXACT, mounting=CameraMounting(0.1, 0.0, 0.12, 0.02))
+    f, left = sensor.sensor_offset(pan=math.pi / 2)
+    assert (f, left) == pytest.approx((0.10, 0.02))
+
+
+@pytest.mark.parametrize(
+    ("lm", "why"),
+    [
+        (_facing_origin(1, -1.5, 0.0), "behind"),
+        (_facing_origin(1, 1.0, 1.0), "outside the 28 deg half field of view"),
+        (_facing_origin(1, 3.0, 0.0), "beyond max_range 2.5 m"),
+        (_facing_origin(1, 0.3, 0.0), "nearer than min_range"),
+        (_facing_origin(1, 1.5, 0.0, turn=math.pi), "facing away"),
+        (_facing_origin(1, 1.5, 0.0, turn=math.radians(70)), "seen at 70 deg incidence"),
+    ],
+)
+def test_not_seen(lm: WorldLandmark, why: str) -> None:
+    sensor = DirectSensor(_world(lm), EXACT)
+    assert sensor.observe(np.zeros(3)) == [], why
+
+
+def test_occluded_by_a_nearer_stand_and_vertical_field_of_view() -> None:
+    near = _facing_origin(1, 0.8, 0.0)
+    far = _facing_origin(2, 1.8, 0.01)
+    sensor = DirectSensor(_world(near, far), EXACT)
+    assert [o.landmark_id for o in sensor.observe(np.zeros(3))] == [1]
+    no_occ = DirectSensor(_world(near, far), DirectSensorConfig(occlusion=False))
+    assert [o.landmark_id for o in no_occ.observe(np.zeros(3))] == [1, 2]
+    # a tall code close by sticks out of the 21.8 deg vertical half field of view
+    tall = WorldLandmark(3, 0.45, 0.0, math.pi, size_m=0.2, height=0.4)
+    assert DirectSensor(_world(tall), EXACT).observe(np.zeros(3)) == []
+
+
+def test_noise_matches_the_covariance_it_reports() -> None:
+    polar = [(1.0 + 0.2 * i, math.radians(8.0 * (i - 2))) for i in range(5)]
+    world = _world(
+        *(_facing_origin(i, r * math.cos(b), r * math.sin(b)) for i, (r, b) in enumerate(polar))
+    )
+    cfg = DirectSensorConfig(range_sigma_rel=0.01, bearing_sigma=math.radians(0.2))
+    sensor = DirectSensor(world, cfg, seed=7)
+    pose = np.zeros(3)
+    truth = {lm.tag_id: observe(pose, lm.xy, sensor.sensor_offset())[0] for lm in world.landmarks}
+    nees = []
+    for _ in range(400):
+        for o in sensor.observe(pose):
+            e = o.z - truth[o.landmark_id]
+            e[1] = math.remainder(e[1], 2 * math.pi)
+            assert o.covariance[0, 0] == pytest.approx((0.01 * truth[o.landmark_id][0]) ** 2)
+            nees.append(float(e @ np.linalg.solve(o.covariance, e)))
+    n = len(nees)
+    assert n == 2000
+    # the sum of n chi2(2) values lies in its two-sided 99.9 % interval
+    lo, hi = chi2.ppf([0.0005, 0.9995], 2 * n)
+    assert lo < sum(nees) < hi
+
+
+def test_agrees_with_what_the_renderer_shows() -> None:
+    """Over a lap of the default world, the direct sensor sees the codes the renderer draws
+    readable in (nearly) every frame: its field-of-view model is the camera's."""
+    world = default_world()
+    car = make_sim_car(world, SimConfig().noiseless(), realtime=False, seed=0)
+    sensor = DirectSensor(
+        world, DirectSensorConfig(max_range=10.0, min_range=0.0, max_incidence=math.radians(80))
+    )
+    car.drive.apply(0.2, math.atan(0.14 / 0.8))
+    agree = 0
+    for _ in range(50):
+        car.clock.advance(0.5)
+        info = car.camera.frame_infos_since(car.clock.now() - 0.01)[-1]
+        seen = {tag_id for tag_id, _ in sensor.visible(info.pose)}
+        agree += seen == set(info.render.visible)
+    assert agree >= 45
+
+
+def test_process_uses_the_truth_at_the_newest_frame() -> None:
+    world = default_world()
+    car = make_sim_car(world, SimConfig(render_frames=False), realtime=False, seed=1)
+    sensor = DirectSensor(world, EXACT, pose_at=car.truth.pose_at)
+    car.drive.apply(0.2, 0.17)
+    car.clock.advance(3.0)
+    frames = car.camera.frames_since(2.5)
+    step = sensor.process(frames)
+    assert step.frames_used == 20
+    pose = car.truth.pose_at(frames[-1].stamp)
+    expected = [o.landmark_id for o in sensor.observe(pose)]
+    assert [o.landmark_id for o in step.observations] == expected
+    assert all(o.stamp == frames[-1].stamp for o in step.observations)
+    assert sensor.process([]).observations == []
+    with pytest.raises(RuntimeError, match="pose_at"):
+        DirectSensor(world).process(frames)

@@ -1,0 +1,124 @@
+"""Rendered simulated frames, read by a real decoder, give the true range and bearing.
+
+The truth is computed from the world file and the simulator's true pose at the frame's time
+with the estimator's observation model (``slam.observe``), from the sensor origin of the camera
+mounting. The measurement is zxing-cpp's decode, ``vision.refine`` sub-pixel corners and
+``cv2.solvePnP(IPPE_SQUARE)``, then the mounting to base_link: the vision issue's accuracy is 1 %
+in range and 0.2 deg in bearing at about 1 m.
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from hardware.sim.camera import SimFrameInfo
+from hardware.sim.car import make_sim_car
+from hardware.sim.config import SimConfig
+from hardware.sim.world import World, WorldLandmark, default_world
+from slam.observe import observe
+from vision.camera import CameraModel
+from vision.decoders import ZxingDecoder
+from vision.mounting import CameraMounting
+from vision.payload import parse_payload
+from vision.refine import refine_corners
+
+RANGE_TOL = 0.01
+BEARING_TOL = math.radians(0.2)
+
+
+def _measure(
+    info: SimFrameInfo, camera: CameraModel, mounting: CameraMounting, sizes: dict[int, float]
+) -> dict[int, tuple[float, float]]:
+    """Decode a frame and return id -> (planar range, bearing) from the sensor origin."""
+    gray = cv2.cvtColor(info.render.image, cv2.COLOR_BGR2GRAY)
+    out = {}
+    R_bo, t_bo = mounting.transform(info.pan, info.tilt)
+    for det in ZxingDecoder().decode(gray):
+        payload = parse_payload(det.text)
+        assert payload is not None, f"foreign code {det.text!r} in a simulated frame"
+        size = sizes[payload.tag_id]
+        assert payload.size_m == pytest.approx(size)
+        rc = refine_corners(gray, det.corners, camera)
+        h = size / 2
+        obj = np.array([[-h, h, 0], [h, h, 0], [h, -h, 0], [-h, -h, 0]], dtype=np.float64)
+        ok, _, tvec = cv2.solvePnP(
+            obj, rc.corners_undistorted, camera.K, None, flags=cv2.SOLVEPNP_IPPE_SQUARE
+        )
+        assert ok
+        p = R_bo @ tvec.reshape(3) + t_bo
+        dx, dy = p[0] - t_bo[0], p[1] - t_bo[1]
+        out[payload.tag_id] = (math.hypot(dx, dy), math.atan2(dy, dx))
+    return out
+
+
+def _truth(info: SimFrameInfo, world: World, mounting: CameraMounting, tag_id: int):
+    _, t_bo = mounting.transform(info.pan, info.tilt)
+    z, _, _ = observe(info.pose, world.landmark(tag_id).xy, (t_bo[0], t_bo[1]))
+    return z
+
+
+def _check(measured: dict, info: SimFrameInfo, world: World, mounting: CameraMounting) -> None:
+    for tag_id, (r, b) in measured.items():
+        z = _truth(info, world, mounting, tag_id)
+        assert abs(r / z[0] - 1.0) < RANGE_TOL, (tag_id, r, z[0])
+        assert abs(math.remainder(b - z[1], 2 * math.pi)) < BEARING_TOL, (tag_id, b, z[1])
+
+
+@pytest.mark.parametrize(
+    ("r", "bearing_deg", "turn_deg", "pan", "tilt"),
+    [
+        (0.6, -15.0, 0.0, 0.0, 0.0),
+        (1.0, 0.0, 25.0, 0.0, 0.0),
+        (1.0, 30.0, -30.0, 0.35, 0.05),
+        (1.5, -5.0, 10.0, 0.0, 0.1),
+    ],
+)
+def test_one_code_at_a_known_place(
+    r: float, bearing_deg: float, turn_deg: float, pan: float, tilt: float
+) -> None:
+    cfg = SimConfig()
+    _, t_bo = cfg.mounting.transform(pan, tilt)
+    b = math.radians(bearing_deg)
+    lx, ly = t_bo[0] + r * math.cos(b), t_bo[1] + r * math.sin(b)
+    facing = math.atan2(-ly, -lx) + math.radians(turn_deg)
+    world = World(
+        bounds=(-1.0, -3.0, 4.0, 3.0),
+        landmarks=[WorldLandmark(11, lx, ly, facing, 0.2, 0.22)],
+        start=(0.0, 0.0, 0.0),
+    )
+    car = make_sim_car(world, cfg, realtime=False, seed=5)
+    car.mount.set_pan_tilt(pan, tilt)
+    car.clock.advance(0.2)
+    info = car.camera.frame_infos_since(0.1)[-1]
+    measured = _measure(info, car.camera.model, cfg.mounting, {11: 0.2})
+    assert set(measured) == {11}
+    z = _truth(info, world, cfg.mounting, 11)
+    assert z[0] == pytest.approx(r, rel=1e-9) and z[1] == pytest.approx(b, abs=1e-9)
+    _check(measured, info, world, cfg.mounting)
+
+
+def test_codes_seen_from_the_moving_car_in_the_default_world() -> None:
+    """The car drives its loop (with drive noise); every code decoded in the newest frame of
+    each 0.5 s step measures the truth of that frame's time within the vision accuracy."""
+    world = default_world()
+    cfg = SimConfig()
+    car = make_sim_car(world, cfg, realtime=False, seed=11)
+    car.mount.set_pan_tilt(0.3, 0.0)
+    sizes = {lm.tag_id: lm.size_m for lm in world.landmarks}
+    car.drive.apply(0.2, math.atan(cfg.wheelbase / 0.8))
+    decoded = 0
+    seen_ids: set[int] = set()
+    for k in range(1, 41):
+        car.clock.advance(0.5)
+        info = car.camera.frame_infos_since(car.clock.now() - 0.01)[-1]
+        measured = _measure(info, car.camera.model, cfg.mounting, sizes)
+        _check(measured, info, world, cfg.mounting)
+        decoded += len(measured)
+        seen_ids |= set(measured)
+        assert set(measured) <= set(info.render.visible), k
+    assert decoded >= 30  # 40 steps, about one readable code per frame
+    assert len(seen_ids) >= 5  # most of the loop's landmarks along 20 s of driving
