@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import bisect
 import math
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -62,7 +63,8 @@ def body_contact(world: World, pose: FloatArray, wheelbase: float, radius: float
 
 
 class SimPhysics:
-    """The true state of the simulated car. Not thread-safe: one asyncio loop drives it."""
+    """The true state of the simulated car. A lock guards it, so a dashboard thread may read the
+    truth while the loop drives."""
 
     def __init__(
         self, world: World, config: SimConfig, clock: Clock, rng: np.random.Generator
@@ -72,6 +74,7 @@ class SimPhysics:
         self.clock = clock
         self.model = BicycleModel(config.wheelbase)
         self._rng = rng
+        self.lock = threading.RLock()
         self._t0 = clock.now()
         self._n = 0  # ticks integrated; the state is at t0 + n * dt
         self.pose = np.array(world.start, dtype=float)
@@ -110,8 +113,9 @@ class SimPhysics:
         """Integrate ticks until the state time is at or just past ``t``."""
         dt = self.config.physics_dt
         n_target = math.ceil((t - self._t0) / dt - 1e-9)
-        while self._n < n_target:
-            self._tick(dt)
+        with self.lock:
+            while self._n < n_target:
+                self._tick(dt)
 
     def _tick(self, dt: float) -> None:
         cfg = self.config
@@ -197,7 +201,11 @@ class SimPhysics:
         """
         if t > self.clock.now() + 1e-9:
             raise ValueError(f"pose_at({t:.3f}) asks for the future (now {self.clock.now():.3f})")
-        self.advance_to(t)
+        with self.lock:
+            self.advance_to(t)
+            return self._interpolate(t)
+
+    def _interpolate(self, t: float) -> FloatArray:
         times = self._times
         if t <= times[0]:
             return self._poses[0].copy()
@@ -217,4 +225,5 @@ class SimPhysics:
 
     def history(self) -> tuple[FloatArray, FloatArray]:
         """(times (N,), poses (N,3)) of the kept ticks, oldest first (up to the state time)."""
-        return np.array(self._times), np.array(self._poses)
+        with self.lock:
+            return np.array(self._times), np.array(self._poses)

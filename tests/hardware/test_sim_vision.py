@@ -122,3 +122,44 @@ def test_codes_seen_from_the_moving_car_in_the_default_world() -> None:
         assert set(measured) <= set(info.render.visible), k
     assert decoded >= 30  # 40 steps, about one readable code per frame
     assert len(seen_ids) >= 5  # most of the loop's landmarks along 20 s of driving
+
+
+def test_lens_from_a_camera_file_is_used(tmp_path) -> None:
+    """A distorted wide lens from a camera file: the frame is rendered through it (the exact
+    corners are where that lens puts them) and the decoded code still measures the truth."""
+    lens = CameraModel.from_params(420.0, 420.0, 322.0, 236.0, 640, 480, (-0.28, 0.08, 0, 0, 0))
+    path = tmp_path / "cam.json"
+    lens.save(path)
+    cfg = SimConfig(camera_file=str(path))
+    _, t_bo = cfg.mounting.transform(0.0, 0.0)
+    # (at -20 deg with this lens zxing's bottom-right corner is 7 px off and vision.refine keeps
+    # the rough corners: a vision matter, reported; the simulator's part is checked below)
+    b = math.radians(10.0)
+    lx, ly = t_bo[0] + 0.8 * math.cos(b), t_bo[1] + 0.8 * math.sin(b)
+    world = World(
+        bounds=(-1.0, -3.0, 4.0, 3.0),
+        landmarks=[WorldLandmark(4, lx, ly, math.atan2(-ly, -lx), 0.2, 0.22)],
+        start=(0.0, 0.0, 0.0),
+    )
+    car = make_sim_car(world, cfg, realtime=False, seed=2)
+    assert car.camera.model == lens
+    car.clock.advance(0.1)
+    info = car.camera.frame_infos_since(0.0)[-1]
+    # the renderer's exact corners are the lens's projection of the code's corners
+    R_bo, t_bo3 = cfg.mounting.transform(0.0, 0.0)
+    tag = world.landmarks[0]
+    h = tag.size_m / 2
+    right = np.array([-math.sin(tag.facing), math.cos(tag.facing), 0.0])
+    up = np.array([0.0, 0.0, 1.0])
+    centre = np.array([tag.x, tag.y, tag.height])
+    corners_w = [centre - h * right + h * up, centre + h * right + h * up]
+    corners_w += [centre + h * right - h * up, centre - h * right - h * up]
+    x, y, th = info.pose
+    R_mb = np.array([[math.cos(th), -math.sin(th), 0], [math.sin(th), math.cos(th), 0], [0, 0, 1]])
+    R_wo = R_mb @ R_bo
+    t_wo = R_mb @ t_bo3 + np.array([x, y, 0.0])
+    P_o = (np.array(corners_w) - t_wo) @ R_wo
+    assert np.allclose(info.render.corners[4], lens.project(P_o), atol=1e-6)
+    measured = _measure(info, lens, cfg.mounting, {4: 0.2})
+    assert set(measured) == {4}
+    _check(measured, info, world, cfg.mounting)

@@ -1,0 +1,79 @@
+"""Cost of one simulated 0.5 s loop step of the simulated car (fast clock).
+
+A step is what the server's loop asks of the car: ``drive.apply``, the clock's advance by 0.5 s,
+``camera.frames_since(t_prev)`` (20 frames at 40 fps, each rendered from the true pose at its
+own time) and the ground truth. Measured side by side: frames rendered (default world, 8 codes),
+frames not rendered (``render_frames=False``, what a loop fed by the direct sensor pays), and
+the direct sensor's readings. Medians over the steps, one thread.
+
+    OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/sim_step.py [--steps 60] [--json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import statistics
+import time
+
+from hardware.sim.car import make_sim_car
+from hardware.sim.config import SimConfig
+from hardware.sim.direct_sensor import DirectSensor
+from hardware.sim.world import default_world
+
+
+def _steps(config: SimConfig, n: int, direct: bool = False) -> tuple[list[float], int]:
+    world = default_world()
+    car = make_sim_car(world, config, realtime=False, seed=0)
+    sensor = DirectSensor(world, pose_at=car.truth.pose_at) if direct else None
+    car.mount.set_pan_tilt(0.3, 0.0)
+    gamma = math.atan(config.wheelbase / 0.8)
+    t_prev = car.clock.now()
+    times = []
+    frames_per_step = 0
+    for _ in range(n):
+        t0 = time.perf_counter()
+        car.drive.apply(0.2, gamma)
+        car.clock.advance(0.5)
+        frames = car.camera.frames_since(t_prev)
+        if sensor is not None:
+            sensor.process(frames, car.mount.pan, car.mount.tilt)
+        car.truth.true_pose()
+        times.append(time.perf_counter() - t0)
+        frames_per_step = len(frames)
+        t_prev = car.clock.now()
+    return times, frames_per_step
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=60)
+    ap.add_argument("--json", action="store_true", help="print one JSON object")
+    args = ap.parse_args()
+    _steps(SimConfig(), 4)  # warm caches (render maps, textures)
+    rendered, n_frames = _steps(SimConfig(), args.steps)
+    blank, _ = _steps(SimConfig(render_frames=False), args.steps)
+    direct, _ = _steps(SimConfig(render_frames=False), args.steps, direct=True)
+    med = {
+        "sim_step_20_frames_ms": 1e3 * statistics.median(rendered),
+        "sim_frame_render_ms": 1e3 * statistics.median(rendered) / n_frames,
+        "sim_step_no_render_ms": 1e3 * statistics.median(blank),
+        "sim_step_direct_sensor_ms": 1e3 * statistics.median(direct),
+        "frames_per_step": n_frames,
+        "steps": args.steps,
+    }
+    if args.json:
+        print(json.dumps(med))
+        return 0
+    print(f"simulated 0.5 s step, default world, {args.steps} steps, medians")
+    print(f"{'case':<40} {'ms':>8}")
+    print(f"{f'{n_frames} rendered frames':<40} {med['sim_step_20_frames_ms']:8.2f}")
+    print(f"{'  per frame':<40} {med['sim_frame_render_ms']:8.2f}")
+    print(f"{'frames not rendered':<40} {med['sim_step_no_render_ms']:8.2f}")
+    print(f"{'not rendered + direct sensor':<40} {med['sim_step_direct_sensor_ms']:8.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
