@@ -123,6 +123,21 @@ def _covariance(a: ArrayLike, n: int, what: str, allow_singular: bool = True) ->
         raise ValueError(f"{what} must be {n}x{n}, got shape {arr.shape}")
     if not np.all(np.isfinite(arr)):
         raise ValueError(f"{what} is not finite; refused, state unchanged")
+    if n == 2:  # the common case (a reading or a control): closed form, no LAPACK call
+        a, b, c, d = (float(v) for v in arr.reshape(-1))
+        if abs(b - c) > 1e-9 * max(abs(b), abs(c)) + 1e-15:
+            raise ValueError(f"{what} must be symmetric")
+        b = 0.5 * (b + c)
+        det = a * d - b * b
+        tol = 1e-12 * max(1.0, abs(a), abs(d))
+        if allow_singular:
+            ok = a >= -tol and d >= -tol and det >= -tol * max(1.0, abs(a) + abs(d))
+        else:
+            ok = a > 0.0 and det > 0.0
+        if not ok:
+            kind = "positive semi-definite" if allow_singular else "positive definite"
+            raise ValueError(f"{what} must be {kind}, got {arr.tolist()}")
+        return np.array([[a, b], [b, d]])
     if not np.allclose(arr, arr.T, rtol=1e-9, atol=1e-15):
         raise ValueError(f"{what} must be symmetric")
     arr = 0.5 * (arr + arr.T)
@@ -505,7 +520,8 @@ class EkfSlam:
             det = RR[:, 0, 0] * RR[:, 1, 1] - RR[:, 0, 1] * RR[:, 1, 0]
             if not (np.all(RR[:, 0, 0] > 0) and np.all(det > 0)):
                 raise ValueError("every reading covariance R must be positive definite")
-            if not np.allclose(RR, RR.transpose(0, 2, 1), rtol=1e-9, atol=1e-15):
+            asym = np.abs(RR[:, 0, 1] - RR[:, 1, 0])
+            if np.any(asym > 1e-9 * np.abs(RR[:, 0, 1]) + 1e-15):
                 raise ValueError("every reading covariance R must be symmetric")
         except ValueError:
             self._stats.refused += 1
@@ -556,8 +572,9 @@ class EkfSlam:
         S4 = S.reshape(k, 2, k, 2)
         S4[idx, :, idx, :] += RR
         # individual gating on the 2x2 diagonal blocks
-        Sd = S4[idx, :, idx, :]  # (K, 2, 2)
-        d2 = np.einsum("ki,kij,kj->k", y, np.linalg.inv(Sd), y)
+        Sd = S4[idx, :, idx, :]  # (K, 2, 2), symmetric
+        a, b, d = Sd[:, 0, 0], Sd[:, 0, 1], Sd[:, 1, 1]
+        d2 = (d * y[:, 0] ** 2 - 2.0 * b * y[:, 0] * y[:, 1] + a * y[:, 1] ** 2) / (a * d - b * b)
         ok = np.ones(k, dtype=bool) if self.gate_chi2 is None else d2 <= self.gate_chi2
         out = [Correction(bool(ok[i]), float(d2[i]), y[i].copy(), ids[i]) for i in range(k)]
         n_ok = int(ok.sum())
@@ -570,8 +587,12 @@ class EkfSlam:
             PHt = PHt[:, sel]
         ya = y[ok].reshape(-1)
         L = np.linalg.cholesky(S)
-        W = solve_triangular(L, PHt.T, lower=True, check_finite=False).T  # (n, 2A)
-        nu = solve_triangular(L, ya, lower=True, check_finite=False)
+        rhs = np.empty((ya.size, n + 1))
+        rhs[:, :n] = PHt.T
+        rhs[:, n] = ya
+        sol = solve_triangular(L, rhs, lower=True, check_finite=False)
+        W = sol[:, :n].T  # (n, 2A) = P H^T L^-T
+        nu = sol[:, n]  # L^-1 y
         x[:n] += W @ nu
         x[2] = wrap_angle(x[2])
         P -= W @ W.T  # numpy forms W W^T with syrk: bit-symmetric, so P stays symmetric
@@ -625,8 +646,14 @@ class EkfSlam:
             P[fix, fix] += VARIANCE_FLOOR - d[bad]
             self._stats.repaired += 1
             log.warning("covariance lost positivity at %s: diagonal loading applied", fix)
-        R = P[:3, :3]
-        w = np.linalg.eigvalsh(R)
+        # Sylvester's criterion on the pose block; eigenvalues only when it fails
+        a, b, c = P[0, 0], P[0, 1], P[0, 2]
+        d, e, f = P[1, 1], P[1, 2], P[2, 2]
+        m2 = a * d - b * b
+        m3 = a * (d * f - e * e) - b * (b * f - e * c) + c * (b * e - d * c)
+        if a > 0.0 and m2 > 0.0 and m3 > 0.0:
+            return
+        w = np.linalg.eigvalsh(P[:3, :3])
         if w[0] < 0.0:
             P[:3, :3] += (VARIANCE_FLOOR - w[0]) * np.eye(3)
             self._stats.repaired += 1

@@ -1,0 +1,188 @@
+"""Time EKF-SLAM predict + correct per step as the map grows, beside a dense textbook filter.
+
+For N = 10, 50, 100, 200, 500, 1000 landmarks and N/5 readings a step (one thread), it prints
+the median ms per step of ``EkfSlam`` (``--mode batched``: all readings of a step in one stacked
+update, ``update_many``; ``--mode sequential``: one ``correct`` per reading) and, up to N = 200,
+of the dense textbook filter (``slam.dense``: full-size Jacobians, full matrix products) doing
+the same update on the same inputs, with the ratio and the largest difference between the two
+estimates. It fits the growth exponent of ms per step against N (log-log least squares over
+N >= 100, where the O(.) terms dominate Python overhead). With ``--json`` it prints one object:
+``{"rows": [{"n", "observations", "ms_per_step", "dense_ms_per_step"}, ...], "exponent"}``.
+
+    OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/ekf_scaling.py [--json] [--mode ...]
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import math  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from slam.dense import DenseEkfSlam  # noqa: E402
+from slam.ekf import EkfSlam  # noqa: E402
+from slam.geometry import wrap_angle  # noqa: E402
+from slam.motion import BicycleModel  # noqa: E402
+from slam.observe import observe_many  # noqa: E402
+
+SIZES = (10, 50, 100, 200, 500, 1000)
+DENSE_MAX_N = 200
+R = np.diag([0.05**2, math.radians(2.0) ** 2])
+U = np.diag([0.02**2, math.radians(2.0) ** 2])
+MODEL = BicycleModel(0.14)
+DT = 0.5
+
+
+def make_inputs(n: int, steps: int, seed: int) -> tuple[np.ndarray, list[tuple], list[tuple]]:
+    """Landmarks, their first readings, and per step (u, ids, readings) from a true run."""
+    rng = np.random.default_rng(seed)
+    side = max(4.0, math.sqrt(n) * 1.0)
+    lms = rng.uniform(-side / 2, side / 2, (n, 2))
+    pose = np.array([0.0, 0.0, 0.0])
+    z0, _, _ = observe_many(pose, lms, (0.0, 0.0))
+    first = [(i, z0[i] + rng.normal(0, [0.05, 0.035])) for i in range(n)]
+    k = max(1, n // 5)
+    plan = []
+    for _ in range(steps):
+        u = np.array([0.3, 0.2])
+        u_true = u + rng.normal(0, [0.02, 0.035])
+        pose, _, _ = MODEL.step(pose, u_true, DT)
+        ids = rng.choice(n, k, replace=False)
+        z, _, _ = observe_many(pose, lms[ids], (0.0, 0.0))
+        z = z + rng.normal(0, 1, (k, 2)) * [0.05, math.radians(2.0)]
+        z[:, 1] = wrap_angle(z[:, 1])
+        plan.append((u, ids, z))
+    return lms, first, plan
+
+
+def _sparse_filter(first: list[tuple]) -> EkfSlam:
+    ekf = EkfSlam((0, 0, 0), np.eye(3) * 1e-4, gate_chi2=None)
+    for i, z in first:
+        ekf.add_landmark(int(i), z, R)
+    return ekf
+
+
+def _dense_filter(first: list[tuple]) -> DenseEkfSlam:
+    ekf = DenseEkfSlam((0, 0, 0), np.eye(3) * 1e-4)
+    for i, z in first:
+        ekf.add_landmark(int(i), z, R)
+    return ekf
+
+
+def time_sparse(first: list[tuple], plan: list[tuple], mode: str) -> tuple[float, EkfSlam]:
+    """Median seconds per step of EkfSlam and the final filter."""
+    ekf = _sparse_filter(first)
+    times = []
+    for u, ids, z in plan:
+        Rs = np.broadcast_to(R, (len(ids), 2, 2))
+        t0 = time.perf_counter()
+        ekf.predict(MODEL, u, U, DT)
+        if mode == "batched":
+            ekf.correct_many(ids.tolist(), z, Rs)
+        else:
+            for i, zi in zip(ids, z, strict=True):
+                ekf.correct(int(i), zi, R)
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times[1:] if len(times) > 2 else times)), ekf
+
+
+def time_dense(first: list[tuple], plan: list[tuple], mode: str) -> tuple[float, DenseEkfSlam]:
+    """Median seconds per step of the dense textbook filter doing the same update."""
+    ekf = _dense_filter(first)
+    times = []
+    for u, ids, z in plan:
+        Rs = np.broadcast_to(R, (len(ids), 2, 2))
+        t0 = time.perf_counter()
+        ekf.predict(MODEL, u, U, DT)
+        if mode == "batched":
+            ekf.correct_many(ids.tolist(), z, Rs)
+        else:
+            for i, zi in zip(ids, z, strict=True):
+                ekf.correct(int(i), zi, R)
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times[1:] if len(times) > 2 else times)), ekf
+
+
+def steps_for(n: int, mode: str, dense: bool) -> int:
+    """Enough steps for a stable median without taking minutes."""
+    if dense:
+        return 4 if mode == "sequential" and n >= 100 else 8
+    if mode == "sequential":
+        return {500: 6, 1000: 3}.get(n, 30)
+    return {500: 10, 1000: 5}.get(n, 40)
+
+
+def fit_exponent(ns: list[int], ms: list[float], n_min: int = 100) -> float:
+    """Slope of log(ms) against log(N) over N >= n_min."""
+    pts = [(math.log(n), math.log(t)) for n, t in zip(ns, ms, strict=True) if n >= n_min]
+    x, y = np.array(pts).T
+    return float(np.polyfit(x, y, 1)[0])
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the benchmark and print the table (or the JSON object)."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument("--mode", choices=("batched", "sequential"), default="batched")
+    parser.add_argument("--sizes", type=int, nargs="+", default=list(SIZES))
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+    rows = []
+    for n in args.sizes:
+        steps = steps_for(n, args.mode, dense=False)
+        lms, first, plan = make_inputs(n, steps, args.seed)
+        sec, ekf = time_sparse(first, plan, args.mode)
+        row = {
+            "n": n,
+            "observations": max(1, n // 5),
+            "ms_per_step": sec * 1e3,
+            "dense_ms_per_step": None,
+        }
+        diff = None
+        if n <= DENSE_MAX_N:
+            d_steps = steps_for(n, args.mode, dense=True)
+            dsec, dense = time_dense(first, plan[:d_steps], args.mode)
+            row["dense_ms_per_step"] = dsec * 1e3
+            ref = _sparse_filter(first)
+            for u, ids, z in plan[:d_steps]:
+                ref.predict(MODEL, u, U, DT)
+                if args.mode == "batched":
+                    ref.correct_many(ids.tolist(), z, np.broadcast_to(R, (len(ids), 2, 2)))
+                else:
+                    for i, zi in zip(ids, z, strict=True):
+                        ref.correct(int(i), zi, R)
+            diff = float(np.abs(ref.mean - dense.x).max())
+        row["_max_diff"] = diff
+        rows.append(row)
+    exponent = fit_exponent([r["n"] for r in rows], [r["ms_per_step"] for r in rows])
+    if args.json:
+        out = {"rows": [{k: v for k, v in r.items() if not k.startswith("_")} for r in rows]}
+        out["exponent"] = exponent
+        print(json.dumps(out))
+        return 0
+    print(f"EKF-SLAM predict + correct per step ({args.mode}), one thread, median")
+    print(f"{'N':>5} {'obs':>4} {'ms/step':>10} {'dense ms':>10} {'ratio':>8} {'max |dx|':>9}")
+    for r in rows:
+        d = r["dense_ms_per_step"]
+        dtxt = f"{d:10.2f}" if d is not None else f"{'-':>10}"
+        ratio = f"{d / r['ms_per_step']:8.1f}" if d is not None else f"{'-':>8}"
+        diff = f"{r['_max_diff']:9.1e}" if r["_max_diff"] is not None else f"{'-':>9}"
+        print(f"{r['n']:5d} {r['observations']:4d} {r['ms_per_step']:10.3f} {dtxt} {ratio} {diff}")
+    print(f"fitted growth exponent of ms/step vs N (N >= 100): {exponent:.2f}")
+    print("(N/5 readings a step, each an O(N^2) update: O(N^3) per step is the expected growth)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
