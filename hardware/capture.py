@@ -64,6 +64,7 @@ class CameraStatus:
     connected: bool
     frames: int
     reconnects: int
+    open_attempts: int
     staleness_s: float
     stale: bool
     last_error: str | None
@@ -96,6 +97,7 @@ class ThreadedCamera:
         self._connected = False
         self._count = 0
         self._opens = 0
+        self._attempts = 0
         self._last_error: str | None = None
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         if start:
@@ -130,10 +132,11 @@ class ThreadedCamera:
 
     def status(self) -> CameraStatus:
         with self._cond:
-            connected, frames, opens, err = (
+            connected, frames, opens, attempts, err = (
                 self._connected,
                 self._count,
                 self._opens,
+                self._attempts,
                 self._last_error,
             )
         staleness = self.staleness()
@@ -141,10 +144,19 @@ class ThreadedCamera:
             connected=connected,
             frames=frames,
             reconnects=max(0, opens - 1),
+            open_attempts=attempts,
             staleness_s=staleness,
             stale=staleness > self.stale_after_s,
             last_error=err,
         )
+
+    def wait_for(
+        self, predicate: Callable[[CameraStatus], bool], timeout: float | None = None
+    ) -> bool:
+        """Block until ``predicate(status())`` holds (re-checked whenever the reader thread
+        changes something) or the timeout ends."""
+        with self._cond:
+            return self._cond.wait_for(lambda: predicate(self.status()), timeout=timeout)
 
     def wait_for_frames(self, count: int, timeout: float | None = None) -> bool:
         """Block until ``count`` frames in total have arrived (or the timeout ends)."""
@@ -184,6 +196,8 @@ class ThreadedCamera:
                 log.debug("camera release failed: %s", exc)
 
     def _open(self) -> bool:
+        with self._cond:
+            self._attempts += 1
         try:
             device = self._factory()
             ok = bool(device.isOpened())

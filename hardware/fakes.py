@@ -63,6 +63,28 @@ class FakeClock:
     def advance(self, dt: float) -> None:
         self.t += dt
 
+    async def sleep_until(self, t: float) -> None:
+        self.t = max(self.t, t)
+
+
+class NullCamera:
+    """A camera that never has a frame (for drive tests that do not look)."""
+
+    def __init__(self) -> None:
+        self.closed = False
+
+    def frames_since(self, t: float) -> list:
+        return []
+
+    def latest(self) -> None:
+        return None
+
+    def staleness(self) -> float:
+        return float("inf")
+
+    def close(self) -> None:
+        self.closed = True
+
 
 @dataclass(frozen=True)
 class Transaction:
@@ -292,3 +314,94 @@ class FakePCA9685Bus:
 
     def reopen(self) -> None:
         self.closed = False
+
+
+class FakeCaptureSource:
+    """A webcam for :class:`hardware.capture.ThreadedCamera` tests; ``factory`` opens devices.
+
+    Frames come only when the test :meth:`push`-es them (a device with no pushed frame blocks
+    in ``read``, like a stalled camera); :meth:`drop` kills the open device (``read`` fails,
+    ``isOpened`` goes False); :meth:`unplug` / :meth:`plug` decide whether new devices open.
+    Each image carries its sequence number in pixel (0, 0) channel 0 (mod 256) and its full
+    number in :attr:`sequence_of` keyed by ``id(image)``.
+    """
+
+    def __init__(self, width: int = 64, height: int = 48) -> None:
+        self.width, self.height = width, height
+        self._cond = threading.Condition()
+        self._pending = 0
+        self._sequence = 0
+        self.plugged = True
+        self.opened = 0
+        self.attempts = 0
+        self.shut = False
+        self._current: FakeCaptureDevice | None = None
+
+    def factory(self) -> FakeCaptureDevice:
+        with self._cond:
+            self.attempts += 1
+            device = FakeCaptureDevice(self, opened=self.plugged and not self.shut)
+            if device._open:
+                self.opened += 1
+                self._current = device
+            return device
+
+    def push(self, n: int = 1) -> None:
+        with self._cond:
+            self._pending += n
+            self._cond.notify_all()
+
+    def drop(self) -> None:
+        with self._cond:
+            if self._current is not None:
+                self._current._open = False
+            self._cond.notify_all()
+
+    def unplug(self) -> None:
+        with self._cond:
+            self.plugged = False
+        self.drop()
+
+    def plug(self) -> None:
+        with self._cond:
+            self.plugged = True
+
+    def shutdown(self) -> None:
+        """Unblock every reader for good (call before closing the camera)."""
+        with self._cond:
+            self.shut = True
+            if self._current is not None:
+                self._current._open = False
+            self._cond.notify_all()
+
+    def _read(self, device: FakeCaptureDevice) -> tuple[bool, NDArray[np.uint8] | None]:
+        with self._cond:
+            self._cond.wait_for(lambda: self._pending > 0 or not device._open or self.shut)
+            if not device._open or self.shut:
+                return False, None
+            self._pending -= 1
+            self._sequence += 1
+            image = np.zeros((self.height, self.width, 3), np.uint8)
+            image[0, 0, 0] = self._sequence % 256
+            return True, image
+
+
+class FakeCaptureDevice:
+    def __init__(self, source: FakeCaptureSource, opened: bool) -> None:
+        self._source = source
+        self._open = opened
+        self.released = False
+
+    def isOpened(self) -> bool:  # noqa: N802 - OpenCV's name
+        return self._open
+
+    def read(self) -> tuple[bool, NDArray[np.uint8] | None]:
+        if not self._open:
+            return False, None
+        return self._source._read(self)
+
+    def release(self) -> None:
+        self.released = True
+        with self._source._cond:
+            self._open = False
+            self._source._cond.notify_all()

@@ -201,7 +201,8 @@ class PiCarDrive:
                 message = str(exc) if isinstance(exc, DriveFault) else f"drive failed: {exc}"
                 message += STOPPED if stopped else NOT_STOPPED
                 self._state = DriveState(0.0, 0.0, self.clock.now(), message)
-                raise DriveFault(message) from exc
+                cause = exc.__cause__ if isinstance(exc, DriveFault) and exc.__cause__ else exc
+                raise DriveFault(message) from cause
             applied_steer = servo_deg_to_steering(self.steering.angle or 0.0, self.config.steering)
             self._state = DriveState(
                 units_to_speed(units, self.config.speed), applied_steer, self.clock.now(), None
