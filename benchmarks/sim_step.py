@@ -26,7 +26,7 @@ from hardware.sim.world import default_world
 def _steps(config: SimConfig, n: int, direct: bool = False) -> tuple[list[float], int]:
     world = default_world()
     car = make_sim_car(world, config, realtime=False, seed=0)
-    sensor = DirectSensor(world, pose_at=car.truth.pose_at) if direct else None
+    sensor = DirectSensor(world, car) if direct else None
     car.mount.set_pan_tilt(0.3, 0.0)
     gamma = math.atan(config.wheelbase / 0.8)
     t_prev = car.clock.now()

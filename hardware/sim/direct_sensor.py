@@ -14,20 +14,28 @@ and bearing from the sensor origin (the camera's optical centre projected to the
 - and, with ``occlusion``, no other stand (a disc of the world's ``stand_radius``) cuts the line
   of sight.
 
-``process(frames, pan, tilt)`` mirrors :class:`vision.sensor.LandmarkSensor` (one observation per
-visible landmark, stamped at the newest frame) when the sensor is given the truth's ``pose_at``.
+Two ways to use it:
+
+- bound to a simulated car, ``DirectSensor(world, car)``: ``observe(t)`` reads the car's true
+  pose at clock time ``t`` (default now) and its head's pan/tilt then, with the car's camera
+  mounting and camera model; ``process(frames, pan, tilt)`` mirrors
+  :class:`vision.sensor.LandmarkSensor` (one observation per visible landmark, stamped at the
+  newest frame);
+- on its own: ``observe_pose(pose, stamp, pan, tilt)`` from any pose.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from hardware.interfaces import Car
+from hardware.sim.car import SimTruth
 from hardware.sim.world import World
 from slam.geometry import wrap_angle
 from slam.observe import observe
@@ -93,25 +101,30 @@ class DirectSensor:
     def __init__(
         self,
         world: World,
+        car: Car | None = None,
         config: DirectSensorConfig | None = None,
         *,
         mounting: CameraMounting | None = None,
         camera: CameraModel | None = None,
         seed: int = 0,
-        pose_at: Callable[[float], ArrayLike] | None = None,
     ) -> None:
+        if car is not None and not isinstance(car.truth, SimTruth):
+            raise ValueError("DirectSensor(world, car) needs a simulated car (make_sim_car)")
         self.world = world
-        self.mounting = mounting if mounting is not None else CameraMounting()
+        self.car = car
+        if mounting is None:
+            mounting = car.geometry.camera if car is not None else CameraMounting()
+        self.mounting = mounting
+        if camera is None:
+            model = getattr(car.camera, "model", None) if car is not None else None
+            camera = model if isinstance(model, CameraModel) else CameraModel.default()
         self.config = config if config is not None else DirectSensorConfig()
         if self.config.half_fov is not None:
             self.half_fov = self.config.half_fov
         else:
-            cam = camera if camera is not None else CameraModel.default()
-            self.half_fov = math.atan2(min(cam.cx, cam.width - cam.cx), cam.fx)
-        cam = camera if camera is not None else CameraModel.default()
-        self.half_vfov = math.atan2(min(cam.cy, cam.height - cam.cy), cam.fy)
+            self.half_fov = math.atan2(min(camera.cx, camera.width - camera.cx), camera.fx)
+        self.half_vfov = math.atan2(min(camera.cy, camera.height - camera.cy), camera.fy)
         self._rng = np.random.default_rng(seed)
-        self._pose_at = pose_at
 
     def sensor_offset(self, pan: float = 0.0, tilt: float = 0.0) -> tuple[float, float]:
         """(forward, left) of the optical centre projected to the ground, in base_link."""
@@ -157,7 +170,7 @@ class DirectSensor:
             out.append((lm.tag_id, z))
         return out
 
-    def observe(
+    def observe_pose(
         self, pose: ArrayLike, stamp: float = 0.0, pan: float = 0.0, tilt: float = 0.0
     ) -> list[Observation]:
         """Noisy observations of the visible landmarks from the true ``pose``."""
@@ -187,12 +200,26 @@ class DirectSensor:
             )
         return out
 
+    def _bound(self) -> tuple[SimTruth, Any]:
+        if self.car is None:
+            raise RuntimeError("this DirectSensor is not bound to a car: DirectSensor(world, car)")
+        assert isinstance(self.car.truth, SimTruth)
+        return self.car.truth, self.car.mount
+
+    def observe(self, t: float | None = None) -> list[Observation]:
+        """Bound to a car: observations from its true pose at clock time ``t`` (default now),
+        with the pan/tilt its head had then."""
+        truth, mount = self._bound()
+        stamp = self.car.clock.now() if t is None else float(t)  # type: ignore[union-attr]
+        at = getattr(mount, "at", None)
+        pan, tilt = at(stamp) if at is not None else (mount.pan, mount.tilt)
+        return self.observe_pose(truth.pose_at(stamp), stamp, pan, tilt)
+
     def process(self, frames: Sequence[Any], pan: float = 0.0, tilt: float = 0.0) -> DirectStep:
-        """Observations at the newest frame's stamp, from the truth (needs ``pose_at``)."""
-        if self._pose_at is None:
-            raise RuntimeError("DirectSensor.process needs pose_at (the simulator's truth)")
+        """Bound to a car: observations at the newest frame's stamp (its images are not used)."""
+        truth, _ = self._bound()
         if not frames:
             return DirectStep([], frames_used=0)
         stamp = max(float(f.stamp) for f in frames)
-        obs = self.observe(self._pose_at(stamp), stamp, pan, tilt)
+        obs = self.observe_pose(truth.pose_at(stamp), stamp, pan, tilt)
         return DirectStep(obs, frames_used=len(frames))

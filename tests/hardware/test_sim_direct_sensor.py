@@ -28,9 +28,9 @@ def _facing_origin(tag_id: int, x: float, y: float, turn: float = 0.0) -> WorldL
 
 def test_noise_free_readings_are_the_observation_model() -> None:
     world = _world(_facing_origin(1, 1.5, 0.3), _facing_origin(2, 1.3, -0.25))
-    sensor = DirectSensor(world, EXACT)
+    sensor = DirectSensor(world, config=EXACT)
     pose = np.array([0.1, -0.05, 0.05])
-    obs = sensor.observe(pose, stamp=2.5)
+    obs = sensor.observe_pose(pose, stamp=2.5)
     assert [o.landmark_id for o in obs] == [1, 2]
     off = sensor.sensor_offset()
     assert off == pytest.approx((0.12, 0.0))  # pivot 0.10 + lens 0.02 ahead
@@ -43,7 +43,7 @@ def test_noise_free_readings_are_the_observation_model() -> None:
 
 
 def test_sensor_offset_follows_pan() -> None:
-    sensor = DirectSensor(_world(), EXACT, mounting=CameraMounting(0.1, 0.0, 0.12, 0.02))
+    sensor = DirectSensor(_world(), config=EXACT, mounting=CameraMounting(0.1, 0.0, 0.12, 0.02))
     f, left = sensor.sensor_offset(pan=math.pi / 2)
     assert (f, left) == pytest.approx((0.10, 0.02))
 
@@ -60,20 +60,20 @@ def test_sensor_offset_follows_pan() -> None:
     ],
 )
 def test_not_seen(lm: WorldLandmark, why: str) -> None:
-    sensor = DirectSensor(_world(lm), EXACT)
-    assert sensor.observe(np.zeros(3)) == [], why
+    sensor = DirectSensor(_world(lm), config=EXACT)
+    assert sensor.observe_pose(np.zeros(3)) == [], why
 
 
 def test_occluded_by_a_nearer_stand_and_vertical_field_of_view() -> None:
     near = _facing_origin(1, 0.8, 0.0)
     far = _facing_origin(2, 1.8, 0.01)
-    sensor = DirectSensor(_world(near, far), EXACT)
-    assert [o.landmark_id for o in sensor.observe(np.zeros(3))] == [1]
-    no_occ = DirectSensor(_world(near, far), DirectSensorConfig(occlusion=False))
-    assert [o.landmark_id for o in no_occ.observe(np.zeros(3))] == [1, 2]
+    sensor = DirectSensor(_world(near, far), config=EXACT)
+    assert [o.landmark_id for o in sensor.observe_pose(np.zeros(3))] == [1]
+    no_occ = DirectSensor(_world(near, far), config=DirectSensorConfig(occlusion=False))
+    assert [o.landmark_id for o in no_occ.observe_pose(np.zeros(3))] == [1, 2]
     # a tall code close by sticks out of the 21.8 deg vertical half field of view
     tall = WorldLandmark(3, 0.45, 0.0, math.pi, size_m=0.2, height=0.4)
-    assert DirectSensor(_world(tall), EXACT).observe(np.zeros(3)) == []
+    assert DirectSensor(_world(tall), config=EXACT).observe_pose(np.zeros(3)) == []
 
 
 def test_noise_matches_the_covariance_it_reports() -> None:
@@ -82,12 +82,12 @@ def test_noise_matches_the_covariance_it_reports() -> None:
         *(_facing_origin(i, r * math.cos(b), r * math.sin(b)) for i, (r, b) in enumerate(polar))
     )
     cfg = DirectSensorConfig(range_sigma_rel=0.01, bearing_sigma=math.radians(0.2))
-    sensor = DirectSensor(world, cfg, seed=7)
+    sensor = DirectSensor(world, config=cfg, seed=7)
     pose = np.zeros(3)
     truth = {lm.tag_id: observe(pose, lm.xy, sensor.sensor_offset())[0] for lm in world.landmarks}
     nees = []
     for _ in range(400):
-        for o in sensor.observe(pose):
+        for o in sensor.observe_pose(pose):
             e = o.z - truth[o.landmark_id]
             e[1] = math.remainder(e[1], 2 * math.pi)
             assert o.covariance[0, 0] == pytest.approx((0.01 * truth[o.landmark_id][0]) ** 2)
@@ -105,7 +105,8 @@ def test_agrees_with_what_the_renderer_shows() -> None:
     world = default_world()
     car = make_sim_car(world, SimConfig().noiseless(), realtime=False, seed=0)
     sensor = DirectSensor(
-        world, DirectSensorConfig(max_range=10.0, min_range=0.0, max_incidence=math.radians(80))
+        world,
+        config=DirectSensorConfig(max_range=10.0, min_range=0.0, max_incidence=math.radians(80)),
     )
     car.drive.apply(0.2, math.atan(0.14 / 0.8))
     agree = 0
@@ -117,19 +118,32 @@ def test_agrees_with_what_the_renderer_shows() -> None:
     assert agree >= 45
 
 
-def test_process_uses_the_truth_at_the_newest_frame() -> None:
+def test_bound_to_a_car_reads_its_truth_and_head() -> None:
     world = default_world()
     car = make_sim_car(world, SimConfig(render_frames=False), realtime=False, seed=1)
-    sensor = DirectSensor(world, EXACT, pose_at=car.truth.pose_at)
+    sensor = DirectSensor(world, car, EXACT)
+    other = DirectSensor(world, config=EXACT)
     car.drive.apply(0.2, 0.17)
+    car.mount.set_pan_tilt(0.3, 0.05)
     car.clock.advance(3.0)
+    car.mount.set_pan_tilt(-0.3, 0.0)  # after the frames below
     frames = car.camera.frames_since(2.5)
-    step = sensor.process(frames)
+    step = sensor.process(frames, 0.3, 0.05)
     assert step.frames_used == 20
     pose = car.truth.pose_at(frames[-1].stamp)
-    expected = [o.landmark_id for o in sensor.observe(pose)]
-    assert [o.landmark_id for o in step.observations] == expected
-    assert all(o.stamp == frames[-1].stamp for o in step.observations)
+    expected = other.observe_pose(pose, frames[-1].stamp, 0.3, 0.05)
+    assert [o.landmark_id for o in step.observations] == [o.landmark_id for o in expected]
+    assert step.observations and all(o.stamp == frames[-1].stamp for o in step.observations)
+    # observe(t): the pose and the pan/tilt of time t
+    obs = sensor.observe(2.9)
+    want = other.observe_pose(car.truth.pose_at(2.9), 2.9, 0.3, 0.05)
+    assert [(o.landmark_id, o.range_m, o.bearing_rad) for o in obs] == [
+        (o.landmark_id, o.range_m, o.bearing_rad) for o in want
+    ]
+    now = sensor.observe()
+    assert all(o.stamp == 3.0 for o in now)
     assert sensor.process([]).observations == []
-    with pytest.raises(RuntimeError, match="pose_at"):
-        DirectSensor(world).process(frames)
+    with pytest.raises(RuntimeError, match="not bound"):
+        other.process(frames)
+    with pytest.raises(RuntimeError, match="not bound"):
+        other.observe(1.0)
