@@ -1,0 +1,177 @@
+"""The landmark sensor end to end on renders: accuracy, fusion against a planted outlier frame,
+foreign codes, bad frames, an edge-on tag, and drawing."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from vision.camera import CameraModel
+from vision.draw import draw_detections
+from vision.fusion import FusionConfig
+from vision.mounting import R_BASE_OPTICAL0, CameraMounting
+from vision.payload import encode_payload
+from vision.registry import LandmarkInfo, LandmarkRegistry
+from vision.render import TagPlacement, render_frame
+from vision.scenes import CAMERA_HEIGHT, tag_scene
+from vision.sensor import LandmarkSensor, SensorConfig, SensorConfigError
+
+CAM = CameraModel.default()
+MOUNT = CameraMounting(x=0.0, y=0.0, z=CAMERA_HEIGHT, lens_offset=0.0)  # the scenes' camera
+
+
+@dataclass
+class F:
+    stamp: float
+    image: object
+
+
+def frames_of(scene, n: int, seed: int) -> list[F]:
+    rng = np.random.default_rng(seed)
+    return [F(0.025 * i, scene.render(rng).image) for i in range(n)]
+
+
+def render_tags(tags, seed=0, blur=0.6, noise=3.0):
+    return render_frame(
+        CAM,
+        R_BASE_OPTICAL0,
+        np.array([0.0, 0.0, CAMERA_HEIGHT]),
+        tuple(tags),
+        np.random.default_rng(seed),
+        blur,
+        noise,
+    )
+
+
+def test_one_step_is_accurate() -> None:
+    rng = np.random.default_rng(1)
+    sc = tag_scene(1.0, 0.4, rng, tag_id=5, bearing_rad=0.2, blur_sigma=0.7, noise_sigma=4.0)
+    step = LandmarkSensor(CAM, MOUNT).process(frames_of(sc, 20, 2))
+    assert step.frames_used == 20 and step.foreign_codes == 0
+    (obs,) = step.observations
+    assert obs.landmark_id == 5 and obs.n_frames >= 15
+    assert abs(obs.range_m - 1.0) < 0.01
+    assert abs(math.degrees(obs.bearing_rad - 0.2)) < 0.2
+    assert obs.sensor_offset == pytest.approx((0.0, 0.0))
+    assert obs.tag_size_m == 0.10
+    facing_truth = sc.tags[0].facing
+    assert abs(math.remainder(obs.facing_rad - facing_truth, 2 * math.pi)) < math.radians(5)
+    assert obs.covariance.shape == (2, 2) and np.all(np.linalg.eigvalsh(obs.covariance) > 0)
+    assert obs.stamp == pytest.approx(np.median([0.025 * i for i in range(20)]), abs=0.1)
+    assert [d.tag_id for d in step.detections] == [5] and step.detections[0].refined
+
+
+def test_planted_outlier_frame_is_rejected() -> None:
+    good = TagPlacement(4, 1.0, 0.1, CAMERA_HEIGHT, math.pi + 0.1, 0.10)
+    moved = TagPlacement(4, 1.25, -0.15, CAMERA_HEIGHT, math.pi + 0.1, 0.10)
+    frames = [F(0.025 * i, render_tags([good], seed=i).image) for i in range(19)]
+    frames.insert(9, F(0.2251, render_tags([moved], seed=99).image))
+    step = LandmarkSensor(CAM, MOUNT).process(frames)
+    (obs,) = step.observations
+    assert obs.extras["n_rejected"] == 1.0 and obs.n_frames == 19
+    assert obs.range_m == pytest.approx(math.hypot(1.0, 0.1), rel=0.01)
+    assert obs.bearing_rad == pytest.approx(math.atan2(0.1, 1.0), abs=math.radians(0.2))
+
+
+def test_too_few_frames_no_observation() -> None:
+    sc = tag_scene(0.8, 0.0, np.random.default_rng(0), tag_id=2)
+    blank = np.full((480, 640, 3), 128, np.uint8)
+    frames = frames_of(sc, 2, 0) + [F(1.0 + i, blank) for i in range(10)]
+    step = LandmarkSensor(CAM, MOUNT, config=SensorConfig(fusion=FusionConfig(min_frames=3)))
+    out = step.process(frames)
+    assert out.observations == []
+    assert any("too few" in r.reason and r.tag_id == 2 for r in out.rejected)
+
+
+def test_foreign_codes_are_counted_not_fatal() -> None:
+    ours = TagPlacement(1, 0.7, 0.12, CAMERA_HEIGHT, math.pi, 0.10)
+    foreign = TagPlacement(2, 0.7, -0.12, CAMERA_HEIGHT, math.pi, 0.10, text="HELLO WORLD")
+    frames = [F(0.1 * i, render_tags([ours, foreign], seed=i).image) for i in range(5)]
+    step = LandmarkSensor(CAM, MOUNT).process(frames)
+    assert step.foreign_codes == 1
+    assert [o.landmark_id for o in step.observations] == [1]
+
+
+def test_bad_frames_are_reported_not_raised() -> None:
+    sc = tag_scene(0.8, 0.0, np.random.default_rng(0), tag_id=2)
+    good = frames_of(sc, 3, 0)
+    rng = np.random.default_rng(3)
+    bad = [
+        F(1.0, np.zeros((0, 0, 3), np.uint8)),  # empty
+        F(1.1, np.zeros((240, 320, 3), np.uint8)),  # wrong size
+        F(1.2, np.zeros((480, 640, 3), np.float32)),  # wrong dtype
+        F(1.3, None),  # no image at all
+        F(1.4, np.zeros((480, 640, 5), np.uint8)),  # wrong channel count
+        F(float("nan"), good[0].image),  # broken stamp
+        F(1.5, rng.integers(0, 256, (480, 640, 3), dtype=np.uint8)),  # corrupt: pure noise
+    ]
+    step = LandmarkSensor(CAM, MOUNT).process(good + bad)
+    reasons = " | ".join(r.reason for r in step.rejected)
+    for word in ("empty", "320x240", "float32", "NoneType", "shape", "stamp"):
+        assert word in reasons
+    assert step.frames_used == 4  # 3 good + the noise frame (usable, holds nothing)
+    assert [o.landmark_id for o in step.observations] == [2]
+    assert step.detections == []  # the newest frame (noise) shows nothing
+    empty = LandmarkSensor(CAM, MOUNT).process([])
+    assert empty.observations == [] and empty.frames_used == 0
+
+
+def _turned(deg: float) -> list[F]:
+    tag = TagPlacement(6, 0.5, 0.0, CAMERA_HEIGHT, math.pi + math.radians(deg), 0.10)
+    return [F(0.1 * i, render_tags([tag], seed=i, blur=0.4, noise=2.0).image) for i in range(5)]
+
+
+def test_edge_on_tag_gives_no_observation_and_no_crash() -> None:
+    # 78 deg from face-on: drawn (the renderer's limit is 80) but a sliver nothing decodes
+    step = LandmarkSensor(CAM, MOUNT).process(_turned(78.0))
+    assert step.observations == [] and step.frames_used == 5
+    # 60 deg: decoded, and refused by a 50 deg incidence limit with a reason
+    sensor = LandmarkSensor(CAM, MOUNT, config=SensorConfig(max_incidence_deg=50.0))
+    step = sensor.process(_turned(60.0))
+    assert step.observations == []
+    edge = [r for r in step.rejected if r.tag_id == 6 and "edge-on" in r.reason]
+    assert len(edge) >= 3
+    # the default limit (80 deg) takes it
+    (obs,) = LandmarkSensor(CAM, MOUNT).process(_turned(60.0)).observations
+    assert obs.range_m == pytest.approx(0.5, rel=0.01)
+    assert obs.extras["incidence_rad"] == pytest.approx(math.radians(60), abs=math.radians(3))
+
+
+def test_registry_size_is_used() -> None:
+    tag = TagPlacement(8, 1.0, 0.0, CAMERA_HEIGHT, math.pi, 0.20, text=encode_payload(8))
+    frames = [F(0.1 * i, render_tags([tag], seed=i).image) for i in range(5)]
+    reg = LandmarkRegistry.from_infos([LandmarkInfo(8, 0.20)])
+    (obs,) = LandmarkSensor(CAM, MOUNT, reg).process(frames).observations
+    assert obs.tag_size_m == 0.20 and obs.range_m == pytest.approx(1.0, rel=0.01)
+    # with the default 0.10 m the same images read at half the range
+    (half,) = LandmarkSensor(CAM, MOUNT).process(frames).observations
+    assert half.range_m == pytest.approx(0.5, rel=0.01)
+
+
+def test_config_errors_name_the_key() -> None:
+    with pytest.raises(SensorConfigError, match="'decoder'"):
+        SensorConfig(decoder="nope")
+    with pytest.raises(SensorConfigError, match="frames_per_step"):
+        SensorConfig.from_mapping({"frames_per_step": 0})
+    with pytest.raises(SensorConfigError, match="unknown key"):
+        SensorConfig.from_mapping({"framez": 3})
+    cfg = SensorConfig.from_mapping({"decoder": "opencv", "fusion": {"min_frames": 2}})
+    assert cfg.fusion.min_frames == 2
+
+
+def test_draw_detections_outlines_tags() -> None:
+    sc = tag_scene(0.6, 0.0, np.random.default_rng(4), tag_id=9)
+    frames = frames_of(sc, 3, 4)
+    step = LandmarkSensor(CAM, MOUNT).process(frames)
+    out = draw_detections(frames[-1].image, step.detections)
+    assert out.shape == frames[-1].image.shape and out is not frames[-1].image
+    diff = np.any(out != frames[-1].image, axis=2)
+    c = step.detections[0].corners
+    mid = ((c[0] + c[1]) / 2).round().astype(int)  # middle of the top edge is drawn over
+    assert diff[mid[1] - 2 : mid[1] + 3, mid[0] - 2 : mid[0] + 3].any()
+    assert draw_detections(np.zeros((10, 10), np.uint8), []).shape == (10, 10, 3)
+    with pytest.raises(ValueError, match="uint8"):
+        draw_detections(np.zeros((10, 10), np.float64), [])

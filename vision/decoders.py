@@ -1,0 +1,367 @@
+"""QR decoders behind one interface: ``decode(gray) -> list[RawDetection]``.
+
+Three back ends (``../shared/docs/FACTS.md`` section 2 has their measured read rates):
+
+- ``"zxing"`` (the default): zxing-cpp. Fast, the best read rate. Its corners follow the symbol
+  (``position.top_left`` ... ``bottom_left``) but are integer pixels (about 1 px error), so the
+  sensor refines them (``vision.refine``).
+- ``"pyzbar"``: zbar through pyzbar. Needs the system library ``libzbar0``. The trap:
+  ``Decoded.polygon`` is a convex hull that loses which corner is which; this module reads zbar's
+  raw location points through pyzbar's ctypes layer instead. zbar gives them in the order
+  TL, BL, BR, TR of the symbol; they are reordered to TL, TR, BR, BL here.
+- ``"opencv"``: ``cv2.QRCodeDetectorAruco`` (better read rate than ``cv2.QRCodeDetector`` per
+  FACTS.md), the fallback that needs no extra library. Float corners in TL, TR, BR, BL order.
+
+Every decoder returns corners as a float ``(4, 2)`` array of (distorted) image pixels in the
+order TL, TR, BR, BL *of the symbol* (as it is read, whatever its rotation in the image).
+Pixel coordinates follow OpenCV: the centre of the top-left pixel is (0, 0).
+
+``make_decoder(name)`` picks one by name; when the library is missing it logs a warning and
+returns the OpenCV fallback.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+log = logging.getLogger(__name__)
+
+DECODER_NAMES = ("zxing", "pyzbar", "opencv")
+DEFAULT_DECODER = "zxing"
+
+
+class DecoderError(ValueError):
+    """A decoder was asked for by a name it does not know, or given an unusable image."""
+
+
+@dataclass(frozen=True)
+class RawDetection:
+    """One decoded QR symbol: its text and its four outer corners (TL, TR, BR, BL), pixels."""
+
+    text: str
+    corners: NDArray[np.float64]
+    decoder: str = ""
+
+
+class Decoder(Protocol):
+    """Anything that turns a grayscale uint8 image into decoded QR symbols."""
+
+    name: str
+
+    def decode(self, gray: NDArray[np.uint8]) -> list[RawDetection]: ...
+
+
+def as_gray(image: NDArray[Any]) -> NDArray[np.uint8]:
+    """A contiguous 2D uint8 view of ``image`` (BGR is converted); DecoderError if unusable."""
+    img = np.asarray(image)
+    if img.dtype != np.uint8:
+        raise DecoderError(f"image must be uint8, got {img.dtype}")
+    if img.ndim == 3 and img.shape[2] == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+    elif img.ndim == 3 and img.shape[2] == 1:
+        img = img[:, :, 0]
+    elif img.ndim != 2:
+        raise DecoderError(f"image must be HxW or HxWx3, got shape {img.shape}")
+    if img.shape[0] < 21 or img.shape[1] < 21:
+        raise DecoderError(f"image of shape {img.shape} is too small to hold a QR code")
+    return np.ascontiguousarray(img)
+
+
+def _valid_corners(c: NDArray[np.float64]) -> bool:
+    return c.shape == (4, 2) and bool(np.all(np.isfinite(c)))
+
+
+# ----------------------------------------------------------------------------- zxing-cpp
+
+
+class ZxingDecoder:
+    """zxing-cpp (``import zxingcpp``): QR codes only, integer corners in symbol order.
+
+    Small, far codes (under about 2 px per module) are where reading fails, and two things
+    measured on the renders help there, at little cost:
+
+    - ``binarizers``: a pass per binarizer, results merged. ``FixedThreshold`` (a global
+      threshold) reads more of the small, blurred codes and is cheap; zxing's default
+      ``LocalAverage`` copes with uneven light (it is what reads the real photos). A later pass
+      runs only when the earlier ones read nothing or located a code they could not read,
+      unless ``all_passes`` (which costs a full pass per frame, to catch a second code that the
+      first binarizer did not even locate).
+    - ``roi_retry``: zxing reports codes it located but could not decode (``return_errors``); the
+      region around each is upscaled by ``roi_scale`` (bicubic) and decoded again, with each
+      binarizer in turn. Corners found in the region are mapped back to the frame.
+
+    ``try_downscale`` / ``try_rotate`` / ``try_invert`` are zxing's own options.
+    """
+
+    name = "zxing"
+
+    def __init__(
+        self,
+        binarizers: tuple[str, ...] | list[str] = ("FixedThreshold", "LocalAverage"),
+        roi_retry: bool = True,
+        roi_scale: float = 2.0,
+        roi_margin: float = 0.4,
+        try_downscale: bool = False,
+        try_rotate: bool = True,
+        try_invert: bool = False,
+        all_passes: bool = False,
+    ) -> None:
+        import zxingcpp  # noqa: PLC0415 - optional back end
+
+        self._zx = zxingcpp
+        if isinstance(binarizers, str):
+            binarizers = (binarizers,)
+        if not binarizers:
+            raise DecoderError("zxing needs at least one binarizer")
+        self._binarizers = []
+        for b in binarizers:
+            try:
+                self._binarizers.append(getattr(zxingcpp.Binarizer, b))
+            except AttributeError as exc:
+                raise DecoderError(
+                    f"unknown zxing binarizer {b!r}; use one of "
+                    f"{sorted(zxingcpp.Binarizer.__members__)}"
+                ) from exc
+        if not roi_scale >= 1.0:
+            raise DecoderError(f"roi_scale must be >= 1, got {roi_scale}")
+        self._formats = zxingcpp.BarcodeFormat.QRCode
+        self._roi_retry = roi_retry
+        self._roi_scale = float(roi_scale)
+        self._roi_margin = float(roi_margin)
+        self._try_downscale = try_downscale
+        self._try_rotate = try_rotate
+        self._try_invert = try_invert
+        self._all_passes = all_passes
+
+    def _read(self, img: NDArray[np.uint8], binarizer: Any, errors: bool) -> list[Any]:
+        return self._zx.read_barcodes(
+            img,
+            formats=self._formats,
+            try_rotate=self._try_rotate,
+            try_downscale=self._try_downscale,
+            try_invert=self._try_invert,
+            binarizer=binarizer,
+            text_mode=self._zx.TextMode.Plain,
+            return_errors=errors,
+        )
+
+    @staticmethod
+    def _corners(r: Any) -> NDArray[np.float64]:
+        p = r.position
+        return np.array(
+            [
+                [p.top_left.x, p.top_left.y],
+                [p.top_right.x, p.top_right.y],
+                [p.bottom_right.x, p.bottom_right.y],
+                [p.bottom_left.x, p.bottom_left.y],
+            ],
+            dtype=np.float64,
+        )
+
+    def _retry_roi(
+        self, gray: NDArray[np.uint8], corners: NDArray[np.float64]
+    ) -> list[RawDetection]:
+        h, w = gray.shape
+        c = corners.mean(axis=0)
+        half = float(np.abs(corners - c).max()) * (1.0 + self._roi_margin) + 4.0
+        x0, y0 = int(max(c[0] - half, 0)), int(max(c[1] - half, 0))
+        x1, y1 = int(min(c[0] + half, w)), int(min(c[1] + half, h))
+        if x1 - x0 < 8 or y1 - y0 < 8:
+            return []
+        s = self._roi_scale
+        roi = cv2.resize(gray[y0:y1, x0:x1], None, fx=s, fy=s, interpolation=cv2.INTER_CUBIC)
+        for binarizer in self._binarizers:
+            found = [r for r in self._read(roi, binarizer, errors=False) if r.valid]
+            if found:
+                out = []
+                for r in found:
+                    # pixel centres: x_roi = (x + 0.5) * s - 0.5
+                    cr = (self._corners(r) + 0.5) / s - 0.5 + np.array([x0, y0])
+                    if _valid_corners(cr):
+                        out.append(RawDetection(r.text, cr, self.name))
+                return out
+        return []
+
+    def decode(self, gray: NDArray[np.uint8]) -> list[RawDetection]:
+        gray = as_gray(gray)
+        out: list[RawDetection] = []
+        failed: list[NDArray[np.float64]] = []
+        for i, binarizer in enumerate(self._binarizers):
+            if i > 0 and out and not failed and not self._all_passes:
+                break  # the first pass read everything it located
+            for r in self._read(gray, binarizer, errors=self._roi_retry):
+                corners = self._corners(r)
+                if not _valid_corners(corners):
+                    continue
+                if r.valid:
+                    _add_unique(out, RawDetection(r.text, corners, self.name))
+                else:
+                    failed.append(corners)
+        for corners in failed:
+            if any(_same_place(corners, d.corners) for d in out):
+                continue  # read by another pass
+            for det in self._retry_roi(gray, corners):
+                _add_unique(out, det)
+        return out
+
+
+def _same_place(a: NDArray[np.float64], b: NDArray[np.float64]) -> bool:
+    """Two quads of one code: centres closer than a third of the side."""
+    side = float(np.linalg.norm(a[1] - a[0]) + np.linalg.norm(a[2] - a[1])) / 2.0
+    return float(np.linalg.norm(a.mean(axis=0) - b.mean(axis=0))) < max(side / 3.0, 2.0)
+
+
+def _add_unique(out: list[RawDetection], det: RawDetection) -> None:
+    """Append unless the same text was already read at the same place."""
+    for d in out:
+        if d.text == det.text and _same_place(det.corners, d.corners):
+            return
+    out.append(det)
+
+
+# ----------------------------------------------------------------------------- pyzbar / zbar
+
+
+class PyzbarDecoder:
+    """zbar through pyzbar's ctypes layer, reading zbar's raw (ordered) location points.
+
+    pyzbar's own ``decode`` returns ``Decoded.polygon`` as a convex hull, which loses the corner
+    order (FACTS.md: 44 % of codes came back rotated). zbar's raw points are TL, BL, BR, TR of
+    the symbol; they are returned here as TL, TR, BR, BL.
+    """
+
+    name = "pyzbar"
+
+    def __init__(self) -> None:
+        from pyzbar import pyzbar as pz  # noqa: PLC0415 - optional back end
+        from pyzbar import wrapper as zw  # noqa: PLC0415
+
+        self._pz = pz
+        self._zw = zw
+
+    def decode(self, gray: NDArray[np.uint8]) -> list[RawDetection]:
+        gray = as_gray(gray)
+        zw = self._zw
+        pz = self._pz
+        height, width = gray.shape
+        pixels = gray.tobytes()
+        out: list[RawDetection] = []
+        with pz._image_scanner() as scanner:
+            zw.zbar_image_scanner_set_config(
+                scanner, zw.ZBarSymbol.NONE, zw.ZBarConfig.CFG_ENABLE, 0
+            )
+            zw.zbar_image_scanner_set_config(
+                scanner, zw.ZBarSymbol.QRCODE, zw.ZBarConfig.CFG_ENABLE, 1
+            )
+            with pz._image() as img:
+                zw.zbar_image_set_format(img, pz._FOURCC["L800"])
+                zw.zbar_image_set_size(img, width, height)
+                zw.zbar_image_set_data(img, ctypes.cast(pixels, ctypes.c_void_p), len(pixels), None)
+                if zw.zbar_scan_image(scanner, img) < 0:
+                    raise DecoderError("zbar refused the image format")
+                symbol = zw.zbar_image_first_symbol(img)
+                while symbol:
+                    n = zw.zbar_symbol_get_loc_size(symbol)
+                    if n == 4:
+                        raw = np.array(
+                            [
+                                [
+                                    zw.zbar_symbol_get_loc_x(symbol, i),
+                                    zw.zbar_symbol_get_loc_y(symbol, i),
+                                ]
+                                for i in range(4)
+                            ],
+                            dtype=np.float64,
+                        )
+                        # zbar: TL, BL, BR, TR  ->  TL, TR, BR, BL
+                        corners = raw[[0, 3, 2, 1]]
+                        data = ctypes.string_at(
+                            zw.zbar_symbol_get_data(symbol), zw.zbar_symbol_get_data_length(symbol)
+                        )
+                        text = data.decode("utf-8", errors="replace")
+                        if _valid_corners(corners):
+                            out.append(RawDetection(text, corners, self.name))
+                    symbol = zw.zbar_symbol_next(symbol)
+        return out
+
+
+# ----------------------------------------------------------------------------- OpenCV
+
+
+class OpenCvDecoder:
+    """OpenCV's QR detector (``QRCodeDetectorAruco`` by default; ``classic=True`` for the older
+    ``QRCodeDetector``). Float corners, TL, TR, BR, BL of the symbol."""
+
+    name = "opencv"
+
+    def __init__(self, classic: bool = False) -> None:
+        self._det = cv2.QRCodeDetector() if classic else cv2.QRCodeDetectorAruco()
+
+    def decode(self, gray: NDArray[np.uint8]) -> list[RawDetection]:
+        gray = as_gray(gray)
+        try:
+            ok, points = self._det.detectMulti(gray)
+        except cv2.error as exc:  # OpenCV raises on some degenerate inputs
+            log.debug("OpenCV QR detector failed: %s", exc)
+            return []
+        if not ok or points is None:
+            return []
+        out: list[RawDetection] = []
+        for pts in points:
+            corners = np.asarray(pts, dtype=np.float64).reshape(4, 2)
+            if not _valid_corners(corners):
+                continue
+            try:
+                text, _ = self._det.decode(gray, corners.astype(np.float32).reshape(1, 4, 2))
+            except (cv2.error, UnicodeDecodeError) as exc:  # non-UTF-8 payloads raise here
+                log.debug("OpenCV could not decode a detected QR code: %s", exc)
+                continue
+            if text:
+                out.append(RawDetection(text, corners, self.name))
+        return out
+
+
+# ----------------------------------------------------------------------------- choosing one
+
+_FACTORIES: dict[str, Callable[..., Decoder]] = {
+    "zxing": ZxingDecoder,
+    "pyzbar": PyzbarDecoder,
+    "opencv": OpenCvDecoder,
+}
+
+
+def make_decoder(name: str = DEFAULT_DECODER, **options: Any) -> Decoder:
+    """The decoder called ``name`` (one of DECODER_NAMES), built with ``options``.
+
+    When its library cannot be loaded (not installed, or zbar's shared library missing), a
+    warning is logged and the OpenCV decoder, which needs nothing beyond cv2, is returned.
+    """
+    if name not in _FACTORIES:
+        raise DecoderError(f"unknown decoder {name!r}; use one of {', '.join(DECODER_NAMES)}")
+    try:
+        return _FACTORIES[name](**options)
+    except (ImportError, OSError) as exc:
+        if name == "opencv":
+            raise
+        log.warning("decoder %r unavailable (%s); falling back to OpenCV's detector", name, exc)
+        return OpenCvDecoder()
+
+
+def available_decoders() -> list[str]:
+    """Names of the decoders whose libraries load here."""
+    names = []
+    for name, factory in _FACTORIES.items():
+        try:
+            factory()
+        except (ImportError, OSError):
+            continue
+        names.append(name)
+    return names

@@ -1,0 +1,163 @@
+"""Fusing one tag's per-frame readings over a control step into one observation.
+
+Per tag, over the step's frames (default 20):
+
+1. the median range and (circular) median bearing;
+2. frames whose range or bearing lies more than ``outlier_k`` robust standard deviations
+   (1.4826 * MAD, with a floor so that near-identical frames do not reject everything) from the
+   median are rejected;
+3. the median of the remaining frames is the reading;
+4. its covariance is diag(var_r, var_b) with
+
+       var_r = floor_r^2 + (k_px * sigma_px * r^2 / (f * s))^2 + spread_r^2
+       var_b = floor_b^2 + (sigma_px / f)^2 + spread_b^2
+
+   where ``sigma_px`` is the corner noise in pixels, ``f`` the focal length, ``s`` the tag side:
+   an apparent width ``w = f s / r`` measured to ``sigma_px`` gives ``dr = r^2 sigma_px / (f s)``,
+   so the range noise grows with the square of the range. ``spread`` is the robust spread of
+   the frames kept (not divided by the frame count: frames of one step share most errors).
+   The floors cover calibration and mounting errors that frame averaging cannot remove.
+
+Fewer than ``min_frames`` frames kept: no observation for that tag this step.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from slam.geometry import wrap_angle
+
+MAD_TO_SIGMA = 1.4826
+
+
+@dataclass(frozen=True)
+class NoiseModel:
+    """Measurement noise of one fused reading (see the module docstring for the formulas)."""
+
+    range_floor_m: float = 0.01
+    bearing_floor_rad: float = math.radians(0.5)
+    corner_sigma_px: float = 0.5
+    range_gain: float = 2.0  # k_px: all four corners and the solve, beyond one pixel's noise
+
+    def __post_init__(self) -> None:
+        for name in ("range_floor_m", "bearing_floor_rad", "corner_sigma_px", "range_gain"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"NoiseModel.{name} must be a finite number >= 0, got {v}")
+
+    def range_var(self, range_m: float, focal_px: float, size_m: float) -> float:
+        pix = self.range_gain * self.corner_sigma_px * range_m**2 / (focal_px * size_m)
+        return self.range_floor_m**2 + pix**2
+
+    def bearing_var(self, focal_px: float) -> float:
+        return self.bearing_floor_rad**2 + (self.corner_sigma_px / focal_px) ** 2
+
+
+@dataclass(frozen=True)
+class FusionConfig:
+    """How per-frame readings of one tag are combined."""
+
+    min_frames: int = 3
+    outlier_k: float = 3.5
+    range_spread_floor_frac: float = 0.003  # MAD floor, as a fraction of the range
+    bearing_spread_floor_rad: float = math.radians(0.05)
+    noise: NoiseModel = field(default_factory=NoiseModel)
+
+    def __post_init__(self) -> None:
+        if self.min_frames < 1:
+            raise ValueError(f"FusionConfig.min_frames must be >= 1, got {self.min_frames}")
+        if not self.outlier_k > 0:
+            raise ValueError(f"FusionConfig.outlier_k must be > 0, got {self.outlier_k}")
+
+
+@dataclass(frozen=True)
+class FusedReading:
+    """One tag's reading for the step, with what went into it."""
+
+    range_m: float
+    bearing_rad: float
+    facing_rad: float | None
+    covariance: NDArray[np.float64]
+    n_used: int
+    n_rejected: int
+    range_spread_m: float
+    bearing_spread_rad: float
+    inliers: NDArray[np.bool_]
+
+
+def circular_median(angles: ArrayLike) -> float:
+    """Median of angles, taken about their circular mean so that wrapping at +-pi is harmless."""
+    a = np.asarray(angles, dtype=float)
+    ref = math.atan2(float(np.sin(a).sum()), float(np.cos(a).sum()))
+    d = np.asarray(wrap_angle(a - ref), dtype=float)
+    return float(wrap_angle(ref + float(np.median(d))))
+
+
+def fuse_readings(
+    ranges: ArrayLike,
+    bearings: ArrayLike,
+    facings: ArrayLike | None,
+    focal_px: float,
+    size_m: float,
+    config: FusionConfig | None = None,
+    min_frames: int | None = None,
+) -> FusedReading | None:
+    """Robust average of one tag's per-frame (range, bearing[, facing]); None if too few frames.
+
+    ``min_frames`` overrides ``config.min_frames`` (the sensor lowers it for short steps).
+    """
+    cfg = config or FusionConfig()
+    need = cfg.min_frames if min_frames is None else min_frames
+    r = np.asarray(ranges, dtype=float).reshape(-1)
+    b = np.asarray(bearings, dtype=float).reshape(-1)
+    if r.shape != b.shape:
+        raise ValueError(f"ranges {r.shape} and bearings {b.shape} differ in length")
+    f = None if facings is None else np.asarray(facings, dtype=float).reshape(-1)
+    if f is not None and f.shape != r.shape:
+        raise ValueError(f"facings {f.shape} and ranges {r.shape} differ in length")
+    finite = np.isfinite(r) & np.isfinite(b) & (r > 0)
+    if not np.any(finite) or int(finite.sum()) < need:
+        return None
+
+    r_med = float(np.median(r[finite]))
+    b_med = circular_median(b[finite])
+    db = np.asarray(wrap_angle(b - b_med), dtype=float)
+    r_mad = float(np.median(np.abs(r[finite] - r_med)))
+    b_mad = float(np.median(np.abs(db[finite])))
+    r_sig = max(MAD_TO_SIGMA * r_mad, cfg.range_spread_floor_frac * r_med)
+    b_sig = max(MAD_TO_SIGMA * b_mad, cfg.bearing_spread_floor_rad)
+    inl = (
+        finite
+        & (np.abs(r - r_med) <= cfg.outlier_k * r_sig)
+        & (np.abs(db) <= cfg.outlier_k * b_sig)
+    )
+    n = int(inl.sum())
+    if n < need:
+        return None
+
+    r_out = float(np.median(r[inl]))
+    b_out = circular_median(b[inl])
+    f_out = None
+    if f is not None and np.all(np.isfinite(f[inl])):
+        f_out = circular_median(f[inl])
+    r_spread = MAD_TO_SIGMA * float(np.median(np.abs(r[inl] - r_out))) if n > 1 else 0.0
+    b_dev = np.asarray(wrap_angle(b[inl] - b_out), dtype=float)
+    b_spread = MAD_TO_SIGMA * float(np.median(np.abs(b_dev))) if n > 1 else 0.0
+    noise = cfg.noise
+    var_r = noise.range_var(r_out, focal_px, size_m) + r_spread**2
+    var_b = noise.bearing_var(focal_px) + b_spread**2
+    return FusedReading(
+        range_m=r_out,
+        bearing_rad=b_out,
+        facing_rad=f_out,
+        covariance=np.diag([var_r, var_b]),
+        n_used=n,
+        n_rejected=int(finite.sum()) - n,
+        range_spread_m=r_spread,
+        bearing_spread_rad=b_spread,
+        inliers=inl,
+    )

@@ -1,0 +1,313 @@
+"""Sub-pixel refinement of a QR code's four outer corners by fitting its four outer edges.
+
+Why not ``cv2.cornerSubPix``: a QR code's outer corners are corners of finder patterns (TL, TR,
+BL) or a virtual corner where two module rows meet (BR, often light), so a saddle-point or
+gradient-orthogonality refinement on a small window locks onto the wrong structure. The outer
+*edges*, though, are long straight dark-to-light steps into the quiet zone, so:
+
+1. Map the rough quad (decoder corners, undistorted) to module coordinates by a homography.
+2. Along each of the four edges, at ``samples_per_module`` points per module, sample the image
+   along the outward normal (bilinear, at ``step_px`` spacing, in undistorted geometry mapped
+   back through the lens model) and find the outermost crossing of the mid level between the
+   code's dark (finder-pattern centres) and light (quiet zone) levels: a sub-pixel edge point.
+3. Fit a line to each edge's points, robustly: first on the stretches where the outer module row
+   is dark for certain (the finder patterns: 7 modules at each end of the top and left edges,
+   the first 7 of the right and bottom edges), then adding the other points within a fraction of
+   a module of that line (an outer module that is light puts its crossing one module inside).
+4. Intersect adjacent lines: the four corners, undistorted; then distort them again.
+
+Everything geometric is done in *undistorted* pixel coordinates (``CameraModel.undistort_pixels``)
+since the edges are straight lines only there. Corners come in and go out in the symbol order
+TL, TR, BR, BL. When the fit is not trustworthy (too few edge points, a corner moving more than
+a module and a half), the rough corners are returned with ``refined=False``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import lru_cache
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+FloatArray = NDArray[np.float64]
+
+QR_MODULES = 21
+# (start corner index, end corner index) of each edge, and the finder-pattern stretches of the
+# edge (in module units from the start corner) where the outer module row is dark for certain.
+_EDGES = ((0, 1), (1, 2), (2, 3), (3, 0))
+
+
+def _sure_ranges(n: int) -> tuple[tuple[tuple[float, float], ...], ...]:
+    return (
+        ((0.0, 7.0), (n - 7.0, float(n))),  # top: TL and TR finders
+        ((0.0, 7.0),),  # right, from TR: the TR finder
+        ((n - 7.0, float(n)),),  # bottom, from BR: the BL finder at its end
+        ((0.0, 7.0), (n - 7.0, float(n))),  # left, from BL: BL and TL finders
+    )
+
+
+@dataclass(frozen=True)
+class RefinedCorners:
+    """Refined corners (TL, TR, BR, BL): image (distorted) pixels and undistorted pixels."""
+
+    corners: FloatArray
+    corners_undistorted: FloatArray
+    refined: bool
+    line_rms_px: float = float("nan")
+    n_points: int = 0
+
+
+class _Lens:
+    """Undistort / distort pixel coordinates with a CameraModel (or identity without one)."""
+
+    def __init__(self, camera: Any | None) -> None:
+        self.camera = camera if camera is not None and camera.has_distortion else None
+
+    def undistort(self, px: FloatArray) -> FloatArray:
+        if self.camera is None:
+            return np.asarray(px, dtype=float)
+        return self.camera.undistort_pixels(px)
+
+    def distort(self, px: FloatArray) -> FloatArray:
+        if self.camera is None:
+            return np.asarray(px, dtype=float)
+        cam = self.camera
+        K = cam.K
+        shape = px.shape
+        p = px.reshape(-1, 2)
+        xn = (p[:, 0] - K[0, 2]) / K[0, 0]
+        yn = (p[:, 1] - K[1, 2]) / K[1, 1]
+        pts = np.stack([xn, yn, np.ones_like(xn)], axis=1)
+        uv, _ = cv2.projectPoints(pts.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), K, cam.dist)
+        return uv.reshape(shape)
+
+
+def _homography(quad: FloatArray, n: int) -> FloatArray:
+    src = np.array([[0, 0], [n, 0], [n, n], [0, n]], dtype=np.float64)
+    return cv2.getPerspectiveTransform(src.astype(np.float32), quad.astype(np.float32)).astype(
+        np.float64
+    )
+
+
+def _apply_h(H: FloatArray, uv: FloatArray) -> FloatArray:
+    p = uv @ H[:, :2].T + H[:, 2]
+    return p[..., :2] / p[..., 2:3]
+
+
+def _fit_line(pts: FloatArray) -> tuple[float, float, float] | None:
+    """Total-least-squares line ``a x + b y = c`` (unit (a, b)) through points (N, 2)."""
+    if pts.shape[0] < 2:
+        return None
+    mx, my = float(pts[:, 0].mean()), float(pts[:, 1].mean())
+    dx, dy = pts[:, 0] - mx, pts[:, 1] - my
+    sxx, syy, sxy = float(dx @ dx), float(dy @ dy), float(dx @ dy)
+    theta = 0.5 * math.atan2(2.0 * sxy, sxx - syy)  # direction of the largest spread
+    a, b = -math.sin(theta), math.cos(theta)
+    return a, b, a * mx + b * my
+
+
+def _intersect(
+    l1: tuple[float, float, float], l2: tuple[float, float, float]
+) -> tuple[float, float] | None:
+    det = l1[0] * l2[1] - l1[1] * l2[0]
+    if abs(det) < 1e-9:
+        return None
+    return (l1[2] * l2[1] - l1[1] * l2[2]) / det, (l1[0] * l2[2] - l1[2] * l2[0]) / det
+
+
+@dataclass(frozen=True)
+class _Layout:
+    """Module-space sample positions for a symbol of ``n`` modules (cached per n)."""
+
+    s: FloatArray  # (S,) positions along an edge, modules from its start corner
+    uv: FloatArray  # (4S, 2) edge sample points, module coordinates
+    edge: NDArray[np.intp]  # (4S,) edge index of each sample
+    sure: NDArray[np.bool_]  # (4S,) outer module certainly dark (finder pattern)
+    mod: NDArray[np.intp]  # (4S,) index of the sample's module along its edge
+    row: FloatArray  # (4n, 2) outer-row module centres, half a module inside
+    centres: FloatArray  # (3, 2) finder-pattern centres
+
+
+@lru_cache(maxsize=8)
+def _layout(n: int, samples_per_module: int) -> _Layout:
+    s = (np.arange(samples_per_module * n) + 0.5) / samples_per_module
+    s = s[(s > 0.5) & (s < n - 0.5)]
+    corners = np.array([[0, 0], [n, 0], [n, n], [0, n]], dtype=float)
+    uv, edge, sure = [], [], []
+    for e, (a, b) in enumerate(_EDGES):
+        uv.append(corners[a] + (s[:, None] / n) * (corners[b] - corners[a]))
+        edge.append(np.full(s.size, e))
+        m = np.zeros(s.size, dtype=bool)
+        for lo, hi in _sure_ranges(n)[e]:
+            m |= (s >= lo) & (s <= hi)
+        sure.append(m)
+    k = np.arange(n) + 0.5
+    row = np.concatenate(
+        [
+            np.stack([k, np.full(n, 0.5)], axis=1),  # top, from TL
+            np.stack([np.full(n, n - 0.5), k], axis=1),  # right, from TR
+            np.stack([n - k, np.full(n, n - 0.5)], axis=1),  # bottom, from BR
+            np.stack([np.full(n, 0.5), n - k], axis=1),  # left, from BL
+        ]
+    )
+    centres = np.array([[3.5, 3.5], [n - 3.5, 3.5], [3.5, n - 3.5]])
+    return _Layout(
+        s=s,
+        uv=np.concatenate(uv),
+        edge=np.concatenate(edge),
+        sure=np.concatenate(sure),
+        mod=np.tile(np.floor(s).astype(np.intp), 4),
+        row=row,
+        centres=centres,
+    )
+
+
+def refine_corners(
+    gray: NDArray[np.uint8],
+    corners: ArrayLike,
+    camera: Any | None = None,
+    modules: int = QR_MODULES,
+    samples_per_module: int = 2,
+    step_px: float = 0.5,
+) -> RefinedCorners:
+    """Refine a QR code's outer corners (TL, TR, BR, BL, distorted pixels) to sub-pixel accuracy.
+
+    ``camera`` (a ``vision.camera.CameraModel``) supplies the lens model; without one the image
+    is taken as undistorted. ``modules`` is the symbol's side in modules (21 for version 1).
+    """
+    lens = _Lens(camera)
+    rough = np.asarray(corners, dtype=np.float64).reshape(4, 2)
+    rough_u = lens.undistort(rough)
+    fallback = RefinedCorners(rough.copy(), rough_u, refined=False)
+    if gray.ndim != 2 or not np.all(np.isfinite(rough_u)):
+        return fallback
+    n = modules
+    lay = _layout(n, samples_per_module)
+    d = np.roll(rough_u, -1, axis=0) - rough_u  # edge vectors TL->TR, TR->BR, BR->BL, BL->TL
+    side = np.hypot(d[:, 0], d[:, 1])
+    if np.any(side < 1e-6):
+        return fallback
+    module_px = float(side.mean()) / n
+    if not module_px > 0.5:
+        return fallback
+    H = _homography(rough_u, n)
+    half = 0.8 * module_px + 1.5
+    t = np.arange(-half, half + 1e-9, step_px)  # outward distance, undistorted px
+
+    # TL, TR, BR, BL run clockwise on screen (y down): the outward normal is (dy, -dx) then.
+    x, y = rough_u[:, 0], rough_u[:, 1]
+    orient = 1.0 if np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)) > 0 else -1.0
+    normals = orient * np.stack([d[:, 1], -d[:, 0]], axis=1) / side[:, None]
+    base_all = _apply_h(H, lay.uv)  # (4S, 2)
+    normal_all = normals[lay.edge]
+    prof_u = base_all[:, None, :] + t[None, :, None] * normal_all[:, None, :]  # (4S, T, 2)
+
+    # Dark level: finder-pattern centres; light level: the quiet zone just past the window.
+    centres = _apply_h(H, lay.centres)
+    row_u = _apply_h(H, lay.row)
+    quiet = base_all + (0.4 * module_px + half) * normal_all
+    probe_u = np.concatenate([prof_u.reshape(-1, 2), centres, row_u, quiet])
+    probe = lens.distort(probe_u)
+    if not np.all(np.isfinite(probe)):
+        return fallback
+    # sample from a float copy of just the region the probes cover
+    h_img, w_img = gray.shape
+    x0 = max(int(probe[:, 0].min()) - 1, 0)
+    y0 = max(int(probe[:, 1].min()) - 1, 0)
+    x1 = min(int(probe[:, 0].max()) + 3, w_img)
+    y1 = min(int(probe[:, 1].max()) + 3, h_img)
+    if not (x1 > x0 + 1 and y1 > y0 + 1):
+        return fallback
+    img = gray[y0:y1, x0:x1].astype(np.float32)
+    probe = (probe - np.array([x0, y0])).astype(np.float32)
+    vals = cv2.remap(
+        img,
+        probe[:, 0:1],
+        probe[:, 1:2],
+        interpolation=cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=-1.0,
+    ).reshape(-1)
+    n_prof = prof_u.shape[0] * prof_u.shape[1]
+    n_row = row_u.shape[0]
+    prof = vals[:n_prof].reshape(prof_u.shape[0], prof_u.shape[1])
+    dark_v = vals[n_prof : n_prof + 3]
+    row_v = vals[n_prof + 3 : n_prof + 3 + n_row].reshape(4, n)
+    light_v = vals[n_prof + 3 + n_row :]
+    light_v = light_v[light_v >= 0]
+    if np.any(dark_v < 0) or light_v.size < 4:
+        return fallback
+    dark = float(np.median(dark_v))
+    light = float(np.median(light_v))
+    if light - dark < 20.0:
+        return fallback
+    thr = 0.5 * (dark + light)
+
+    # Outermost dark sample along each profile; the crossing lies between it and the next one.
+    T = prof.shape[1]
+    below = prof < thr
+    last = T - 1 - np.argmax(below[:, ::-1], axis=1)
+    # Clean samples: the outer module and both its neighbours along the edge are dark (so blur
+    # along the edge does not move the crossing); beyond an edge's ends lies the quiet zone.
+    dark_row = np.pad(row_v < thr, ((0, 0), (1, 1)), constant_values=False)
+    clean = dark_row[lay.edge, lay.mod] & dark_row[lay.edge, lay.mod + 1]
+    clean &= dark_row[lay.edge, lay.mod + 2]
+    has = below.any(axis=1) & (last < T - 1) & np.all(prof >= 0, axis=1) & clean
+    rows = np.arange(prof.shape[0])
+    j = np.clip(last, 0, T - 2)
+    i0, i1 = prof[rows, j], prof[rows, j + 1]
+    frac = np.clip((thr - i0) / np.maximum(i1 - i0, 1e-6), 0.0, 1.0)
+    t_edge = t[j] + frac * step_px
+    pts_all = base_all + t_edge[:, None] * normal_all
+
+    S = lay.s.size
+    tol = max(0.4 * module_px, 0.5)
+    lines = []
+    rss, count = 0.0, 0
+    for e in range(4):
+        sl = slice(e * S, (e + 1) * S)
+        ok = has[sl]
+        pts = pts_all[sl]
+        seed = ok & lay.sure[sl]
+        if seed.sum() < 3:
+            return fallback
+        line = _fit_line(pts[seed])
+        if line is None:
+            return fallback
+        use = seed
+        for _ in range(2):
+            res = np.abs(pts[:, 0] * line[0] + pts[:, 1] * line[1] - line[2])
+            use = ok & (res < tol)
+            if use.sum() < 3:
+                return fallback
+            fitted = _fit_line(pts[use])
+            if fitted is None:
+                return fallback
+            line = fitted
+        res = pts[use, 0] * line[0] + pts[use, 1] * line[1] - line[2]
+        rss += float(res @ res)
+        count += int(use.sum())
+        lines.append(line)
+
+    out_u = np.empty((4, 2))
+    # corner k is where edge (k-1) meets edge k
+    for k in range(4):
+        p = _intersect(lines[(k - 1) % 4], lines[k])
+        if p is None:
+            return fallback
+        out_u[k] = p
+    move = np.hypot(*(out_u - rough_u).T)
+    if not np.all(np.isfinite(out_u)) or float(move.max()) > 1.5 * module_px + 1.0:
+        return fallback
+    out = lens.distort(out_u)
+    return RefinedCorners(
+        corners=out,
+        corners_undistorted=out_u,
+        refined=True,
+        line_rms_px=math.sqrt(rss / max(count, 1)),
+        n_points=count,
+    )
