@@ -284,25 +284,28 @@ def visibility_route(
 
     # Vertex-vertex candidates: bitangent at both ends.
     i, j = _bitangent_pairs(p, prev, nxt, oidx, vidx, obs.is_disc[oidx], world.disc_sides)
+    # A start or goal inside the ring between a disc and its polygon sees through that ring
+    # (tested against the disc) and may join any vertex of that polygon.
+    ring_in = np.zeros((2, O), dtype=bool)
+    if O:
+        ring_in = _inside_obstacles(nodes[V:], obs) & obs.is_disc[None]
     # Start/goal to every vertex (tangent at the vertex end), and start-goal.
     ends = np.array([V, V + 1])
     ei = np.repeat(ends, V)
     ej = np.tile(np.arange(V), 2)
     tan = _tangent_at(p[ej], prev[ej], nxt[ej], nodes[ei])
+    if ring_in.any():
+        tan |= ring_in[ei - V, oidx[ej]]
     ei, ej = ei[tan], ej[tan]
     u = np.concatenate([i, ei, [V]])
     v = np.concatenate([j, ej, [V + 1]])
     A, B = nodes[u], nodes[v]
-
-    # A start or goal inside the ring between a disc and its polygon sees through that ring.
     disc_only = None
-    if O:
-        ring_in = _inside_obstacles(nodes[V:], obs) & obs.is_disc[None]
-        if ring_in.any():
-            disc_only = np.zeros((u.size, O), dtype=bool)
-            disc_only |= (u == V)[:, None] & ring_in[0][None]
-            disc_only |= (v == V + 1)[:, None] & ring_in[1][None]
-            disc_only |= (v == V)[:, None] & ring_in[0][None]
+    if ring_in.any():
+        disc_only = np.zeros((u.size, O), dtype=bool)
+        disc_only |= (u == V)[:, None] & ring_in[0][None]
+        disc_only |= (u == V + 1)[:, None] & ring_in[1][None]
+        disc_only |= (v == V + 1)[:, None] & ring_in[1][None]
     free = ~_blocked(A, B, obs, disc_only)
     u, v = u[free], v[free]
     w = np.hypot(*(nodes[u] - nodes[v]).T) + 1e-15
