@@ -384,8 +384,9 @@ def _calibrate_command(args: argparse.Namespace) -> int:
 
 
 def _ask_float(
-    ask: Ask, say: Say, prompt: str, default: float | None = None, positive: bool = True
+    ask: Ask, say: Say, prompt: str, default: float | None = None, minimum: str = "positive"
 ) -> float:
+    """Ask until the answer is a finite number; ``minimum``: "positive", "zero" (>= 0), "any"."""
     suffix = f" [{default:g}]" if default is not None else ""
     while True:
         text = ask(f"{prompt}{suffix}: ").strip()
@@ -396,9 +397,14 @@ def _ask_float(
         except ValueError:
             say(f"  '{text}' is not a number; try again")
             continue
-        if math.isfinite(value) and (value > 0 or not positive):
+        if not math.isfinite(value):
+            say("  a finite number, please")
+        elif minimum == "positive" and value <= 0:
+            say("  a positive number, please")
+        elif minimum == "zero" and value < 0:
+            say("  zero or more, please")
+        else:
             return value
-        say("  a positive number, please")
 
 
 def run_calibration(
@@ -425,7 +431,7 @@ def run_calibration(
             duration = seconds
         else:
             duration = _ask_float(ask, say, f"   run at {u:g} units: how long did it drive (s)")
-        distance = _ask_float(ask, say, "   how far did it go, in metres", positive=False)
+        distance = _ask_float(ask, say, "   how far did it go, in metres", minimum="zero")
         runs.append(StraightRun(u, distance, duration))
     speed = fit_speed(runs)
     say(
@@ -467,10 +473,10 @@ def run_calibration(
         "z up from the floor) and the lens in front of the pivot."
     )
     m = cfg.camera_mount
-    x = _ask_float(ask, say, "   x (m)", m.x, positive=False)
-    y = _ask_float(ask, say, "   y (m)", m.y, positive=False)
+    x = _ask_float(ask, say, "   x (m)", m.x, minimum="any")
+    y = _ask_float(ask, say, "   y (m)", m.y, minimum="any")
     z = _ask_float(ask, say, "   z (m)", m.z)
-    lens = _ask_float(ask, say, "   lens offset (m)", m.lens_offset, positive=False)
+    lens = _ask_float(ask, say, "   lens offset (m)", m.lens_offset, minimum="any")
 
     top = speed.mps_per_unit * (100.0 - speed.dead_band_units)
     reach = math.radians(
