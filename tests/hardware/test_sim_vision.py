@@ -163,3 +163,39 @@ def test_lens_from_a_camera_file_is_used(tmp_path) -> None:
     measured = _measure(info, lens, cfg.mounting, {4: 0.2})
     assert set(measured) == {4}
     _check(measured, info, world, cfg.mounting)
+
+
+def test_landmark_sensor_on_the_moving_car_measures_the_truth() -> None:
+    """The real pipeline (vision.sensor.LandmarkSensor: decode, refine, PnP, fusion of a step's
+    20 frames) on the simulated car driving its loop: every fused observation matches the truth
+    at its stamp, from its sensor offset, within the vision accuracy."""
+    from vision.registry import LandmarkInfo, LandmarkRegistry
+    from vision.sensor import LandmarkSensor
+
+    world = default_world()
+    cfg = SimConfig()
+    car = make_sim_car(world, cfg, realtime=False, seed=3)
+    registry = LandmarkRegistry.from_infos(
+        [LandmarkInfo(lm.tag_id, lm.size_m) for lm in world.landmarks]
+    )
+    sensor = LandmarkSensor(car.camera.model, cfg.mounting, registry)
+    car.mount.set_pan_tilt(0.3, 0.0)
+    car.drive.apply(0.2, math.atan(cfg.wheelbase / 0.8))
+    t_prev = 0.0
+    n_obs = 0
+    ids: set[int] = set()
+    for _ in range(20):
+        car.clock.advance(0.5)
+        frames = car.camera.frames_since(t_prev)
+        t_prev = car.clock.now()
+        step = sensor.process(frames, car.mount.pan, car.mount.tilt)
+        assert step.frames_used == 20 and step.foreign_codes == 0
+        for obs in step.observations:
+            pose = car.truth.pose_at(obs.stamp)
+            z, _, _ = observe(pose, world.landmark(obs.landmark_id).xy, obs.sensor_offset)
+            assert abs(obs.range_m / z[0] - 1.0) < RANGE_TOL, (obs, z)
+            assert abs(math.remainder(obs.bearing_rad - z[1], 2 * math.pi)) < BEARING_TOL
+            n_obs += 1
+            ids.add(obs.landmark_id)
+    assert n_obs >= 15
+    assert len(ids) >= 3
