@@ -144,168 +144,6 @@ def _servo_spec(name: str, s: ServoConfig) -> ServoSpec:
     return ServoSpec(name, s.channel, s.min_deg, s.max_deg, s.centre_deg, s.offset_deg)
 
 
-class PiCarDrive:
-    """Rear motors and steering servo (:class:`hardware.interfaces.Drive`)."""
-
-    def __init__(
-        self,
-        config: CarConfig,
-        pwm: PCA9685,
-        pins: OutputPins,
-        guard: I2CGuard,
-        clock: Clock,
-        *,
-        on_close: Sequence[Callable[[], None]] = (),
-    ) -> None:
-        self.config = config
-        self.pwm = pwm
-        self.pins = pins
-        self.guard = guard
-        self.clock = clock
-        m = config.motors
-        self.motors = RearMotors(
-            pwm,
-            pins,
-            MotorSpec("left", m.left_channel, m.left_pin, m.left_forward_high),
-            MotorSpec("right", m.right_channel, m.right_pin, m.right_forward_high),
-        )
-        self.steering = Servo(pwm, _servo_spec("steering", config.steering))
-        self._state = DriveState()
-        self._closed = False
-        self._on_close = list(on_close)
-        self._lock = threading.RLock()
-
-    def clamp(self, speed: float, steering: float) -> tuple[float, float]:
-        lim_v, lim_g = self.config.speed.max_mps, self.config.steering.max_angle_rad
-        if not (math.isfinite(speed) and math.isfinite(steering)):
-            log.error("non-finite drive command (%r, %r): stopping", speed, steering)
-            return 0.0, 0.0
-        return min(lim_v, max(-lim_v, speed)), min(lim_g, max(-lim_g, steering))
-
-    def apply(self, speed: float, steering: float) -> DriveState:
-        with self._lock:
-            if self._closed:
-                raise DriveFault("the drive is closed; open the car again")
-            speed, steering = self.clamp(float(speed), float(steering))
-            units = speed_to_units(speed, self.config.speed)
-            servo_deg = steering_to_servo_deg(steering, self.config.steering)
-
-            def act() -> None:
-                self.steering.write(servo_deg)
-                self.motors.set(units)
-
-            try:
-                self.guard.run(act)
-            except Exception as exc:
-                stopped = self._stop_hardware()
-                message = str(exc) if isinstance(exc, DriveFault) else f"drive failed: {exc}"
-                message += STOPPED if stopped else NOT_STOPPED
-                self._state = DriveState(0.0, 0.0, self.clock.now(), message)
-                cause = exc.__cause__ if isinstance(exc, DriveFault) and exc.__cause__ else exc
-                raise DriveFault(message) from cause
-            applied_steer = servo_deg_to_steering(self.steering.angle or 0.0, self.config.steering)
-            self._state = DriveState(
-                units_to_speed(units, self.config.speed), applied_steer, self.clock.now(), None
-            )
-            return self._state
-
-    def _stop_hardware(self) -> bool:
-        """Motors off, steering centred; True when both worked. Never raises."""
-        ok = True
-        try:
-            self.guard.run(self.motors.stop)
-        except Exception as exc:
-            ok = False
-            log.error("could not stop the motors: %s", exc)
-            with contextlib.suppress(Exception):
-                self.pwm.all_off()  # last resort: every channel full-off in one transaction
-        try:
-            self.guard.run(self.steering.centre)
-        except Exception as exc:
-            ok = False
-            log.error("could not centre the steering: %s", exc)
-        return ok
-
-    def stop(self) -> None:
-        """Motors off and steering centred. Never raises."""
-        with self._lock:
-            if self._closed:
-                return
-            self._stop_hardware()
-            self._state = DriveState(0.0, 0.0, self.clock.now(), self._state.fault)
-
-    @property
-    def state(self) -> DriveState:
-        return self._state
-
-    def close(self) -> None:
-        with self._lock:
-            if self._closed:
-                return
-            self.stop()
-            self._closed = True
-            for release in (*self._on_close, self.pins.close):
-                try:
-                    release()
-                except Exception as exc:
-                    log.debug("release on close failed: %s", exc)
-
-    def __enter__(self) -> PiCarDrive:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-
-class PiCarMount:
-    """The pan/tilt head (:class:`hardware.interfaces.CameraMount`); a fault stops the car."""
-
-    def __init__(
-        self,
-        config: CarConfig,
-        pwm: PCA9685,
-        guard: I2CGuard,
-        on_fault: Callable[[], None],
-    ) -> None:
-        self.config = config
-        self.guard = guard
-        self.pan_servo = Servo(pwm, _servo_spec("pan", config.pan))
-        self.tilt_servo = Servo(pwm, _servo_spec("tilt", config.tilt))
-        self._on_fault = on_fault
-
-    def set_pan_tilt(self, pan: float, tilt: float) -> None:
-        if not (math.isfinite(pan) and math.isfinite(tilt)):
-            raise ValueError(f"pan and tilt must be finite, not ({pan!r}, {tilt!r})")
-        pan_deg = mount_to_servo_deg(pan, self.config.pan)
-        tilt_deg = mount_to_servo_deg(tilt, self.config.tilt)
-
-        def act() -> None:
-            self.pan_servo.write(pan_deg)
-            self.tilt_servo.write(tilt_deg)
-
-        try:
-            self.guard.run(act)
-        except DriveFault as exc:
-            self._on_fault()
-            raise DriveFault(f"{exc} (moving the camera){STOPPED}") from exc
-
-    def rewrite(self) -> None:
-        """Write the last angles again (after the chip was re-initialised); no retries here."""
-        for servo in (self.pan_servo, self.tilt_servo):
-            if servo.angle is not None:
-                servo.write(servo.angle)
-
-    @property
-    def pan(self) -> float:
-        a = self.pan_servo.angle
-        return 0.0 if a is None else servo_deg_to_mount(a, self.config.pan)
-
-    @property
-    def tilt(self) -> float:
-        a = self.tilt_servo.angle
-        return 0.0 if a is None else servo_deg_to_mount(a, self.config.tilt)
-
-
 @dataclass
 class PiCarHardware:
     """The opened chip and its parts, for the commands that drive them directly (hw check,
@@ -329,13 +167,17 @@ class PiCarHardware:
             except Exception as exc:
                 log.error("stop failed: %s", exc)
 
+    def release(self) -> None:
+        """Release the GPIO lines and the bus (no stop)."""
+        for release in (self.pins.close, self.bus.close):
+            with contextlib.suppress(Exception):
+                release()
+
     def close(self) -> None:
         try:
             self.stop()
         finally:
-            for release in (self.pins.close, self.bus.close):
-                with contextlib.suppress(Exception):
-                    release()
+            self.release()
 
 
 def open_hardware(
@@ -398,6 +240,157 @@ def open_hardware(
     return hw
 
 
+class PiCarDrive:
+    """Rear motors and steering servo (:class:`hardware.interfaces.Drive`) on opened hardware;
+    :meth:`close` stops and releases the hardware (pins and bus)."""
+
+    def __init__(
+        self,
+        hw: PiCarHardware,
+        clock: Clock,
+        *,
+        on_close: Sequence[Callable[[], None]] = (),
+    ) -> None:
+        self.hw = hw
+        self.config = hw.config
+        self.pwm = hw.pwm
+        self.pins = hw.pins
+        self.guard = hw.guard
+        self.motors = hw.motors
+        self.steering = hw.steering
+        self.clock = clock
+        self._state = DriveState()
+        self._closed = False
+        self._on_close = list(on_close)
+        self._lock = threading.RLock()
+
+    def clamp(self, speed: float, steering: float) -> tuple[float, float]:
+        lim_v, lim_g = self.config.speed.max_mps, self.config.steering.max_angle_rad
+        if not (math.isfinite(speed) and math.isfinite(steering)):
+            log.error("non-finite drive command (%r, %r): stopping", speed, steering)
+            return 0.0, 0.0
+        return min(lim_v, max(-lim_v, speed)), min(lim_g, max(-lim_g, steering))
+
+    def apply(self, speed: float, steering: float) -> DriveState:
+        with self._lock:
+            if self._closed:
+                raise DriveFault("the drive is closed; open the car again")
+            speed, steering = self.clamp(float(speed), float(steering))
+            units = speed_to_units(speed, self.config.speed)
+            servo_deg = steering_to_servo_deg(steering, self.config.steering)
+
+            def act() -> None:
+                self.steering.write(servo_deg)
+                self.motors.set(units)
+
+            try:
+                self.guard.run(act)
+            except BaseException as exc:
+                stopped = self._stop_hardware()
+                if not isinstance(exc, Exception):  # KeyboardInterrupt, SystemExit: stopped
+                    raise
+                message = str(exc) if isinstance(exc, DriveFault) else f"drive failed: {exc}"
+                message += STOPPED if stopped else NOT_STOPPED
+                self._state = DriveState(0.0, 0.0, self.clock.now(), message)
+                cause = exc.__cause__ if isinstance(exc, DriveFault) and exc.__cause__ else exc
+                raise DriveFault(message) from cause
+            applied_steer = servo_deg_to_steering(self.steering.angle or 0.0, self.config.steering)
+            self._state = DriveState(
+                units_to_speed(units, self.config.speed), applied_steer, self.clock.now(), None
+            )
+            return self._state
+
+    def _stop_hardware(self) -> bool:
+        """Motors off, steering centred; True when both worked. Never raises."""
+        ok = True
+        try:
+            self.guard.run(self.motors.stop)
+        except Exception as exc:
+            ok = False
+            log.error("could not stop the motors: %s", exc)
+            with contextlib.suppress(Exception):
+                self.pwm.all_off()  # last resort: every channel full-off in one transaction
+        try:
+            self.guard.run(self.steering.centre)
+        except Exception as exc:
+            ok = False
+            log.error("could not centre the steering: %s", exc)
+        return ok
+
+    def stop(self) -> None:
+        """Motors off and steering centred. Never raises."""
+        with self._lock:
+            if self._closed:
+                return
+            self._stop_hardware()
+            self._state = DriveState(0.0, 0.0, self.clock.now(), self._state.fault)
+
+    @property
+    def state(self) -> DriveState:
+        return self._state
+
+    def close(self) -> None:
+        with self._lock:
+            if self._closed:
+                return
+            self.stop()
+            self._closed = True
+            for release in (*self._on_close, self.hw.release):
+                try:
+                    release()
+                except Exception as exc:
+                    log.debug("release on close failed: %s", exc)
+
+    def __enter__(self) -> PiCarDrive:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class PiCarMount:
+    """The pan/tilt head (:class:`hardware.interfaces.CameraMount`); a fault stops the car."""
+
+    def __init__(self, hw: PiCarHardware, on_fault: Callable[[], None]) -> None:
+        self.config = hw.config
+        self.guard = hw.guard
+        self.pan_servo = hw.pan
+        self.tilt_servo = hw.tilt
+        self._on_fault = on_fault
+
+    def set_pan_tilt(self, pan: float, tilt: float) -> None:
+        if not (math.isfinite(pan) and math.isfinite(tilt)):
+            raise ValueError(f"pan and tilt must be finite, not ({pan!r}, {tilt!r})")
+        pan_deg = mount_to_servo_deg(pan, self.config.pan)
+        tilt_deg = mount_to_servo_deg(tilt, self.config.tilt)
+
+        def act() -> None:
+            self.pan_servo.write(pan_deg)
+            self.tilt_servo.write(tilt_deg)
+
+        try:
+            self.guard.run(act)
+        except DriveFault as exc:
+            self._on_fault()
+            raise DriveFault(f"{exc} (moving the camera){STOPPED}") from exc
+
+    def rewrite(self) -> None:
+        """Write the last angles again (after the chip was re-initialised); no retries here."""
+        for servo in (self.pan_servo, self.tilt_servo):
+            if servo.angle is not None:
+                servo.write(servo.angle)
+
+    @property
+    def pan(self) -> float:
+        a = self.pan_servo.angle
+        return 0.0 if a is None else servo_deg_to_mount(a, self.config.pan)
+
+    @property
+    def tilt(self) -> float:
+        a = self.tilt_servo.angle
+        return 0.0 if a is None else servo_deg_to_mount(a, self.config.tilt)
+
+
 # -- exit paths --------------------------------------------------------------------------------
 def install_stop_handlers(
     stop: Callable[[], None], signals: Sequence[int] = (signal.SIGINT, signal.SIGTERM)
@@ -452,36 +445,11 @@ def make_picar(
     Everything is injectable so the tests run it against the fakes."""
     config = config or CarConfig()
     clock = clock or SystemClock()
-    own_bus = bus is None
-    bus = bus if bus is not None else SMBusI2C(config.i2c.bus)
-    pwm = PCA9685(
-        bus,
-        config.i2c.address,
-        frequency_hz=config.pwm.frequency_hz,
-        oscillator_hz=config.pwm.oscillator_hz,
-        software_reset=config.i2c.software_reset,
-        sleep=sleep,
-    )
-    guard = I2CGuard(
-        pwm,
-        config.i2c.retries,
-        config.i2c.retry_delay_s,
-        config.i2c.bus if own_bus else None,
-        sleep,
-    )
+    hw = open_hardware(config, bus=bus, pins=pins, sleep=sleep)
+    drive = PiCarDrive(hw, clock)
     try:
-        guard.run(pwm.init)
-    except BaseException:
-        with contextlib.suppress(Exception):
-            bus.close()
-        raise
-    if pins is None:
-        pins = GpiodPins([config.motors.left_pin, config.motors.right_pin], config.gpio.chip)
-    drive = PiCarDrive(config, pwm, pins, guard, clock, on_close=[bus.close])
-    try:
-        drive.stop()
-        mount = PiCarMount(config, pwm, guard, on_fault=drive.stop)
-        guard.on_reinit.append(mount.rewrite)
+        mount = PiCarMount(hw, on_fault=drive.stop)
+        hw.guard.on_reinit.append(mount.rewrite)
         mount.set_pan_tilt(0.0, 0.0)
         if camera is None:
             c = config.camera

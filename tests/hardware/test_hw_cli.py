@@ -229,3 +229,22 @@ def test_bad_answers_are_asked_again() -> None:
     assert lines.count("  a positive number, please") == 2
     assert cfg.speed.mps_per_unit == pytest.approx(K)
     assert cfg.camera_mount.z == CarConfig().camera_mount.z
+
+
+def test_battery_dying_during_the_check_is_reported_and_stops(bus, pins, clock) -> None:
+    calls = []
+
+    def sleep(dt: float) -> None:
+        clock.sleep(dt)
+        calls.append(dt)
+        if len(calls) == 4:  # during the steering wiggle
+            bus.power_off()
+
+    lines: list[str] = []
+    code = run_hw_check(
+        CarConfig(), bus=bus, pins=pins, say=lines.append, sleep=sleep, confirm=lambda q: True
+    )
+    assert code == 1
+    fail = [line for line in lines if line.startswith("FAIL")]
+    assert len(fail) == 1 and "I2C error 121" in fail[0] and "flat battery" in fail[0]
+    assert not any("motor" in line for line in lines)  # it stopped at the failure

@@ -275,3 +275,14 @@ def test_other_errnos_get_their_own_hint(bus, pins, clock) -> None:
         car.drive.apply(0.1, 0.0)
     assert_stopped(bus)
     car.close()
+
+
+def test_keyboard_interrupt_mid_step_stops_and_propagates(bus, pins, clock) -> None:
+    car = open_car(bus, pins, clock)
+    car.drive.apply(0.2, 0.0)
+    pins.fail_with = KeyboardInterrupt()
+    with pytest.raises(KeyboardInterrupt):
+        car.drive.apply(-0.2, 0.0)
+    assert_stopped(bus)
+    pins.fail_with = None
+    car.close()
