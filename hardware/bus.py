@@ -48,7 +48,7 @@ class SMBusI2C:
     def __init__(self, bus_number: int = 1) -> None:
         self.bus_number = bus_number
         self._bus = None
-        self._lock = threading.Lock()
+        self._lock = threading.RLock()  # re-entrant: a signal handler may stop the car
 
     @property
     def path(self) -> str:

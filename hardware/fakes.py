@@ -109,7 +109,7 @@ class FakePCA9685Bus:
 
     def __post_init__(self) -> None:
         self.regs = bytearray(256)
-        self._lock = threading.Lock()
+        self._lock = threading.RLock()  # like SMBusI2C: signal handlers re-enter
         self._fail_next: list[int] = []
         self._powered = True
         self._restart_pending = False

@@ -159,13 +159,22 @@ class PiCarHardware:
     pan: Servo
     tilt: Servo
 
-    def stop(self) -> None:
-        """Motors off, steering centred. Never raises."""
-        for action in (self.motors.stop, self.steering.centre):
-            try:
-                self.guard.run(action)
-            except Exception as exc:
-                log.error("stop failed: %s", exc)
+    def stop(self) -> bool:
+        """Motors off, steering centred; True when both got through. Never raises."""
+        ok = True
+        try:
+            self.guard.run(self.motors.stop)
+        except Exception as exc:
+            ok = False
+            log.error("could not stop the motors: %s", exc)
+            with contextlib.suppress(Exception):
+                self.pwm.all_off()  # last resort: every channel full-off in one transaction
+        try:
+            self.guard.run(self.steering.centre)
+        except Exception as exc:
+            ok = False
+            log.error("could not centre the steering: %s", exc)
+        return ok
 
     def release(self) -> None:
         """Release the GPIO lines and the bus (no stop)."""
@@ -261,6 +270,7 @@ class PiCarDrive:
         self.clock = clock
         self._state = DriveState()
         self._closed = False
+        self._halted: str | None = None
         self._on_close = list(on_close)
         self._lock = threading.RLock()
 
@@ -275,6 +285,8 @@ class PiCarDrive:
         with self._lock:
             if self._closed:
                 raise DriveFault("the drive is closed; open the car again")
+            if self._halted:
+                raise DriveFault(f"the drive was halted by {self._halted}; the motors are off")
             speed, steering = self.clamp(float(speed), float(steering))
             units = speed_to_units(speed, self.config.speed)
             servo_deg = steering_to_servo_deg(steering, self.config.steering)
@@ -294,28 +306,26 @@ class PiCarDrive:
                 self._state = DriveState(0.0, 0.0, self.clock.now(), message)
                 cause = exc.__cause__ if isinstance(exc, DriveFault) and exc.__cause__ else exc
                 raise DriveFault(message) from cause
-            applied_steer = servo_deg_to_steering(self.steering.angle or 0.0, self.config.steering)
+            if self._halted:  # a signal handler ran while the command was being written
+                self._stop_hardware()
+                raise DriveFault(f"the drive was halted by {self._halted}; the motors are off")
+            angle = self.steering.angle
+            applied_steer = (
+                0.0 if angle is None else servo_deg_to_steering(angle, self.config.steering)
+            )
             self._state = DriveState(
                 units_to_speed(units, self.config.speed), applied_steer, self.clock.now(), None
             )
             return self._state
 
     def _stop_hardware(self) -> bool:
-        """Motors off, steering centred; True when both worked. Never raises."""
-        ok = True
-        try:
-            self.guard.run(self.motors.stop)
-        except Exception as exc:
-            ok = False
-            log.error("could not stop the motors: %s", exc)
-            with contextlib.suppress(Exception):
-                self.pwm.all_off()  # last resort: every channel full-off in one transaction
-        try:
-            self.guard.run(self.steering.centre)
-        except Exception as exc:
-            ok = False
-            log.error("could not centre the steering: %s", exc)
-        return ok
+        return self.hw.stop()
+
+    def halt(self, reason: str = "a stop signal") -> None:
+        """Stop and refuse every later command (for signal handlers: once SIGINT/SIGTERM has
+        arrived the car must not drive again, even if the program carries on for a while)."""
+        self._halted = reason
+        self.stop()
 
     def stop(self) -> None:
         """Motors off and steering centred. Never raises."""
@@ -429,6 +439,14 @@ def install_stop_handlers(
     return uninstall
 
 
+def install_car_stop_handlers(car: Car) -> Callable[[], None]:
+    """:func:`install_stop_handlers` for a car: halts the drive (so it refuses later commands)
+    where it can, else stops it. Returns the function that puts the old handlers back."""
+    drive: Any = car.drive
+    halt = getattr(drive, "halt", None)
+    return install_stop_handlers(halt if callable(halt) else drive.stop)
+
+
 def make_picar(
     config: CarConfig | None = None,
     *,
@@ -481,7 +499,7 @@ def picar_session(config: CarConfig | None = None, **inject: Any) -> Iterator[Ca
     """``with picar_session(cfg) as car:`` - stop handlers installed, the car closed (motors
     off, steering centred, camera released) however the block ends."""
     car = make_picar(config, **inject)
-    uninstall = install_stop_handlers(car.drive.stop)
+    uninstall = install_car_stop_handlers(car)
     try:
         yield car
     finally:

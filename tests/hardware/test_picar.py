@@ -17,7 +17,13 @@ import pytest
 from hardware.config import CarConfig
 from hardware.fakes import FakePCA9685Bus, NullCamera
 from hardware.interfaces import Camera, CameraMount, Drive, DriveFault
-from hardware.picar import install_stop_handlers, make_picar, picar_session, probe_picar
+from hardware.picar import (
+    install_car_stop_handlers,
+    install_stop_handlers,
+    make_picar,
+    picar_session,
+    probe_picar,
+)
 from hardware.pins import FakePins
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -197,7 +203,7 @@ CHILD = r"""
 import atexit, json, sys, time
 from hardware.config import CarConfig
 from hardware.fakes import FakeClock, FakePCA9685Bus, NullCamera
-from hardware.picar import install_stop_handlers, make_picar
+from hardware.picar import install_car_stop_handlers, make_picar
 from hardware.pins import FakePins
 
 clock = FakeClock()
@@ -208,7 +214,7 @@ atexit.register(lambda: print(json.dumps([bus.duty(4), bus.duty(5), bus.pulse_us
 car = make_picar(CarConfig(), bus=bus, pins=pins, camera=NullCamera(), clock=clock,
                  sleep=clock.sleep)
 if sys.argv[1] == "signal":
-    install_stop_handlers(car.drive.stop)
+    install_car_stop_handlers(car)
 car.drive.apply(0.3, 0.5)
 print("driving", flush=True)
 if sys.argv[1] == "signal":
@@ -286,3 +292,31 @@ def test_keyboard_interrupt_mid_step_stops_and_propagates(bus, pins, clock) -> N
     assert_stopped(bus)
     pins.fail_with = None
     car.close()
+
+
+def test_signal_landing_mid_command_leaves_the_car_stopped(bus, pins, clock) -> None:
+    car = open_car(bus, pins, clock)
+    seen = []
+    old = signal.signal(signal.SIGTERM, lambda signum, frame: seen.append(signum))
+    uninstall = install_car_stop_handlers(car)  # chains to the program's handler, which returns
+    try:
+        original = pins.set
+
+        def set_then_signal(line: int, value: bool) -> None:
+            original(line, value)
+            if line == 27:  # between the right motor's direction pin and its PWM write
+                signal.getsignal(signal.SIGTERM)(signal.SIGTERM, None)
+
+        pins.set = set_then_signal  # type: ignore[method-assign]
+        with pytest.raises(DriveFault, match="halted"):
+            car.drive.apply(0.3, 0.2)
+        assert seen == [signal.SIGTERM]
+        assert_stopped(bus)
+        pins.set = original  # type: ignore[method-assign]
+        with pytest.raises(DriveFault, match="halted"):
+            car.drive.apply(0.1, 0.0)  # it stays halted
+        assert_stopped(bus)
+    finally:
+        uninstall()
+        signal.signal(signal.SIGTERM, old)
+        car.close()
