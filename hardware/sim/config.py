@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
+from typing import Any
 
 from vision.mounting import CameraMounting
 
@@ -120,3 +122,33 @@ class SimConfig:
         return dataclasses.replace(
             self.noiseless(), speed_time_constant=0.0, steering_rate=math.inf
         )
+
+    @classmethod
+    def from_mapping(cls, data: Mapping[str, Any], where: str = "sim") -> SimConfig:
+        """From a config-file table (e.g. ``[car.sim]``): keys are the field names, ``mounting``
+        a table of ``x, y, z, lens_offset``. Unknown keys and bad values raise ``ValueError``
+        naming the key (``sim.steering_noise: ...``)."""
+        if not isinstance(data, Mapping):
+            raise ValueError(f"{where}: must be a table of SimConfig settings")
+        names = {f.name for f in dataclasses.fields(cls)}
+        kwargs: dict[str, Any] = {}
+        for key, value in data.items():
+            if key not in names:
+                raise ValueError(f"{where}.{key}: unknown key (known: {', '.join(sorted(names))})")
+            if key == "mounting":
+                if not isinstance(value, Mapping):
+                    raise ValueError(f"{where}.mounting: must be a table of x, y, z, lens_offset")
+                m_names = {f.name for f in dataclasses.fields(CameraMounting)}
+                bad = sorted(set(value) - m_names)
+                if bad:
+                    raise ValueError(f"{where}.mounting.{bad[0]}: unknown key")
+                value = CameraMounting(**{k: float(v) for k, v in value.items()})
+            kwargs[key] = value
+        try:
+            return cls(**kwargs)
+        except (TypeError, ValueError) as e:
+            msg = str(e)
+            for key in kwargs:
+                if f"SimConfig.{key} " in msg:
+                    raise ValueError(f"{where}.{key}: {msg}") from None
+            raise ValueError(f"{where}: {msg}") from None

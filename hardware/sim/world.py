@@ -128,6 +128,17 @@ class World:
     name: str = ""
 
     def __post_init__(self) -> None:
+        if len(self.bounds) != 4:
+            raise WorldFileError("bounds", f"must be (xmin, ymin, xmax, ymax), got {self.bounds}")
+        object.__setattr__(self, "bounds", tuple(float(b) for b in self.bounds))
+        object.__setattr__(self, "start", tuple(float(v) for v in self.start))
+        obstacles = []
+        for k, poly in enumerate(self.obstacles):
+            try:
+                obstacles.append(np.asarray(poly, dtype=float))
+            except (TypeError, ValueError):
+                raise WorldFileError(f"obstacles[{k}]", "must be [x, y] vertices") from None
+        object.__setattr__(self, "obstacles", obstacles)
         validate_world(self)
 
     def landmark(self, tag_id: int) -> WorldLandmark:

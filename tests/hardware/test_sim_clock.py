@@ -88,3 +88,26 @@ def test_fast_sim_car_loop_of_many_steps() -> None:
     assert car.clock.now() == 200.0
     assert car.truth.distance == pytest.approx(200.0 * 0.2 * 1.03, rel=0.02)
     assert car.drive.state.fault is None  # the circle stays clear of the stands
+
+
+def test_realtime_car_follows_the_wall_clock() -> None:
+    car = make_sim_car(
+        default_world(), SimConfig(render_frames=False).ideal(), realtime=True, seed=0
+    )
+
+    async def main() -> None:
+        car.drive.apply(0.2, 0.0)
+        t0 = car.clock.now()
+        await car.clock.sleep_until(t0 + 0.15)
+
+    asyncio.run(main())
+    now = car.clock.now()
+    frames = car.camera.frames_since(0.0)
+    assert len(frames) >= 5  # 40 fps over at least 0.15 s
+    assert all(f.stamp <= now for f in frames)
+    assert [f.stamp for f in frames] == sorted(f.stamp for f in frames)
+    pose = car.truth.true_pose()
+    # the car has driven at 0.2 m/s for at least 0.15 s of wall time (straight ahead, +x)
+    assert pose[0] >= 0.2 * 0.14 and abs(pose[1] + 0.8) < 1e-9
+    with pytest.raises(ValueError, match="future"):
+        car.truth.pose_at(car.clock.now() + 10.0)

@@ -221,3 +221,17 @@ def test_bad_config_names_the_field() -> None:
         SimConfig(max_steering=2.0)
     with pytest.raises(ValueError, match="SimConfig.camera_buffer"):
         SimConfig(camera_buffer=0)
+
+
+def test_config_from_a_table_names_bad_keys() -> None:
+    cfg = SimConfig.from_mapping(
+        {"steering_noise": 0.0, "mounting": {"x": 0.08, "z": 0.1}, "camera_fps": 30}
+    )
+    assert cfg.steering_noise == 0.0 and cfg.camera_fps == 30
+    assert cfg.mounting.x == 0.08 and cfg.mounting.z == 0.1 and cfg.mounting.lens_offset == 0.02
+    with pytest.raises(ValueError, match=r"^sim\.colour: unknown key"):
+        SimConfig.from_mapping({"colour": 1})
+    with pytest.raises(ValueError, match=r"^sim\.mounting\.roll: unknown key"):
+        SimConfig.from_mapping({"mounting": {"roll": 1.0}})
+    with pytest.raises(ValueError, match=r"^sim\.max_speed: "):
+        SimConfig.from_mapping({"max_speed": -1.0})
