@@ -44,6 +44,9 @@ def opencv_capture_factory(
 ) -> CaptureFactory:
     """Opens ``device`` with OpenCV (V4L2 on Linux), asking for the resolution and rate."""
 
+    if isinstance(device, str) and device.strip().isdigit():
+        device = int(device)  # "0" means the first camera, not a file called 0
+
     def open_device() -> CaptureDevice:
         import cv2
 

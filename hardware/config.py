@@ -11,76 +11,8 @@ A file may leave out any key or section. A bad file is refused with a :class:`Co
 naming the key and saying what to do: an unknown key, a wrong type, a value out of range, a
 channel or pin used twice, a steering limit beyond what the servo can reach.
 
-Example (every key, with its default)::
-
-    [i2c]
-    bus = 1                 # /dev/i2c-1
-    address = 0x40          # the PCA9685
-    software_reset = true   # general-call reset (also resets other PCA9685s on the bus)
-    retries = 3             # extra attempts after an I2C error before the drive faults
-    retry_delay_s = 0.02
-
-    [pwm]
-    frequency_hz = 60.0     # the vendor's frequency (prescale 101, 59.84 Hz)
-    oscillator_hz = 25000000.0
-
-    [gpio]
-    chip = "gpiochip0"      # "gpiochip4" on a Pi 5 with a kernel older than 6.6.45
-
-    [steering]              # servo angles in degrees; 90 = straight
-    channel = 0
-    min_deg = 45.0
-    max_deg = 135.0
-    centre_deg = 90.0
-    offset_deg = 0.0        # calibration trim, added to the commanded angle
-    positive_is_higher = false  # left (positive steering) = lower servo angle, as the vendor's
-    wheel_per_servo = 1.0   # front-wheel degrees per servo degree (DEFAULT, calibrate)
-    max_angle_rad = 0.6     # steering limit (front-wheel angle)
-
-    [pan]                   # pan left positive: higher servo angle (vendor's turn_left)
-    channel = 1
-    min_deg = 0.0
-    max_deg = 180.0
-    centre_deg = 90.0
-    offset_deg = 0.0
-    positive_is_higher = true
-
-    [tilt]                  # tilt up positive: higher servo angle (vendor's turn_up)
-    channel = 2
-    ...
-
-    [motors]
-    left_channel = 4
-    right_channel = 5
-    left_pin = 17           # BCM
-    right_pin = 27
-    left_forward_high = true   # the vendor's forward_A
-    right_forward_high = true  # the vendor's forward_B
-
-    [speed]                 # v = mps_per_unit * (units - dead_band_units) above the dead band
-    mps_per_unit = 0.005    # DEFAULT (200 rpm gear motors, ~66 mm wheels, loaded): calibrate
-    dead_band_units = 10.0  # DEFAULT: below this the motors do not turn
-    max_mps = 0.3           # speed limit
-
-    [geometry]
-    wheelbase_m = 0.14      # DEFAULT: rear axle to front axle
-    radius_m = 0.15         # DEFAULT: a circle around base_link that holds the car
-
-    [camera_mount]          # vision.mounting.CameraMounting, metres (DEFAULTS)
-    x = 0.10
-    y = 0.0
-    z = 0.12
-    lens_offset = 0.02
-
-    [camera]
-    device = 0              # index or path ("/dev/video0")
-    width = 640
-    height = 480
-    fps = 15.0
-    buffer_frames = 8
-    stale_after_s = 1.0
-    reconnect_delay_s = 1.0
-    calibration_file = ""   # camera intrinsics (vision.camera.CameraModel file); "" = default
+Every key with its default and a comment: ``hardware/car.example.toml`` (a test keeps it
+equal to :class:`CarConfig`'s defaults).
 """
 
 from __future__ import annotations

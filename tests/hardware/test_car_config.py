@@ -10,6 +10,7 @@ from hardware.config import (
     CarConfig,
     ConfigError,
     config_from_dict,
+    config_to_dict,
     dumps_config,
     load_car_config,
     load_config,
@@ -119,3 +120,13 @@ def test_default_path_from_the_environment(tmp_path, monkeypatch) -> None:
 def test_dumps_is_valid_toml_and_complete() -> None:
     data = tomllib.loads(dumps_config(CarConfig(), header="a\nb"))
     assert config_from_dict(data) == CarConfig()
+
+
+def test_the_example_file_lists_every_key_with_its_default() -> None:
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[2] / "hardware" / "car.example.toml"
+    data = tomllib.loads(path.read_text())
+    expected = {name: set(table) for name, table in config_to_dict(CarConfig()).items()}
+    assert {name: set(table) for name, table in data.items()} == expected
+    assert load_config(path) == CarConfig()
