@@ -196,8 +196,9 @@ def open_hardware(
     pins: OutputPins | None = None,
     sleep: Callable[[float], None] = time.sleep,
 ) -> PiCarHardware:
-    """Init the PCA9685 (with retries; DriveFault with a diagnosis if it never answers), open
-    the direction pins, stop the motors and centre the servos."""
+    """Init the PCA9685 (with retries; DriveFault with a diagnosis if it never answers), stop
+    the motors, centre the servos and open the direction pins (PinsUnavailableError says what
+    is missing)."""
     own_bus = bus is None
     bus = bus if bus is not None else SMBusI2C(config.i2c.bus)
     pwm = PCA9685(
@@ -243,6 +244,9 @@ def open_hardware(
     try:
         for action in (hw.motors.stop, hw.steering.centre, hw.pan.centre, hw.tilt.centre):
             guard.run(action)
+        # drive the direction lines now, so a GPIO problem shows at start-up, not mid-drive
+        pins.set(m.left_pin, m.left_forward_high)
+        pins.set(m.right_pin, m.right_forward_high)
     except BaseException:
         hw.close()
         raise

@@ -24,7 +24,7 @@ from hardware.picar import (
     picar_session,
     probe_picar,
 )
-from hardware.pins import FakePins
+from hardware.pins import FakePins, PinsUnavailableError
 
 ROOT = Path(__file__).resolve().parents[2]
 TICK = 102 / 25e6 * 1e6  # us at 60 Hz
@@ -272,6 +272,15 @@ def test_make_picar_without_a_chip_says_what_to_check(clock) -> None:
     with pytest.raises(DriveFault, match="I2C error 121.*flat battery"):
         open_car(bus, FakePins([17, 27]), clock)
     assert bus.closed
+
+
+def test_missing_gpio_fails_at_start_up_with_the_motors_off(bus, clock) -> None:
+    pins = FakePins([17, 27])
+    pins.fail_with = PinsUnavailableError("the gpiod package is missing")
+    with pytest.raises(PinsUnavailableError, match="gpiod"):
+        open_car(bus, pins, clock)
+    assert bus.duty(LEFT) == bus.duty(RIGHT) == 0.0
+    assert bus.closed and pins.closed
 
 
 def test_other_errnos_get_their_own_hint(bus, pins, clock) -> None:
