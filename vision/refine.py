@@ -98,25 +98,22 @@ def _apply_h(H: FloatArray, uv: FloatArray) -> FloatArray:
     return p[..., :2] / p[..., 2:3]
 
 
-def _fit_line(pts: FloatArray) -> tuple[float, float, float] | None:
-    """Total-least-squares line ``a x + b y = c`` (unit (a, b)) through points (N, 2)."""
-    if pts.shape[0] < 2:
-        return None
-    mx, my = float(pts[:, 0].mean()), float(pts[:, 1].mean())
-    dx, dy = pts[:, 0] - mx, pts[:, 1] - my
-    sxx, syy, sxy = float(dx @ dx), float(dy @ dy), float(dx @ dy)
-    theta = 0.5 * math.atan2(2.0 * sxy, sxx - syy)  # direction of the largest spread
-    a, b = -math.sin(theta), math.cos(theta)
+def _fit_lines(
+    x: FloatArray, y: FloatArray, w: NDArray[np.bool_]
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Total-least-squares lines ``a x + b y = c`` (unit (a, b)), one per row of (E, S) points
+    with the points where ``w`` is True."""
+    wf = w.astype(np.float64)
+    sw = wf.sum(axis=1)
+    mx = (wf * x).sum(axis=1) / sw
+    my = (wf * y).sum(axis=1) / sw
+    dx, dy = x - mx[:, None], y - my[:, None]
+    sxx = (wf * dx * dx).sum(axis=1)
+    syy = (wf * dy * dy).sum(axis=1)
+    sxy = (wf * dx * dy).sum(axis=1)
+    theta = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)  # direction of the largest spread
+    a, b = -np.sin(theta), np.cos(theta)
     return a, b, a * mx + b * my
-
-
-def _intersect(
-    l1: tuple[float, float, float], l2: tuple[float, float, float]
-) -> tuple[float, float] | None:
-    det = l1[0] * l2[1] - l1[1] * l2[0]
-    if abs(det) < 1e-9:
-        return None
-    return (l1[2] * l2[1] - l1[1] * l2[2]) / det, (l1[0] * l2[2] - l1[2] * l2[0]) / det
 
 
 @dataclass(frozen=True)
@@ -204,45 +201,51 @@ def refine_corners(
     normals = orient * np.stack([d[:, 1], -d[:, 0]], axis=1) / side[:, None]
     base_all = _apply_h(H, lay.uv)  # (4S, 2)
     normal_all = normals[lay.edge]
-    prof_u = base_all[:, None, :] + t[None, :, None] * normal_all[:, None, :]  # (4S, T, 2)
+    prof_x = base_all[:, 0:1] + t[None, :] * normal_all[:, 0:1]  # (4S, T)
+    prof_y = base_all[:, 1:2] + t[None, :] * normal_all[:, 1:2]
 
-    # Dark level: finder-pattern centres; light level: the quiet zone just past the window.
-    centres = _apply_h(H, lay.centres)
-    row_u = _apply_h(H, lay.row)
+    # Dark level: finder-pattern centres; light level: the quiet zone just past the window;
+    # and the outer module row (module centres half a module in), to classify edge samples.
     quiet = base_all + (0.4 * module_px + half) * normal_all
-    probe_u = np.concatenate([prof_u.reshape(-1, 2), centres, row_u, quiet])
-    probe = lens.distort(probe_u)
-    if not np.all(np.isfinite(probe)):
+    extra_u = np.concatenate([_apply_h(H, lay.centres), _apply_h(H, lay.row), quiet])
+    if lens.camera is None:
+        px_d, py_d, extra = prof_x, prof_y, extra_u
+    else:
+        d_all = lens.distort(
+            np.concatenate([np.stack([prof_x.ravel(), prof_y.ravel()], axis=1), extra_u])
+        )
+        n_p = prof_x.size
+        px_d = d_all[:n_p, 0].reshape(prof_x.shape)
+        py_d = d_all[:n_p, 1].reshape(prof_x.shape)
+        extra = d_all[n_p:]
+    if not (np.isfinite(px_d).all() and np.isfinite(py_d).all() and np.isfinite(extra).all()):
         return fallback
     # sample from a float copy of just the region the probes cover
     h_img, w_img = gray.shape
-    x0 = max(int(probe[:, 0].min()) - 1, 0)
-    y0 = max(int(probe[:, 1].min()) - 1, 0)
-    x1 = min(int(probe[:, 0].max()) + 3, w_img)
-    y1 = min(int(probe[:, 1].max()) + 3, h_img)
+    x0 = max(int(min(px_d.min(), extra[:, 0].min())) - 1, 0)
+    y0 = max(int(min(py_d.min(), extra[:, 1].min())) - 1, 0)
+    x1 = min(int(max(px_d.max(), extra[:, 0].max())) + 3, w_img)
+    y1 = min(int(max(py_d.max(), extra[:, 1].max())) + 3, h_img)
     if not (x1 > x0 + 1 and y1 > y0 + 1):
         return fallback
     img = gray[y0:y1, x0:x1].astype(np.float32)
-    probe = (probe - np.array([x0, y0])).astype(np.float32)
-    vals = cv2.remap(
+    remap = dict(interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0)
+    prof = cv2.remap(img, (px_d - x0).astype(np.float32), (py_d - y0).astype(np.float32), **remap)
+    ev = cv2.remap(
         img,
-        probe[:, 0:1],
-        probe[:, 1:2],
-        interpolation=cv2.INTER_LINEAR,
-        borderMode=cv2.BORDER_CONSTANT,
-        borderValue=-1.0,
-    ).reshape(-1)
-    n_prof = prof_u.shape[0] * prof_u.shape[1]
-    n_row = row_u.shape[0]
-    prof = vals[:n_prof].reshape(prof_u.shape[0], prof_u.shape[1])
-    dark_v = vals[n_prof : n_prof + 3]
-    row_v = vals[n_prof + 3 : n_prof + 3 + n_row].reshape(4, n)
-    light_v = vals[n_prof + 3 + n_row :]
-    light_v = light_v[light_v >= 0]
-    if np.any(dark_v < 0) or light_v.size < 4:
+        (extra[:, 0:1] - x0).astype(np.float32),
+        (extra[:, 1:2] - y0).astype(np.float32),
+        **remap,
+    ).ravel()
+    n_row = lay.row.shape[0]
+    dark_v = ev[:3]
+    row_v = ev[3 : 3 + n_row].reshape(4, n)
+    light_v = ev[3 + n_row :]
+    light_v = np.sort(light_v[light_v >= 0])
+    if (dark_v < 0).any() or light_v.size < 4:
         return fallback
-    dark = float(np.median(dark_v))
-    light = float(np.median(light_v))
+    dark = float(sorted(dark_v.tolist())[1])
+    light = float(light_v[light_v.size // 2])
     if light - dark < 20.0:
         return fallback
     thr = 0.5 * (dark + light)
@@ -253,55 +256,46 @@ def refine_corners(
     last = T - 1 - np.argmax(below[:, ::-1], axis=1)
     # Clean samples: the outer module and both its neighbours along the edge are dark (so blur
     # along the edge does not move the crossing); beyond an edge's ends lies the quiet zone.
-    dark_row = np.pad(row_v < thr, ((0, 0), (1, 1)), constant_values=False)
+    dark_row = np.zeros((4, n + 2), dtype=bool)
+    dark_row[:, 1:-1] = row_v < thr
     clean = dark_row[lay.edge, lay.mod] & dark_row[lay.edge, lay.mod + 1]
     clean &= dark_row[lay.edge, lay.mod + 2]
-    has = below.any(axis=1) & (last < T - 1) & np.all(prof >= 0, axis=1) & clean
+    has = below.any(axis=1) & (last < T - 1) & (prof.min(axis=1) >= 0) & clean
     rows = np.arange(prof.shape[0])
     j = np.clip(last, 0, T - 2)
     i0, i1 = prof[rows, j], prof[rows, j + 1]
     frac = np.clip((thr - i0) / np.maximum(i1 - i0, 1e-6), 0.0, 1.0)
     t_edge = t[j] + frac * step_px
-    pts_all = base_all + t_edge[:, None] * normal_all
-
     S = lay.s.size
-    tol = max(0.4 * module_px, 0.5)
-    lines = []
-    rss, count = 0.0, 0
-    for e in range(4):
-        sl = slice(e * S, (e + 1) * S)
-        ok = has[sl]
-        pts = pts_all[sl]
-        seed = ok & lay.sure[sl]
-        if seed.sum() < 3:
-            return fallback
-        line = _fit_line(pts[seed])
-        if line is None:
-            return fallback
-        use = seed
-        for _ in range(2):
-            res = np.abs(pts[:, 0] * line[0] + pts[:, 1] * line[1] - line[2])
-            use = ok & (res < tol)
-            if use.sum() < 3:
-                return fallback
-            fitted = _fit_line(pts[use])
-            if fitted is None:
-                return fallback
-            line = fitted
-        res = pts[use, 0] * line[0] + pts[use, 1] * line[1] - line[2]
-        rss += float(res @ res)
-        count += int(use.sum())
-        lines.append(line)
+    ex = (base_all[:, 0] + t_edge * normal_all[:, 0]).reshape(4, S)
+    ey = (base_all[:, 1] + t_edge * normal_all[:, 1]).reshape(4, S)
+    ok = has.reshape(4, S)
 
-    out_u = np.empty((4, 2))
-    # corner k is where edge (k-1) meets edge k
-    for k in range(4):
-        p = _intersect(lines[(k - 1) % 4], lines[k])
-        if p is None:
+    # Robust line per edge (all four at once): seed on the finder stretches, then take in the
+    # points near the line (a light outer module puts its crossing a module inside).
+    tol = max(0.4 * module_px, 0.5)
+    use = ok & lay.sure.reshape(4, S)
+    for _ in range(3):
+        if (use.sum(axis=1) < 3).any():
             return fallback
-        out_u[k] = p
+        la, lb, lc = _fit_lines(ex, ey, use)
+        res = np.abs(la[:, None] * ex + lb[:, None] * ey - lc[:, None])
+        use = ok & (res < tol)
+    if (use.sum(axis=1) < 3).any():
+        return fallback
+    la, lb, lc = _fit_lines(ex, ey, use)
+    res = la[:, None] * ex + lb[:, None] * ey - lc[:, None]
+    count = int(use.sum())
+    rss = float((res[use] ** 2).sum())
+
+    # corner k is where edge (k-1) meets edge k
+    pa, pb, pc = np.roll(la, 1), np.roll(lb, 1), np.roll(lc, 1)
+    det = pa * lb - pb * la
+    if (np.abs(det) < 1e-9).any():
+        return fallback
+    out_u = np.stack([(pc * lb - pb * lc) / det, (pa * lc - pc * la) / det], axis=1)
     move = np.hypot(*(out_u - rough_u).T)
-    if not np.all(np.isfinite(out_u)) or float(move.max()) > 1.5 * module_px + 1.0:
+    if not np.isfinite(out_u).all() or float(move.max()) > 1.5 * module_px + 1.0:
         return fallback
     out = lens.distort(out_u)
     return RefinedCorners(
