@@ -35,7 +35,7 @@ from hardware.config import (
 from hardware.interfaces import DriveFault
 from hardware.pca9685 import MODE1, PRE_SCALE
 from hardware.picar import PiCarHardware, i2c_fault_message, open_hardware
-from hardware.pins import OutputPins, PinsUnavailableError
+from hardware.pins import GpiodPins, OutputPins, PinsUnavailableError
 
 PCF8591_ADDRESS = 0x48
 Say = Callable[[str], None]
@@ -198,6 +198,9 @@ def run_hw_check(
     except PinsUnavailableError as exc:
         say(f"FAIL  GPIO: {exc}")
         return 1
+    m = cfg.motors
+    chip = "fake" if not isinstance(hw.pins, GpiodPins) else hw.pins.chip
+    say(f"ok    GPIO: direction lines BCM {m.left_pin} and {m.right_pin} on {chip}")
     failures = 0
     try:
         prescale = bus.read_byte_data(address, PRE_SCALE)

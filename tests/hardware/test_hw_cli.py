@@ -38,6 +38,7 @@ def test_hw_check_wiggles_every_servo_and_pulses_every_motor(bus, pins, clock) -
     assert code == 0, lines
     text = "\n".join(lines)
     assert "prescale 101 (59.84 Hz)" in text
+    assert "direction lines BCM 17 and 27" in text
     for name in ("steering servo (channel 0)", "pan servo (channel 1)", "tilt servo (channel 2)"):
         assert name in text
     assert "left motor (channel 4, BCM 17)" in text and "right motor (channel 5, BCM 27)" in text
