@@ -131,3 +131,21 @@ def test_close_releases_the_device(source, clock: FakeClock) -> None:
     source.shutdown()
     cam.close()
     assert device is not None and device.released
+
+
+def test_opencv_factory_on_a_missing_device_is_reported(clock: FakeClock) -> None:
+    from pathlib import Path
+
+    from hardware.capture import opencv_capture_factory
+
+    assert not Path("/dev/video99").exists()
+    cam = ThreadedCamera(
+        opencv_capture_factory("/dev/video99", 640, 480, 15.0), clock=clock, reconnect_delay_s=0.01
+    )
+    try:
+        assert cam.wait_for(lambda s: s.open_attempts >= 2, timeout=HANG)
+        status = cam.status()
+        assert not status.connected and "does not open" in status.last_error
+        assert cam.latest() is None and cam.staleness() == float("inf")
+    finally:
+        cam.close()
