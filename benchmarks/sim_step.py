@@ -15,12 +15,17 @@ import argparse
 import json
 import math
 import statistics
+import sys
 import time
+from pathlib import Path
 
-from hardware.sim.car import make_sim_car
-from hardware.sim.config import SimConfig
-from hardware.sim.direct_sensor import DirectSensor
-from hardware.sim.world import default_world
+# the project root first, so that benchmarks/vision.py does not shadow the vision package
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from hardware.sim.car import make_sim_car  # noqa: E402
+from hardware.sim.config import SimConfig  # noqa: E402
+from hardware.sim.direct_sensor import DirectSensor  # noqa: E402
+from hardware.sim.world import default_world  # noqa: E402
 
 
 def _steps(config: SimConfig, n: int, direct: bool = False) -> tuple[list[float], int]:
