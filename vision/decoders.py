@@ -96,7 +96,9 @@ class ZxingDecoder:
       first binarizer did not even locate).
     - ``roi_retry``: zxing reports codes it located but could not decode (``return_errors``); the
       region around each is upscaled by ``roi_scale`` (bicubic) and decoded again, with each
-      binarizer in turn. Corners found in the region are mapped back to the frame.
+      binarizer in turn; if that fails too (and ``rectify``), the located quad is warped to a
+      frontal square, which undoes the perspective of a strongly turned code. Corners found in
+      the region are mapped back to the frame.
 
     ``try_downscale`` / ``try_rotate`` / ``try_invert`` are zxing's own options.
     """
@@ -113,6 +115,7 @@ class ZxingDecoder:
         try_rotate: bool = True,
         try_invert: bool = False,
         all_passes: bool = False,
+        rectify: bool = True,
     ) -> None:
         import zxingcpp  # noqa: PLC0415 - optional back end
 
@@ -140,6 +143,7 @@ class ZxingDecoder:
         self._try_rotate = try_rotate
         self._try_invert = try_invert
         self._all_passes = all_passes
+        self._rectify = rectify
 
     def _read(self, img: NDArray[np.uint8], binarizer: Any, errors: bool) -> list[Any]:
         return self._zx.read_barcodes(
@@ -166,7 +170,14 @@ class ZxingDecoder:
             dtype=np.float64,
         )
 
-    def _retry_roi(
+    def _found(self, img: NDArray[np.uint8]) -> list[Any]:
+        for binarizer in self._binarizers:
+            found = [r for r in self._read(img, binarizer, errors=False) if r.valid]
+            if found:
+                return found
+        return []
+
+    def _retry_upscaled(
         self, gray: NDArray[np.uint8], corners: NDArray[np.float64]
     ) -> list[RawDetection]:
         h, w = gray.shape
@@ -178,17 +189,45 @@ class ZxingDecoder:
             return []
         s = self._roi_scale
         roi = cv2.resize(gray[y0:y1, x0:x1], None, fx=s, fy=s, interpolation=cv2.INTER_CUBIC)
-        for binarizer in self._binarizers:
-            found = [r for r in self._read(roi, binarizer, errors=False) if r.valid]
-            if found:
-                out = []
-                for r in found:
-                    # pixel centres: x_roi = (x + 0.5) * s - 0.5
-                    cr = (self._corners(r) + 0.5) / s - 0.5 + np.array([x0, y0])
-                    if _valid_corners(cr):
-                        out.append(RawDetection(r.text, cr, self.name))
-                return out
-        return []
+        out = []
+        for r in self._found(roi):
+            # pixel centres: x_roi = (x + 0.5) * s - 0.5
+            cr = (self._corners(r) + 0.5) / s - 0.5 + np.array([x0, y0])
+            if _valid_corners(cr):
+                out.append(RawDetection(r.text, cr, self.name))
+        return out
+
+    def _retry_rectified(
+        self, gray: NDArray[np.uint8], corners: NDArray[np.float64]
+    ) -> list[RawDetection]:
+        """Warp the located quad to a frontal square (perspective and scale undone), decode."""
+        side = float(np.max(np.linalg.norm(np.roll(corners, -1, axis=0) - corners, axis=1)))
+        L = float(np.clip(1.5 * side, 126.0, 320.0))
+        m = L * self._roi_margin / 2.0  # quiet margin around the square
+        size = int(round(L + 2 * m))
+        dst = np.array([[m, m], [m + L, m], [m + L, m + L], [m, m + L]]) - 0.5
+        try:
+            H = cv2.getPerspectiveTransform(corners.astype(np.float32), dst.astype(np.float32))
+            warped = cv2.warpPerspective(
+                gray, H, (size, size), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE
+            )
+            Hinv = np.linalg.inv(H)
+        except (cv2.error, np.linalg.LinAlgError):
+            return []
+        out = []
+        for r in self._found(warped):
+            cr = cv2.perspectiveTransform(self._corners(r).reshape(-1, 1, 2), Hinv).reshape(4, 2)
+            if _valid_corners(cr):
+                out.append(RawDetection(r.text, cr.astype(np.float64), self.name))
+        return out
+
+    def _retry_roi(
+        self, gray: NDArray[np.uint8], corners: NDArray[np.float64]
+    ) -> list[RawDetection]:
+        found = self._retry_upscaled(gray, corners)
+        if not found and self._rectify:
+            found = self._retry_rectified(gray, corners)
+        return found
 
     def decode(self, gray: NDArray[np.uint8]) -> list[RawDetection]:
         gray = as_gray(gray)
