@@ -126,7 +126,10 @@ class ThreadedCamera:
         if self._thread.is_alive() and self._thread is not threading.current_thread():
             self._thread.join(timeout=2.0)
             if self._thread.is_alive():
-                log.warning("camera thread still blocked in read(); leaving it (daemon)")
+                # never release a device another thread is reading: the reader releases it
+                # itself when read() returns
+                log.warning("camera thread still blocked in read(); it releases the device")
+                return
         self._release()
 
     # -- extras ----------------------------------------------------------------------------------
