@@ -230,3 +230,21 @@ def car_pose_from_tag(
     P = np.asarray(tag_position, dtype=float).reshape(-1)[:2]
     xy = P - rot2(theta) @ rb.tag_base[:2]
     return np.array([xy[0], xy[1], theta])
+
+
+def car_pose_from_observation(
+    range_m: float,
+    bearing_rad: float,
+    facing_rad: float,
+    sensor_offset: tuple[float, float],
+    tag_position: ArrayLike,
+    tag_facing_rad: float,
+) -> FloatArray:
+    """``car_pose_from_tag`` from a fused reading (``vision.observation.Observation`` fields):
+    the tag's base_link position is the sensor origin plus range along the bearing."""
+    ox, oy = sensor_offset
+    tag_base = np.array(
+        [ox + range_m * math.cos(bearing_rad), oy + range_m * math.sin(bearing_rad), 0.0]
+    )
+    rb = RangeBearing(range_m, bearing_rad, facing_rad, range_m, (ox, oy), tag_base)
+    return car_pose_from_tag(rb, tag_position, tag_facing_rad)

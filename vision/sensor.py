@@ -28,7 +28,7 @@ from vision.fusion import FusionConfig, fuse_readings
 from vision.mounting import CameraMounting
 from vision.observation import Observation
 from vision.payload import QR_MODULES, parse_payload
-from vision.pose import PoseError, range_bearing, solve_tag_pose
+from vision.pose import PoseError, car_pose_from_observation, range_bearing, solve_tag_pose
 from vision.refine import refine_corners
 from vision.registry import LandmarkRegistry
 
@@ -348,6 +348,31 @@ class LandmarkSensor:
             frames_given=len(frames),
             newest_stamp=usable[-1][0] if usable else None,
         )
+
+
+def pose_fixes(
+    observations: Sequence[Observation], registry: LandmarkRegistry
+) -> dict[int, NDArray[np.float64]]:
+    """The car's pose ``(x, y, theta)`` in the map from each observed *surveyed* tag alone.
+
+    Uses the fused range, bearing and facing (``vision.pose.car_pose_from_tag``); tags without a
+    surveyed position and facing, or observations without a facing, are skipped.
+    """
+    out: dict[int, NDArray[np.float64]] = {}
+    for obs in observations:
+        info = registry.get(obs.landmark_id)
+        if info is None or not info.surveyed or obs.facing_rad is None:
+            continue
+        assert info.position is not None and info.facing_rad is not None
+        out[obs.landmark_id] = car_pose_from_observation(
+            obs.range_m,
+            obs.bearing_rad,
+            obs.facing_rad,
+            obs.sensor_offset,
+            info.position,
+            info.facing_rad,
+        )
+    return out
 
 
 def _gray(image: NDArray[np.uint8]) -> NDArray[np.uint8]:

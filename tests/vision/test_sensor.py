@@ -175,3 +175,61 @@ def test_draw_detections_outlines_tags() -> None:
     assert draw_detections(np.zeros((10, 10), np.uint8), []).shape == (10, 10, 3)
     with pytest.raises(ValueError, match="uint8"):
         draw_detections(np.zeros((10, 10), np.float64), [])
+
+
+def test_planar_and_3d_range_with_a_high_tilted_camera() -> None:
+    """Camera 0.40 m up, tilted down; tag centre 0.10 m up at 1.2 m: the planar range is the
+    ground distance, the 3D range the slant one."""
+    mount = CameraMounting(x=0.10, y=0.0, z=0.40, lens_offset=0.02)
+    tilt = -0.15
+    R_bo, t_bo = mount.transform(0.0, tilt)
+    ox, oy = t_bo[0], t_bo[1]
+    tag = TagPlacement(3, ox + 1.2, oy + 0.1, 0.10, math.pi, 0.10)
+    frames = [
+        F(0.05 * i, render_frame(CAM, R_bo, t_bo, (tag,), np.random.default_rng(i), 0.6, 3.0).image)
+        for i in range(8)
+    ]
+    (obs,) = LandmarkSensor(CAM, mount).process(frames, 0.0, tilt).observations
+    planar = math.hypot(1.2, 0.1)
+    slant = math.sqrt(planar**2 + (t_bo[2] - 0.10) ** 2)
+    assert obs.sensor_offset == pytest.approx((ox, oy))
+    assert obs.range_m == pytest.approx(planar, rel=0.01)
+    assert obs.extras["range_3d_m"] == pytest.approx(slant, rel=0.01)
+    assert obs.extras["range_3d_m"] - obs.range_m > 0.03
+    assert obs.bearing_rad == pytest.approx(math.atan2(0.1, 1.2), abs=math.radians(0.3))
+
+
+def test_distorted_lens_end_to_end() -> None:
+    cam = CameraModel.from_params(560, 560, 322, 236, 640, 480, dist=(-0.32, 0.11, 0, 0, -0.015))
+    rng = np.random.default_rng(7)
+    for b in (0.0, 0.45):  # centre, and near the edge of the view where distortion is strong
+        sc = tag_scene(0.9, 0.3, rng, camera=cam, tag_id=4, bearing_rad=b)
+        step = LandmarkSensor(cam, MOUNT).process(frames_of(sc, 6, 1))
+        (obs,) = step.observations
+        assert obs.range_m == pytest.approx(0.9, rel=0.01)
+        assert obs.bearing_rad == pytest.approx(b, abs=math.radians(0.2))
+
+
+def test_pose_fix_from_a_surveyed_tag() -> None:
+    from vision.sensor import pose_fixes
+
+    mount = CameraMounting()
+    car = np.array([0.5, 0.2, 0.3])
+    c, s = math.cos(car[2]), math.sin(car[2])
+    R_mb = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+    R_bo, t_bo = mount.transform(0.0, 0.0)
+    R_mo, t_mo = R_mb @ R_bo, R_mb @ t_bo + [car[0], car[1], 0.0]
+    tag = TagPlacement(12, 1.6, 0.8, 0.12, math.pi + 0.5, 0.10)
+    frames = [
+        F(0.05 * i, render_frame(CAM, R_mo, t_mo, (tag,), np.random.default_rng(i), 0.6, 3.0).image)
+        for i in range(10)
+    ]
+    step = LandmarkSensor(CAM, mount).process(frames)
+    reg = LandmarkRegistry.from_infos(
+        [LandmarkInfo(12, 0.10, (tag.x, tag.y, tag.z), tag.facing), LandmarkInfo(13, 0.1)]
+    )
+    fixes = pose_fixes(step.observations, reg)
+    assert set(fixes) == {12}
+    fix = fixes[12]
+    assert math.hypot(*(fix[:2] - car[:2])) < 0.03  # a few cm at 1.2 m
+    assert abs(math.remainder(fix[2] - car[2], 2 * math.pi)) < math.radians(2.0)
