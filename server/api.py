@@ -1,0 +1,454 @@
+"""The REST API (FastAPI; OpenAPI docs at ``/docs``) and the dashboard's static files.
+
+Reading endpoints are open unless ``service.auth_read`` is set; acting endpoints need the bearer
+token (``Authorization: Bearer TOKEN``, or ``?token=TOKEN`` for links and <img> tags). Stop is
+always accepted - also in fault - and stops the motors at once. Bad input gets a 422 with a
+message a person understands; an impossible goal a 409 with the reason; nothing answers 500.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import math
+from collections.abc import AsyncIterator, Callable
+from pathlib import Path
+from typing import Annotated, Any
+
+import cv2
+import numpy as np
+from fastapi import APIRouter, Depends, FastAPI, Header, HTTPException, Query, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import FileResponse, JSONResponse, Response, StreamingResponse
+from fastapi.staticfiles import StaticFiles
+
+from navigation.path import NoPathError
+from navigation.path import Path as NavPath
+from server.auth import token_matches
+from server.figure import map_png, map_svg
+from server.loop import LoopFaultError
+from server.mapfile import MapFileError, filter_from_json, map_json
+from server.models import (
+    Ack,
+    ConfigOut,
+    Ellipse,
+    GoalIn,
+    GoalRequest,
+    LandmarkOut,
+    PathOut,
+    PlanOut,
+    PoseOut,
+    RouteOut,
+    RouteRequest,
+    StartRequest,
+    StateOut,
+    StatusOut,
+    TruthOut,
+)
+from server.service import Service
+from server.state import GoalPose, LoopState, RouteProgress
+from slam.ellipse import covariance_ellipse
+
+log = logging.getLogger(__name__)
+
+WEB_DIR = Path(__file__).resolve().parents[1] / "web"
+
+
+def _service(request: Request) -> Service:
+    return request.app.state.service
+
+
+def _check(request: Request, authorization: str | None, token: str | None) -> None:
+    svc = _service(request)
+    if not token_matches(svc.token, authorization, token):
+        raise HTTPException(
+            status_code=401,
+            detail="this action needs the API token: send 'Authorization: Bearer TOKEN' "
+            "(the token is printed at start-up and stored in the token file)",
+            headers={"WWW-Authenticate": "Bearer"},
+        )
+
+
+def require_token(
+    request: Request,
+    authorization: Annotated[str | None, Header()] = None,
+    token: Annotated[str | None, Query(description="the API token, for links")] = None,
+) -> None:
+    _check(request, authorization, token)
+
+
+def read_access(
+    request: Request,
+    authorization: Annotated[str | None, Header()] = None,
+    token: Annotated[
+        str | None, Query(description="the API token, if reading is protected")
+    ] = None,
+) -> None:
+    if _service(request).config.service.auth_read:
+        _check(request, authorization, token)
+
+
+def _ellipse(mean: np.ndarray, cov: np.ndarray) -> Ellipse:
+    e = covariance_ellipse(mean, cov, 0.95, 8)
+    return Ellipse(semi_major=e.semi_major, semi_minor=e.semi_minor, angle=e.angle)
+
+
+def _route_out(r: RouteProgress | None) -> RouteOut | None:
+    if r is None:
+        return None
+    return RouteOut(
+        goals=[GoalIn(x=g.x, y=g.y, heading=g.heading) for g in r.goals],
+        leg=r.leg,
+        planner=r.planner,
+        state=r.state,
+        reason=r.reason,
+        distance_remaining_m=r.distance_remaining_m,
+    )
+
+
+def _path_out(p: NavPath) -> PathOut:
+    return PathOut(
+        waypoints=[tuple(map(float, w)) for w in p.waypoints],
+        length_m=float(p.length_m),
+        clearance_m=float(p.clearance_m),
+        planner=p.planner,
+    )
+
+
+def state_out(s: LoopState, trail_points: int = 400) -> StateOut:
+    """The published loop state as the API's response model."""
+    refs: dict[int, np.ndarray] = {}
+    if s.truth is not None:
+        refs.update(s.truth.landmarks)
+    refs.update(s.surveyed)
+    landmarks = []
+    for lm in s.landmarks:
+        ref = refs.get(lm.landmark_id)
+        err = float(np.hypot(*(lm.mean - np.asarray(ref)[:2]))) if ref is not None else None
+        landmarks.append(
+            LandmarkOut(
+                id=lm.landmark_id,
+                x=float(lm.mean[0]),
+                y=float(lm.mean[1]),
+                cov=lm.cov.tolist(),
+                ellipse=_ellipse(lm.mean, lm.cov),
+                error_m=err,
+            )
+        )
+    trail = s.trail[:, :2]
+    if len(trail) > trail_points:
+        idx = np.linspace(0, len(trail) - 1, trail_points).astype(int)
+        trail = trail[idx]
+    truth = None
+    if s.truth is not None:
+        truth = TruthOut(
+            pose=tuple(map(float, s.truth.pose)),
+            landmarks={k: (float(v[0]), float(v[1])) for k, v in s.truth.landmarks.items()},
+        )
+    return StateOut(
+        step=s.step,
+        stamp=s.stamp,
+        mode=s.mode,
+        fault=s.fault,
+        pose=PoseOut(
+            x=float(s.pose[0]),
+            y=float(s.pose[1]),
+            theta=float(s.pose[2]),
+            cov=s.pose_cov.tolist(),
+            ellipse=_ellipse(s.pose[:2], s.pose_cov[:2, :2]),
+        ),
+        landmarks=landmarks,
+        path=[tuple(map(float, w)) for w in s.path] if s.path is not None else None,
+        route=_route_out(s.route),
+        command=(float(s.command[0]), float(s.command[1])),
+        truth=truth,
+        surveyed={k: (float(v[0]), float(v[1])) for k, v in s.surveyed.items()},
+        trail=[(float(x), float(y)) for x, y in trail],
+    )
+
+
+def _goals(items: list[GoalIn]) -> list[GoalPose]:
+    return [GoalPose(g.x, g.y, g.heading) for g in items]
+
+
+async def _start_route(svc: Service, goals: list[GoalPose], planner: str | None) -> PlanOut:
+    try:
+        legs = await asyncio.to_thread(svc.loop.start_route, goals, planner)
+    except NoPathError as exc:
+        raise HTTPException(status_code=409, detail=f"no path ({exc.reason}): {exc}") from exc
+    except LoopFaultError as exc:
+        raise HTTPException(status_code=409, detail=str(exc)) from exc
+    return PlanOut(
+        legs=[_path_out(p) for p in legs],
+        length_m=float(sum(p.length_m for p in legs)),
+        route=_route_out(svc.loop.latest.route),
+    )
+
+
+def build_router() -> APIRouter:
+    r = APIRouter(prefix="/api")
+    read = [Depends(read_access)]
+    act = [Depends(require_token)]
+
+    @r.get("/status", response_model=StatusOut, dependencies=read)
+    def status(request: Request) -> StatusOut:
+        s = _service(request).loop.latest
+        return StatusOut(
+            mode=s.mode,
+            running=s.mode != "idle",
+            fault=s.fault,
+            simulated=s.simulated,
+            message=s.message,
+            step=s.step,
+            stamp=s.stamp,
+            health=s.health,
+        )
+
+    @r.get("/state", response_model=StateOut, dependencies=read)
+    def state(request: Request) -> StateOut:
+        return state_out(_service(request).loop.latest)
+
+    @r.get("/config", response_model=ConfigOut, dependencies=read)
+    def config(request: Request) -> ConfigOut:
+        svc = _service(request)
+        return ConfigOut(
+            viser_port=svc.viser_port,
+            arena=svc.bounds,
+            auth_read=svc.config.service.auth_read,
+            period_s=svc.config.loop.period_s,
+            default_planner=svc.config.navigation.planner,
+            simulated=svc.car.simulated,
+            camera=svc.camera_model is not None,
+        )
+
+    @r.get("/map", dependencies=read)
+    def download_map(request: Request) -> Response:
+        svc = _service(request)
+        with svc.loop._lock:
+            text = map_json(svc.loop.ekf)
+        return Response(
+            text,
+            media_type="application/json",
+            headers={"Content-Disposition": 'attachment; filename="picar-map.json"'},
+        )
+
+    @r.get("/map/figure.svg", dependencies=read)
+    def figure_svg(request: Request) -> Response:
+        svc = _service(request)
+        return Response(map_svg(svc.loop.latest, svc.bounds), media_type="image/svg+xml")
+
+    @r.get("/map/figure.png", dependencies=read)
+    def figure_png(request: Request) -> Response:
+        svc = _service(request)
+        return Response(map_png(svc.loop.latest, svc.bounds), media_type="image/png")
+
+    @r.get("/camera.jpg", dependencies=read, responses={404: {"description": "no camera image"}})
+    def camera_jpg(request: Request) -> Response:
+        jpg = _camera_jpeg(_service(request))
+        if jpg is None:
+            raise HTTPException(404, "no camera image yet (or this car has no camera)")
+        return Response(jpg, media_type="image/jpeg", headers={"Cache-Control": "no-store"})
+
+    @r.get("/camera.mjpeg", dependencies=read)
+    async def camera_stream(request: Request) -> StreamingResponse:
+        svc = _service(request)
+
+        async def frames() -> AsyncIterator[bytes]:
+            last = None
+            while not await request.is_disconnected():
+                p = svc.loop.last_perceived
+                if p.image is not None and p.newest_stamp != last:
+                    last = p.newest_stamp
+                    jpg = await asyncio.to_thread(_camera_jpeg, svc)
+                    if jpg is not None:
+                        yield b"--frame\r\nContent-Type: image/jpeg\r\n\r\n" + jpg + b"\r\n"
+                await asyncio.sleep(0.1)
+
+        return StreamingResponse(frames(), media_type="multipart/x-mixed-replace; boundary=frame")
+
+    @r.post(
+        "/start",
+        response_model=PlanOut | Ack,
+        dependencies=act,
+        responses={409: {"description": "no path, or the car is in fault"}},
+    )
+    async def start(request: Request, body: StartRequest) -> PlanOut | Ack:
+        svc = _service(request)
+        if body.mode == "circle":
+            if body.goal is not None or body.route is not None:
+                raise HTTPException(422, "mode 'circle' takes no goal or route")
+            try:
+                svc.loop.start_circle()
+            except LoopFaultError as exc:
+                raise HTTPException(409, str(exc)) from exc
+            return Ack(message="driving a circle")
+        goals = body.route if body.route is not None else ([body.goal] if body.goal else None)
+        if not goals:
+            raise HTTPException(422, "mode 'goal' needs a 'goal' {x, y, heading?} or a 'route'")
+        return await _start_route(svc, _goals(goals), body.planner)
+
+    @r.post("/stop", response_model=Ack, dependencies=act)
+    def stop(request: Request) -> Ack:
+        _service(request).loop.stop("stopped from the API")
+        return Ack(message="stopped: motors off")
+
+    @r.post(
+        "/goal",
+        response_model=PlanOut,
+        dependencies=act,
+        responses={409: {"description": "no path, or the car is in fault"}},
+    )
+    async def goal(request: Request, body: GoalRequest) -> PlanOut:
+        g = GoalIn(x=body.x, y=body.y, heading=body.heading)
+        return await _start_route(_service(request), _goals([g]), body.planner)
+
+    @r.post(
+        "/route",
+        response_model=PlanOut,
+        dependencies=act,
+        responses={409: {"description": "no path, or the car is in fault"}},
+    )
+    async def route(request: Request, body: RouteRequest) -> PlanOut:
+        return await _start_route(_service(request), _goals(body.goals), body.planner)
+
+    @r.post(
+        "/plan",
+        response_model=PlanOut,
+        dependencies=read,
+        responses={409: {"description": "no path"}},
+    )
+    async def plan_only(request: Request, body: RouteRequest) -> PlanOut:
+        svc = _service(request)
+        try:
+            legs = await asyncio.to_thread(svc.loop.plan_route, _goals(body.goals), body.planner)
+        except NoPathError as exc:
+            raise HTTPException(409, f"no path ({exc.reason}): {exc}") from exc
+        return PlanOut(legs=[_path_out(p) for p in legs], length_m=sum(p.length_m for p in legs))
+
+    @r.get("/route", response_model=RouteOut | None, dependencies=read)
+    def route_progress(request: Request) -> RouteOut | None:
+        return _route_out(_service(request).loop.latest.route)
+
+    @r.delete("/route", response_model=Ack, dependencies=act)
+    def cancel_route(request: Request) -> Ack:
+        _service(request).loop.cancel_route()
+        return Ack(message="route cancelled: motors off")
+
+    @r.post("/map/reset", response_model=Ack, dependencies=act)
+    def reset_map(request: Request) -> Ack:
+        _service(request).loop.reset_map()
+        return Ack(message="map reset: landmarks forgotten, the car keeps its pose")
+
+    @r.post(
+        "/map/load",
+        response_model=Ack,
+        dependencies=act,
+        responses={422: {"description": "not a picar-slam map file"}},
+    )
+    async def load_map(request: Request) -> Ack:
+        svc = _service(request)
+        raw = await request.body()
+        try:
+            ekf = filter_from_json(raw, gate_chi2=svc.loop.settings.gate_chi2)
+        except MapFileError as exc:
+            raise HTTPException(422, str(exc)) from exc
+        svc.loop.replace_filter(ekf, f"map loaded: {len(ekf.landmark_ids)} landmarks")
+        return Ack(message=f"map loaded with {len(ekf.landmark_ids)} landmarks; the car is idle")
+
+    @r.post("/fault/clear", response_model=Ack, dependencies=act)
+    def clear_fault(request: Request) -> Ack:
+        _service(request).loop.clear_fault()
+        return Ack(message="fault cleared")
+
+    return r
+
+
+def _camera_jpeg(svc: Service) -> bytes | None:
+    p = svc.loop.last_perceived
+    if p.image is None:
+        return None
+    from vision.draw import draw_detections
+
+    img = draw_detections(p.image.copy(), list(p.detections))
+    ok, jpg = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 75])
+    return jpg.tobytes() if ok else None
+
+
+def _validation_message(exc: RequestValidationError) -> str:
+    parts = []
+    for e in exc.errors():
+        loc = ".".join(str(x) for x in e.get("loc", ()) if x != "body") or "request"
+        msg = e.get("msg", "invalid")
+        if e.get("type") == "finite_number":
+            msg = "must be a finite number (not NaN or infinity)"
+        parts.append(f"{loc}: {msg}")
+    return "; ".join(parts) or "invalid request"
+
+
+def install_error_handlers(app: FastAPI) -> None:
+    @app.exception_handler(RequestValidationError)
+    async def _validation(_: Request, exc: RequestValidationError) -> JSONResponse:
+        return JSONResponse(
+            status_code=422,
+            content={"detail": _validation_message(exc), "errors": _jsonable(exc.errors())},
+        )
+
+
+def _jsonable(errors: Any) -> Any:
+    def clean(v: Any) -> Any:
+        if isinstance(v, dict):
+            return {k: clean(x) for k, x in v.items() if k != "ctx" and k != "url"}
+        if isinstance(v, list | tuple):
+            return [clean(x) for x in v]
+        if isinstance(v, float) and not math.isfinite(v):
+            return str(v)
+        if isinstance(v, str | int | float | bool) or v is None:
+            return v
+        return str(v)
+
+    return clean(errors)
+
+
+def mount_web(app: FastAPI) -> None:
+    if not WEB_DIR.is_dir():
+        return
+
+    @app.get("/", include_in_schema=False)
+    def index() -> FileResponse:
+        return FileResponse(WEB_DIR / "index.html")
+
+    app.mount("/web", StaticFiles(directory=WEB_DIR), name="web")
+
+
+def create_app(
+    service_factory: Callable[[], Service],
+    *,
+    with_viser: bool = True,
+    run_loop: bool = True,
+) -> FastAPI:
+    """The ASGI app. ``service_factory`` builds the service at start-up (in the lifespan)."""
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        svc = service_factory()
+        app.state.service = svc
+        try:
+            if run_loop:
+                await svc.start(with_viser=with_viser)
+            elif with_viser:
+                svc._start_viser()
+            yield
+        finally:
+            await svc.stop()
+
+    app = FastAPI(
+        title="picar-slam",
+        description="Landmark EKF-SLAM car: map, pose, planning and control.",
+        version="0.1.0",
+        lifespan=lifespan,
+    )
+    install_error_handlers(app)
+    app.include_router(build_router())
+    mount_web(app)
+    return app

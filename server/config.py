@@ -1,0 +1,260 @@
+"""The service's configuration: a TOML file of sections, each a small frozen dataclass.
+
+Every key has a default, so an empty file (or none) is a working simulated car on loopback.
+Unknown keys, wrong types and out-of-range values are refused with a :class:`ConfigError` that
+names the key, e.g. ``loop.period_s: must be > 0 (got -1)``.
+
+Example::
+
+    [service]
+    host = "0.0.0.0"        # listen on the car's Wi-Fi (default: loopback only)
+    port = 8000
+
+    [car]
+    kind = "sim"            # "auto" (real car if found, else simulated), "sim" or "picar"
+
+    [loop]
+    period_s = 0.5
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, get_args, get_origin
+
+
+class ConfigError(ValueError):
+    """A configuration file or value is wrong; the message names the key and what to do."""
+
+
+@dataclass(frozen=True)
+class ServiceSection:
+    host: str = "127.0.0.1"
+    port: int = 8000
+    viser_port: int = 8080
+    token: str | None = None
+    token_file: str = "~/.config/picar-slam/token"
+    auth_read: bool = False
+    open_browser: bool = False
+
+
+@dataclass(frozen=True)
+class CarSection:
+    kind: Literal["auto", "sim", "picar"] = "auto"
+    config: str | None = None
+    world: str | None = None
+    camera_file: str | None = None
+    registry: str | None = None
+    sensor: Literal["camera", "direct"] = "camera"
+    realtime: bool = True
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class LoopSection:
+    period_s: float = 0.5
+    frames_per_step: int = 20
+    camera_stale_s: float = 2.0
+    overrun_streak: int = 5
+    start_mode: Literal["idle", "circle"] = "idle"
+
+
+@dataclass(frozen=True)
+class SlamSection:
+    gate_chi2: float = 13.8155
+    speed_sigma_frac: float = 0.1
+    speed_sigma_min: float = 0.01
+    steering_sigma: float = 0.05
+    initial_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    initial_sigma_xy: float = 0.001
+    initial_sigma_theta: float = 0.001
+
+
+@dataclass(frozen=True)
+class NavigationSection:
+    planner: Literal["voronoi", "visibility"] = "voronoi"
+    circle_speed: float = 0.15
+    circle_steering: float = 0.175
+    cruise_speed: float = 0.15
+    stand_radius: float | None = None
+    margin: float = 0.05
+    k_sigma: float = 2.0
+    arena: tuple[float, float, float, float] | None = None
+
+
+@dataclass(frozen=True)
+class RecordSection:
+    enabled: bool = True
+    directory: str = "runs"
+    frames: bool = False
+
+
+@dataclass(frozen=True)
+class ServiceConfig:
+    service: ServiceSection = field(default_factory=ServiceSection)
+    car: CarSection = field(default_factory=CarSection)
+    loop: LoopSection = field(default_factory=LoopSection)
+    slam: SlamSection = field(default_factory=SlamSection)
+    navigation: NavigationSection = field(default_factory=NavigationSection)
+    record: RecordSection = field(default_factory=RecordSection)
+
+    def __post_init__(self) -> None:
+        _check_ranges(self)
+
+
+_POSITIVE = {
+    "loop.period_s",
+    "loop.frames_per_step",
+    "loop.camera_stale_s",
+    "loop.overrun_streak",
+    "slam.gate_chi2",
+    "slam.initial_sigma_xy",
+    "slam.initial_sigma_theta",
+    "slam.steering_sigma",
+    "slam.speed_sigma_min",
+    "navigation.cruise_speed",
+}
+_NON_NEGATIVE = {
+    "slam.speed_sigma_frac",
+    "navigation.margin",
+    "navigation.k_sigma",
+}
+
+
+def _check_ranges(cfg: ServiceConfig) -> None:
+    for section in dataclasses.fields(cfg):
+        values = getattr(cfg, section.name)
+        for f in dataclasses.fields(values):
+            key = f"{section.name}.{f.name}"
+            v = getattr(values, f.name)
+            if key in _POSITIVE and not v > 0:
+                raise ConfigError(f"{key}: must be > 0 (got {v!r})")
+            if key in _NON_NEGATIVE and not v >= 0:
+                raise ConfigError(f"{key}: must be >= 0 (got {v!r})")
+    for key in ("service.port", "service.viser_port"):
+        port = getattr(cfg.service, key.split(".")[1])
+        if not 1 <= port <= 65535:
+            raise ConfigError(f"{key}: must be a TCP port 1..65535 (got {port})")
+    if cfg.service.port == cfg.service.viser_port:
+        raise ConfigError("service.viser_port: must differ from service.port")
+    stand = cfg.navigation.stand_radius
+    if stand is not None and not stand >= 0:
+        raise ConfigError(f"navigation.stand_radius: must be >= 0 (got {stand!r})")
+    arena = cfg.navigation.arena
+    if arena is not None and not (arena[0] < arena[2] and arena[1] < arena[3]):
+        raise ConfigError(
+            f"navigation.arena: must be [xmin, ymin, xmax, ymax] with min < max (got {arena})"
+        )
+    if cfg.service.token is not None and len(cfg.service.token) < 16:
+        raise ConfigError("service.token: use at least 16 characters (or leave it unset)")
+
+
+def _coerce(value: Any, tp: Any, key: str) -> Any:
+    """Check ``value`` against the annotation ``tp``; return it converted where harmless."""
+    origin = get_origin(tp)
+    if origin in (types.UnionType, typing.Union):
+        args = get_args(tp)
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for a in args:
+            if a is type(None):
+                continue
+            try:
+                return _coerce(value, a, key)
+            except ConfigError as exc:
+                errors.append(str(exc))
+        raise ConfigError(errors[0] if errors else f"{key}: wrong type")
+    if origin is Literal:
+        allowed = get_args(tp)
+        if value not in allowed:
+            choices = ", ".join(repr(a) for a in allowed)
+            raise ConfigError(f"{key}: must be one of {choices} (got {value!r})")
+        return value
+    if origin is tuple:
+        args = get_args(tp)
+        if not isinstance(value, list | tuple) or len(value) != len(args):
+            raise ConfigError(f"{key}: must be a list of {len(args)} numbers (got {value!r})")
+        return tuple(_coerce(v, a, f"{key}[{i}]") for i, (v, a) in enumerate(zip(value, args)))
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{key}: must be true or false (got {value!r})")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{key}: must be a whole number (got {value!r})")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"{key}: must be a number (got {value!r})")
+        if not math.isfinite(value):
+            raise ConfigError(f"{key}: must be a finite number (got {value!r})")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{key}: must be a string (got {value!r})")
+        return value
+    raise ConfigError(f"{key}: unsupported setting type {tp!r}")  # pragma: no cover
+
+
+def _section(cls: type, data: Any, name: str) -> Any:
+    if not isinstance(data, dict):
+        raise ConfigError(f"{name}: must be a table ([{name}]), got {data!r}")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    for k in data:
+        if k not in names:
+            known = ", ".join(sorted(names))
+            raise ConfigError(f"{name}.{k}: unknown key (known keys: {known})")
+    kwargs = {k: _coerce(v, hints[k], f"{name}.{k}") for k, v in data.items()}
+    return cls(**kwargs)
+
+
+def config_from_mapping(data: dict[str, Any]) -> ServiceConfig:
+    """Build and validate a :class:`ServiceConfig` from parsed TOML."""
+    hints = typing.get_type_hints(ServiceConfig)
+    sections = {f.name for f in dataclasses.fields(ServiceConfig)}
+    kwargs: dict[str, Any] = {}
+    for name, value in data.items():
+        if name not in sections:
+            known = ", ".join(sorted(sections))
+            raise ConfigError(f"{name}: unknown section (known sections: {known})")
+        kwargs[name] = _section(hints[name], value, name)
+    return ServiceConfig(**kwargs)
+
+
+def load_config(path: str | Path | None) -> ServiceConfig:
+    """Read the TOML file at ``path`` (``None``: all defaults)."""
+    if path is None:
+        return ServiceConfig()
+    p = Path(path).expanduser()
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"cannot read config file {p}: {exc.strerror or exc}") from exc
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{p}: not valid TOML: {exc}") from exc
+    try:
+        return config_from_mapping(data)
+    except ConfigError as exc:
+        raise ConfigError(f"{p}: {exc}") from exc
+
+
+def with_overrides(cfg: ServiceConfig, **sections: dict[str, Any]) -> ServiceConfig:
+    """A copy of ``cfg`` with some keys replaced, validated like a file: ``car={"kind": "sim"}``."""
+    data: dict[str, Any] = {}
+    for f in dataclasses.fields(cfg):
+        data[f.name] = dataclasses.asdict(getattr(cfg, f.name))
+    for name, values in sections.items():
+        if name not in data:
+            raise ConfigError(f"{name}: unknown section")
+        data[name].update(values)
+    return config_from_mapping(data)

@@ -1,0 +1,93 @@
+"""Loop health: how late each step started, how long its stages took, overruns, and counts."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+STAGES = ("perception", "slam", "navigation", "actuation", "publish")
+
+
+@dataclass(frozen=True)
+class StepTiming:
+    """One step: its index, the deadline it was scheduled for, how late it started and stages."""
+
+    index: int
+    deadline: float
+    lateness_s: float
+    stage_s: dict[str, float]
+    total_s: float
+    overrun: bool
+
+
+@dataclass
+class LoopHealth:
+    """Running statistics over the last ``window`` steps (for the dashboard's chart)."""
+
+    period_s: float
+    window: int = 240
+    steps: int = 0
+    overruns: int = 0
+    overrun_streak: int = 0
+    frames_used: int = 0
+    observations_accepted: int = 0
+    observations_gated: int = 0
+    observations_new: int = 0
+    foreign_codes: int = 0
+    drive_faults: int = 0
+    camera_staleness_s: float = float("inf")
+    recent: deque[StepTiming] = field(default_factory=deque)
+
+    def record(self, timing: StepTiming) -> None:
+        self.steps += 1
+        self.recent.append(timing)
+        while len(self.recent) > self.window:
+            self.recent.popleft()
+
+    def end_of_step(self, overrun: bool) -> None:
+        """The scheduler's verdict on the last recorded step: it ended after the next deadline."""
+        if not overrun:
+            self.overrun_streak = 0
+            return
+        self.overruns += 1
+        self.overrun_streak += 1
+        if self.recent:
+            self.recent[-1] = dataclasses.replace(self.recent[-1], overrun=True)
+
+    def summary(self) -> dict[str, object]:
+        """A JSON-ready dict: jitter percentiles in ms, mean stage times, counters, the chart."""
+        late = np.array([t.lateness_s for t in self.recent]) * 1e3
+        totals = np.array([t.total_s for t in self.recent]) * 1e3
+        stages = {
+            s: float(np.mean([t.stage_s.get(s, 0.0) for t in self.recent]) * 1e3)
+            if self.recent
+            else 0.0
+            for s in STAGES
+        }
+        chart = [
+            {"i": t.index, "late_ms": t.lateness_s * 1e3, "step_ms": t.total_s * 1e3}
+            for t in list(self.recent)[-60:]
+        ]
+        stale = self.camera_staleness_s
+        return {
+            "period_s": self.period_s,
+            "steps": self.steps,
+            "jitter_p50_ms": float(np.percentile(late, 50)) if late.size else 0.0,
+            "jitter_p99_ms": float(np.percentile(late, 99)) if late.size else 0.0,
+            "step_ms_mean": float(totals.mean()) if totals.size else 0.0,
+            "step_ms_max": float(totals.max()) if totals.size else 0.0,
+            "stage_ms": stages,
+            "overruns": self.overruns,
+            "overrun_streak": self.overrun_streak,
+            "frames_used": self.frames_used,
+            "observations_accepted": self.observations_accepted,
+            "observations_gated": self.observations_gated,
+            "observations_new": self.observations_new,
+            "foreign_codes": self.foreign_codes,
+            "drive_faults": self.drive_faults,
+            "camera_staleness_s": None if stale == float("inf") else stale,
+            "chart": chart,
+        }

@@ -1,0 +1,145 @@
+"""Pydantic models of every request and response of the REST API."""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+Planner = Literal["voronoi", "visibility"]
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+class GoalIn(Strict):
+    """A goal pose in the map frame (metres, radians)."""
+
+    x: float = Field(description="metres, map frame")
+    y: float = Field(description="metres, map frame")
+    heading: float | None = Field(
+        default=None, description="radians, counter-clockwise from map x; omit for any heading"
+    )
+
+    @field_validator("heading")
+    @classmethod
+    def _heading_range(cls, v: float | None) -> float | None:
+        if v is not None and abs(v) > 4 * math.pi:
+            raise ValueError("heading is in radians; give a value within [-4 pi, 4 pi]")
+        return v
+
+
+class GoalRequest(GoalIn):
+    planner: Planner | None = Field(default=None, description="voronoi (clearance) or visibility")
+
+
+class RouteRequest(Strict):
+    goals: list[GoalIn] = Field(min_length=1, max_length=50)
+    planner: Planner | None = None
+
+
+class StartRequest(Strict):
+    mode: Literal["circle", "goal"]
+    goal: GoalIn | None = None
+    route: list[GoalIn] | None = Field(default=None, min_length=1, max_length=50)
+    planner: Planner | None = None
+
+
+class PathOut(BaseModel):
+    waypoints: list[tuple[float, float, float]]
+    length_m: float
+    clearance_m: float
+    planner: str
+
+
+class RouteOut(BaseModel):
+    goals: list[GoalIn]
+    leg: int
+    planner: str
+    state: str
+    reason: str | None = None
+    distance_remaining_m: float | None = None
+
+
+class PlanOut(BaseModel):
+    legs: list[PathOut]
+    length_m: float
+    route: RouteOut | None = None
+
+
+class Ellipse(BaseModel):
+    semi_major: float
+    semi_minor: float
+    angle: float
+    confidence: float = 0.95
+
+
+class PoseOut(BaseModel):
+    x: float
+    y: float
+    theta: float
+    cov: list[list[float]]
+    ellipse: Ellipse
+
+
+class LandmarkOut(BaseModel):
+    id: int
+    x: float
+    y: float
+    cov: list[list[float]]
+    ellipse: Ellipse
+    error_m: float | None = Field(default=None, description="distance to truth or survey")
+
+
+class TruthOut(BaseModel):
+    pose: tuple[float, float, float]
+    landmarks: dict[int, tuple[float, float]]
+
+
+class StateOut(BaseModel):
+    step: int
+    stamp: float
+    mode: str
+    fault: str | None
+    pose: PoseOut
+    landmarks: list[LandmarkOut]
+    path: list[tuple[float, float, float]] | None
+    route: RouteOut | None
+    command: tuple[float, float]
+    truth: TruthOut | None = None
+    surveyed: dict[int, tuple[float, float]] = Field(default_factory=dict)
+    trail: list[tuple[float, float]] = Field(default_factory=list)
+
+
+class StatusOut(BaseModel):
+    mode: str
+    running: bool
+    fault: str | None
+    simulated: bool
+    message: str | None
+    step: int
+    stamp: float
+    health: dict[str, object]
+
+
+class ConfigOut(BaseModel):
+    viser_port: int
+    arena: tuple[float, float, float, float]
+    auth_read: bool
+    auth_required_for_actions: bool = True
+    period_s: float
+    planners: list[str] = ["voronoi", "visibility"]
+    default_planner: str
+    simulated: bool
+    camera: bool
+
+
+class Ack(BaseModel):
+    ok: bool = True
+    message: str
+
+
+class ErrorOut(BaseModel):
+    detail: str

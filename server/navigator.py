@@ -1,0 +1,174 @@
+"""What the car is doing: idle, driving a circle, or following a route of goals.
+
+A route is planned whole when it is set (so a bad goal is refused at once, with the reason); each
+leg is planned again from the car's pose when it starts, and the path is checked against the
+latest map every step and replanned when a landmark (or its grown uncertainty) blocks it.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+
+import numpy as np
+from numpy.typing import NDArray
+
+from navigation.command import DriveCommand
+from navigation.follower import PathFollower
+from navigation.path import NoPathError, Path
+from navigation.planner import plan
+from navigation.world import ObstacleConfig, PlanningWorld, path_is_clear, world_from_map
+from server.state import GoalPose, Mode, RouteProgress
+
+log = logging.getLogger(__name__)
+
+STOP = DriveCommand(0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class MapView:
+    """The part of the map the planner needs: landmark centres and covariances."""
+
+    centers: NDArray[np.float64]
+    covs: NDArray[np.float64]
+
+
+class Navigator:
+    """Turns the mode and route into a drive command each step."""
+
+    def __init__(
+        self,
+        bounds: tuple[float, float, float, float],
+        obstacles: ObstacleConfig,
+        follower: PathFollower,
+        circle: DriveCommand,
+        polygons: Sequence[NDArray[np.float64]] = (),
+        default_planner: str = "voronoi",
+    ) -> None:
+        self.bounds = bounds
+        self.obstacles = obstacles
+        self.polygons = list(polygons)
+        self.follower = follower
+        self.circle = circle
+        self.default_planner = default_planner
+        self.mode: Mode = "idle"
+        self.route: RouteProgress | None = None
+        self.path: Path | None = None
+        self._waypoint = 0
+
+    # -- planning -----------------------------------------------------------------------------
+    def world(self, m: MapView) -> PlanningWorld:
+        return world_from_map(m.centers, m.covs, self.obstacles, self.bounds, self.polygons)
+
+    def check_goal(self, goal: GoalPose) -> None:
+        """Refuse a goal outside the arena with a message (before planning)."""
+        xmin, ymin, xmax, ymax = self.bounds
+        if not (xmin < goal.x < xmax and ymin < goal.y < ymax):
+            raise NoPathError(
+                "outside_arena",
+                f"goal ({goal.x:.2f}, {goal.y:.2f}) m is outside the arena "
+                f"x {xmin:.2f}..{xmax:.2f}, y {ymin:.2f}..{ymax:.2f}",
+            )
+
+    def plan_route(
+        self, pose: NDArray[np.float64], goals: Sequence[GoalPose], planner: str, m: MapView
+    ) -> list[Path]:
+        """Plan every leg of a route from ``pose``; raises NoPathError naming the leg."""
+        world = self.world(m)
+        legs: list[Path] = []
+        start = np.asarray(pose, dtype=float)
+        for i, g in enumerate(goals):
+            self.check_goal(g)
+            goal_xy = np.array([g.x, g.y])
+            try:
+                p = plan(world, start, goal_xy, planner=planner, goal_heading=g.heading)
+            except NoPathError as exc:
+                where = f"goal {i + 1} of {len(goals)}: " if len(goals) > 1 else ""
+                raise NoPathError(exc.reason, where + str(exc)) from exc
+            legs.append(p)
+            heading = g.heading if g.heading is not None else float(p.waypoints[-1, 2])
+            start = np.array([g.x, g.y, heading])
+        return legs
+
+    # -- modes ----------------------------------------------------------------------------------
+    def set_idle(self, reason: str | None = None) -> None:
+        if self.route is not None and self.route.state == "driving":
+            self.route = replace(self.route, state="cancelled", reason=reason)
+        self.mode = "idle"
+        self.path = None
+
+    def start_circle(self) -> None:
+        self.set_idle()
+        self.mode = "circle"
+
+    def start_route(self, goals: Sequence[GoalPose], planner: str, first_leg: Path) -> None:
+        self.route = RouteProgress(tuple(goals), 0, planner, "driving")
+        self.mode = "goal"
+        self._begin_leg(first_leg)
+
+    def _remaining_clear(self, world: PlanningWorld) -> bool:
+        """Is the part of the path still ahead (from the waypoint being driven to) clear?"""
+        assert self.path is not None
+        ahead = self.path.waypoints[max(0, self._waypoint) :, :2]
+        if len(ahead) < 2:
+            return bool(world.point_clearance(ahead[-1:])[0] >= 0.0)
+        return path_is_clear(Path(ahead, 0.0, 0.0, self.path.planner), world)
+
+    def _begin_leg(self, path: Path) -> None:
+        assert self.route is not None
+        self.path = path
+        self._waypoint = 0
+        self.follower.start(path, self.route.goals[self.route.leg].heading)
+
+    def _replan_leg(self, pose: NDArray[np.float64], m: MapView) -> None:
+        assert self.route is not None
+        g = self.route.goals[self.route.leg]
+        p = plan(self.world(m), pose, np.array([g.x, g.y]), self.route.planner, g.heading)
+        self._begin_leg(p)
+
+    def _fail(self, reason: str) -> None:
+        assert self.route is not None
+        log.warning("route failed: %s", reason)
+        self.route = replace(self.route, state="failed", reason=reason)
+        self.mode = "idle"
+        self.path = None
+
+    # -- the step -----------------------------------------------------------------------------
+    def step(self, pose: NDArray[np.float64], t: float, m: MapView) -> DriveCommand:
+        """The command for this step (and the mode/route bookkeeping)."""
+        if self.mode == "circle":
+            return self.circle
+        if self.mode != "goal" or self.route is None or self.path is None:
+            return STOP
+        world = self.world(m)
+        self.follower.clearance = world.point_clearance
+        if not self._remaining_clear(world):
+            try:
+                self._replan_leg(pose, m)
+                log.info("path blocked by the updated map: replanned leg %d", self.route.leg + 1)
+            except NoPathError as exc:
+                self._fail(f"path blocked and no new path: {exc}")
+                return STOP
+        status = self.follower.step(pose, t)
+        self._waypoint = status.waypoint_index
+        remaining = float(math.hypot(*(self.path.waypoints[-1, :2] - pose[:2])))
+        self.route = replace(self.route, distance_remaining_m=remaining)
+        if status.state == "failed":
+            self._fail(status.reason or "the follower gave up")
+            return STOP
+        if status.state == "reached":
+            if self.route.leg + 1 >= len(self.route.goals):
+                self.route = replace(self.route, state="reached", distance_remaining_m=0.0)
+                self.mode = "idle"
+                self.path = None
+                return STOP
+            self.route = replace(self.route, leg=self.route.leg + 1)
+            try:
+                self._replan_leg(pose, m)
+            except NoPathError as exc:
+                self._fail(f"cannot plan goal {self.route.leg + 1}: {exc}")
+                return STOP
+            return self.follower.step(pose, t).command
+        return status.command

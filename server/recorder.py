@@ -1,0 +1,184 @@
+"""Recording a run: an MCAP log of what the loop saw and decided, and the trajectory in TUM format.
+
+Topics (JSON messages with JSON schemas, so Foxglove and the `mcap` CLI read them):
+- ``/meta``   once: the filter's start (pose, covariance, gate, wheelbase) and the config;
+- ``/step``   every step: the filter calls in order (predict with u, U, dt; update with id, z, R,
+  sensor offset), the estimate after the step (pose, covariance, landmarks), the command, the mode;
+- ``/pose``   every step: the estimated pose as ``foxglove.PoseInFrame`` (frame ``map``);
+- ``/frame``  optionally: the newest camera frame as ``foxglove.CompressedImage`` (JPEG).
+
+``picar-slam replay LOG`` re-runs the filter calls and reproduces the same estimates.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import logging
+import time
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from slam.geometry import yaw_to_xyzw
+
+log = logging.getLogger(__name__)
+
+STEP_SCHEMA = {
+    "title": "picar_slam.Step",
+    "type": "object",
+    "properties": {
+        "step": {"type": "integer"},
+        "stamp": {"type": "number"},
+        "ops": {"type": "array"},
+        "pose": {"type": "array"},
+        "pose_cov": {"type": "array"},
+        "landmarks": {"type": "object"},
+        "command": {"type": "array"},
+        "mode": {"type": "string"},
+    },
+}
+META_SCHEMA = {"title": "picar_slam.Meta", "type": "object"}
+_VEC3 = {
+    "type": "object",
+    "properties": {"x": {"type": "number"}, "y": {"type": "number"}, "z": {"type": "number"}},
+}
+_TIME = {"type": "object", "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}}}
+POSE_SCHEMA = {
+    "title": "foxglove.PoseInFrame",
+    "type": "object",
+    "properties": {
+        "timestamp": _TIME,
+        "frame_id": {"type": "string"},
+        "pose": {
+            "type": "object",
+            "properties": {
+                "position": _VEC3,
+                "orientation": {
+                    "type": "object",
+                    "properties": {k: {"type": "number"} for k in "xyzw"},
+                },
+            },
+        },
+    },
+}
+IMAGE_SCHEMA = {
+    "title": "foxglove.CompressedImage",
+    "type": "object",
+    "properties": {
+        "timestamp": _TIME,
+        "frame_id": {"type": "string"},
+        "data": {"type": "string", "contentEncoding": "base64"},
+        "format": {"type": "string"},
+    },
+}
+
+
+def _time(stamp: float) -> dict[str, int]:
+    sec = int(stamp // 1)
+    return {"sec": sec, "nsec": int(round((stamp - sec) * 1e9)) % 1_000_000_000}
+
+
+class Recorder:
+    """Writes ``run.mcap`` and ``trajectory.tum`` into ``directory`` (created)."""
+
+    def __init__(self, directory: str | Path, meta: dict[str, Any], frames: bool = False) -> None:
+        from mcap.writer import CompressionType, Writer
+
+        self.directory = Path(directory)
+        self.directory.mkdir(parents=True, exist_ok=True)
+        self.path = self.directory / "run.mcap"
+        self._fh = open(self.path, "wb")  # noqa: SIM115 - closed in close()
+        self._writer = Writer(self._fh, chunk_size=64 * 1024, compression=CompressionType.NONE)
+        self._writer.start(profile="", library="picar-slam")
+        self._channels: dict[str, int] = {}
+        for topic, schema in (
+            ("/meta", META_SCHEMA),
+            ("/step", STEP_SCHEMA),
+            ("/pose", POSE_SCHEMA),
+            ("/frame", IMAGE_SCHEMA),
+        ):
+            sid = self._writer.register_schema(
+                schema["title"], "jsonschema", json.dumps(schema).encode()
+            )
+            self._channels[topic] = self._writer.register_channel(topic, "json", sid)
+        self._tum = open(self.directory / "trajectory.tum", "w", encoding="utf-8")  # noqa: SIM115
+        self.frames = frames
+        self._closed = False
+        self._add("/meta", meta, time.time())
+
+    def _add(self, topic: str, msg: dict[str, Any], stamp: float) -> None:
+        ns = int(stamp * 1e9)
+        self._writer.add_message(self._channels[topic], ns, json.dumps(msg).encode(), ns)
+
+    def write_step(self, record: dict[str, Any]) -> None:
+        if self._closed:
+            return
+        stamp = float(record["stamp"])
+        self._add("/step", record, stamp)
+        x, y, th = record["pose"]
+        q = yaw_to_xyzw(th)
+        self._add(
+            "/pose",
+            {
+                "timestamp": _time(stamp),
+                "frame_id": "map",
+                "pose": {
+                    "position": {"x": x, "y": y, "z": 0.0},
+                    "orientation": dict(zip("xyzw", map(float, q))),
+                },
+            },
+            stamp,
+        )
+        self._tum.write(
+            f"{stamp:.6f} {x:.6f} {y:.6f} 0 {q[0]:.9f} {q[1]:.9f} {q[2]:.9f} {q[3]:.9f}\n"
+        )
+
+    def write_frame(self, stamp: float, image: np.ndarray) -> None:
+        if self._closed or not self.frames:
+            return
+        ok, jpg = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, 80])
+        if ok:
+            data = base64.b64encode(jpg.tobytes()).decode()
+            msg = {"timestamp": _time(stamp), "frame_id": "camera", "data": data, "format": "jpeg"}
+            self._add("/frame", msg, stamp)
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._writer.finish()
+        finally:
+            self._fh.close()
+            self._tum.close()
+        log.info("recording written to %s", self.directory)
+
+
+def read_log(path: str | Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    """The ``/meta`` message and the ``/step`` records of a log, in order."""
+    from mcap.reader import make_reader
+
+    p = Path(path)
+    if p.is_dir():
+        p = p / "run.mcap"
+    meta: dict[str, Any] | None = None
+    steps: list[dict[str, Any]] = []
+    try:
+        with open(p, "rb") as fh:
+            reader = make_reader(fh)
+            for _schema, channel, message in reader.iter_messages(topics=["/meta", "/step"]):
+                msg = json.loads(message.data)
+                if channel.topic == "/meta":
+                    meta = msg
+                else:
+                    steps.append(msg)
+    except FileNotFoundError:
+        raise
+    except Exception as exc:
+        raise ValueError(f"{p}: not a picar-slam MCAP log ({exc})") from exc
+    if meta is None:
+        raise ValueError(f"{p}: no /meta message; not a picar-slam log")
+    return meta, steps

@@ -1,0 +1,264 @@
+"""Builds the running service from the config: the car (real or simulated), perception, the
+estimator loop, the navigator, the viser view and the recorder; and tears it down in reverse
+order with the motors stopped."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hardware.interfaces import Car
+from navigation.command import DriveCommand
+from navigation.controller import CarLimits
+from navigation.follower import FollowerConfig, PathFollower
+from navigation.world import ObstacleConfig
+from server.auth import load_or_create_token
+from server.car_factory import open_car
+from server.config import ServiceConfig
+from server.loop import ControlLoop, LoopSettings
+from server.navigator import Navigator
+from server.perception import CameraPerception, DirectPerception, Perception
+from server.recorder import Recorder
+from vision.camera import CameraModel
+from vision.registry import LandmarkInfo, LandmarkRegistry
+from vision.sensor import LandmarkSensor, SensorConfig
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class Service:
+    """Everything that runs; built by :func:`build_service`, started by :meth:`start`."""
+
+    config: ServiceConfig
+    car: Car
+    loop: ControlLoop
+    navigator: Navigator
+    bounds: tuple[float, float, float, float]
+    token: str
+    camera_model: CameraModel | None
+    recorder: Recorder | None = None
+    viser_server: Any = None
+    view: Any = None
+    task: asyncio.Task[None] | None = None
+    extras: dict[str, Any] = field(default_factory=dict)
+
+    async def start(self, with_viser: bool = True) -> None:
+        """Start the viser server (optional) and the control loop task."""
+        if with_viser:
+            self._start_viser()
+        if self.config.loop.start_mode == "circle":
+            self.loop.start_circle()
+        self.task = asyncio.create_task(self.loop.run(), name="picar-loop")
+
+    def _start_viser(self) -> None:
+        import viser
+
+        from server.view import ViserMap
+
+        cfg = self.config.service
+        self.viser_server = viser.ViserServer(host=cfg.host, port=cfg.viser_port, verbose=False)
+        hfov = math.radians(60.0)
+        if self.camera_model is not None:
+            fx = float(self.camera_model.K[0, 0])
+            hfov = 2 * math.atan(self.camera_model.width / (2 * fx))
+        self.view = ViserMap(
+            self.viser_server,
+            self.bounds,
+            token=self.token,
+            on_goal_click=self.goal_from_click,
+            camera_hfov=hfov,
+            camera_x=self.car.geometry.camera.x,
+        )
+        self.loop.publishers.append(self.view)
+        self.view.publish(self.loop.latest)
+
+    @property
+    def viser_port(self) -> int:
+        if self.viser_server is not None:
+            return int(self.viser_server.get_port())
+        return self.config.service.viser_port
+
+    def goal_from_click(self, x: float, y: float) -> str:
+        """A goal set by clicking the viser ground plane (runs in viser's thread)."""
+        from navigation.path import NoPathError
+        from server.loop import LoopFaultError
+        from server.state import GoalPose
+
+        try:
+            legs = self.loop.start_route([GoalPose(x, y)], None)
+        except (NoPathError, LoopFaultError) as exc:
+            return f"No: {exc}"
+        return f"Driving to ({x:.2f}, {y:.2f}) m, path {legs[0].length_m:.2f} m"
+
+    async def stop(self) -> None:
+        """Reverse order: loop (motors stopped), viser, recorder, car."""
+        self.loop.stop("service stopping")
+        self.loop._running = False
+        if self.task is not None:
+            self.task.cancel()
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await self.task
+        self.loop.shutdown()
+        if self.viser_server is not None:
+            with contextlib.suppress(Exception):
+                self.viser_server.stop()
+        if self.recorder is not None:
+            self.recorder.close()
+        self.car.close()
+
+
+def _registry(config: ServiceConfig, world: Any | None) -> LandmarkRegistry:
+    """The registry file when configured; in simulation the world's tag sizes are added."""
+    reg = LandmarkRegistry.load(config.car.registry) if config.car.registry else LandmarkRegistry()
+    if world is not None:
+        for lm in world.landmarks:
+            if lm.tag_id not in reg:
+                reg.add(LandmarkInfo(lm.tag_id, lm.size_m))
+    return reg
+
+
+def build_service(config: ServiceConfig, *, car: Car | None = None, world: Any = None) -> Service:
+    """Build (but do not start) the service. ``car``/``world`` may be injected (tests)."""
+    token = load_or_create_token(config.service.token, config.service.token_file)
+    if car is None:
+        car, world = open_car(config)
+    geometry = car.geometry
+
+    if world is not None:
+        bounds = tuple(float(b) for b in world.bounds)
+    elif config.navigation.arena is not None:
+        bounds = config.navigation.arena
+    else:
+        bounds = (-5.0, -5.0, 5.0, 5.0)
+
+    camera_model: CameraModel | None = None
+    perception: Perception
+    surveyed: dict[int, np.ndarray] = {}
+    if config.car.sensor == "direct" and car.simulated and world is not None:
+        from hardware.sim.direct_sensor import DirectSensor
+
+        direct = DirectSensor(world, car, seed=config.car.seed + 1)
+        perception = DirectPerception(direct.observe, car.clock.now)
+    else:
+        camera_model = (
+            CameraModel.load(config.car.camera_file)
+            if config.car.camera_file
+            else CameraModel.default()
+        )
+        registry = _registry(config, world)
+        surveyed = {
+            info.tag_id: np.array(info.position[:2], dtype=float)
+            for info in registry.entries.values()
+            if info.position is not None
+        }
+        sensor = LandmarkSensor(
+            camera_model,
+            geometry.camera,
+            registry,
+            SensorConfig(frames_per_step=config.loop.frames_per_step),
+        )
+        perception = CameraPerception(car.camera, sensor, config.loop.frames_per_step)
+
+    nav = config.navigation
+    stand = nav.stand_radius
+    if stand is None:
+        stand = float(getattr(world, "stand_radius", 0.10))
+    limits = CarLimits(
+        wheelbase=geometry.wheelbase,
+        max_steering=geometry.max_steering,
+        max_speed=geometry.max_speed,
+    )
+    follower = PathFollower(
+        limits,
+        FollowerConfig(
+            control_period=config.loop.period_s,
+            cruise_speed=min(nav.cruise_speed, geometry.max_speed),
+        ),
+    )
+    navigator = Navigator(
+        bounds=bounds,
+        obstacles=ObstacleConfig(
+            stand_radius=stand,
+            car_radius=geometry.radius,
+            margin=nav.margin,
+            k_sigma=nav.k_sigma,
+        ),
+        follower=follower,
+        circle=DriveCommand(nav.circle_speed, nav.circle_steering),
+        polygons=list(getattr(world, "obstacles", []) or []),
+        default_planner=nav.planner,
+    )
+    s = config.slam
+    initial_pose = s.initial_pose
+    if car.simulated and car.truth is not None and s.initial_pose == (0.0, 0.0, 0.0):
+        initial_pose = tuple(float(v) for v in car.truth.true_pose())  # the map frame = world
+    settings = LoopSettings(
+        period_s=config.loop.period_s,
+        camera_stale_s=config.loop.camera_stale_s,
+        overrun_streak=config.loop.overrun_streak,
+        speed_sigma_frac=s.speed_sigma_frac,
+        speed_sigma_min=s.speed_sigma_min,
+        steering_sigma=s.steering_sigma,
+        initial_sigma_xy=s.initial_sigma_xy,
+        initial_sigma_theta=s.initial_sigma_theta,
+        gate_chi2=s.gate_chi2,
+        watch_camera=config.car.sensor == "camera",
+    )
+    recorder = None
+    if config.record.enabled:
+        stamp = time.strftime("%Y%m%d-%H%M%S")
+        directory = Path(config.record.directory).expanduser() / stamp
+        meta = {
+            "initial_pose": list(initial_pose),
+            "initial_sigma_xy": s.initial_sigma_xy,
+            "initial_sigma_theta": s.initial_sigma_theta,
+            "gate_chi2": s.gate_chi2,
+            "wheelbase": geometry.wheelbase,
+            "simulated": car.simulated,
+            "config": {k: asdict(v) for k, v in asdict_sections(config).items()},
+        }
+        try:
+            recorder = Recorder(directory, meta, frames=config.record.frames)
+        except OSError as exc:
+            log.warning("recording disabled: cannot write %s (%s)", directory, exc)
+    loop = ControlLoop(
+        car,
+        perception,
+        navigator,
+        settings,
+        initial_pose=initial_pose,
+        surveyed=surveyed,
+        recorder=recorder,
+    )
+    return Service(
+        config=config,
+        car=car,
+        loop=loop,
+        navigator=navigator,
+        bounds=bounds,  # type: ignore[arg-type]
+        token=token,
+        camera_model=camera_model,
+        recorder=recorder,
+    )
+
+
+def asdict_sections(config: ServiceConfig) -> dict[str, Any]:
+    """The config's sections (the token left out: it must never land in a log)."""
+    out = {}
+    for name in ("service", "car", "loop", "slam", "navigation", "record"):
+        section = getattr(config, name)
+        if name == "service":
+            from dataclasses import replace
+
+            section = replace(section, token=None)
+        out[name] = section
+    return out

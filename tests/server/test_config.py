@@ -1,0 +1,77 @@
+from pathlib import Path
+
+import pytest
+
+from server.auth import load_or_create_token, token_matches
+from server.config import ConfigError, ServiceConfig, load_config, with_overrides
+
+
+def write(tmp_path: Path, text: str) -> Path:
+    p = tmp_path / "picar.toml"
+    p.write_text(text)
+    return p
+
+
+def test_defaults_are_a_simulated_car_on_loopback() -> None:
+    cfg = load_config(None)
+    assert cfg == ServiceConfig()
+    assert cfg.service.host == "127.0.0.1" and cfg.car.kind == "auto" and cfg.loop.period_s == 0.5
+
+
+def test_a_file_sets_sections(tmp_path: Path) -> None:
+    cfg = load_config(write(tmp_path, '[loop]\nperiod_s = 0.25\n[car]\nkind = "sim"\n'))
+    assert cfg.loop.period_s == 0.25 and cfg.car.kind == "sim"
+
+
+@pytest.mark.parametrize(
+    ("text", "key"),
+    [
+        ("[loop]\nperiod = 0.5\n", "loop.period"),
+        ("[loop]\nperiod_s = -1\n", "loop.period_s"),
+        ('[loop]\nperiod_s = "fast"\n', "loop.period_s"),
+        ('[car]\nkind = "tank"\n', "car.kind"),
+        ("[wheels]\nn = 4\n", "wheels"),
+        ("[service]\nport = 70000\n", "service.port"),
+        ("[service]\nport = 8080\n", "service.viser_port"),
+        ('[service]\ntoken = "short"\n', "service.token"),
+        ("[navigation]\narena = [0, 0, -1, 2]\n", "navigation.arena"),
+        ("[navigation]\narena = [0, 0]\n", "navigation.arena"),
+        ("[record]\nenabled = 1\n", "record.enabled"),
+        ("[slam]\ngate_chi2 = nan\n", "slam.gate_chi2"),
+    ],
+)
+def test_bad_files_name_the_key(tmp_path: Path, text: str, key: str) -> None:
+    with pytest.raises(ConfigError) as err:
+        load_config(write(tmp_path, text))
+    assert key in str(err.value)
+
+
+def test_not_toml_and_missing_file_are_clear(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_config(write(tmp_path, "[loop\n"))
+    with pytest.raises(ConfigError, match="cannot read config file"):
+        load_config(tmp_path / "nope.toml")
+
+
+def test_overrides_are_validated_like_a_file() -> None:
+    cfg = with_overrides(ServiceConfig(), car={"kind": "sim"}, loop={"period_s": 0.1})
+    assert cfg.car.kind == "sim" and cfg.loop.period_s == 0.1
+    with pytest.raises(ConfigError, match="loop.period_s"):
+        with_overrides(cfg, loop={"period_s": 0})
+
+
+def test_token_is_generated_once_and_stored_private(tmp_path: Path) -> None:
+    f = tmp_path / "sub" / "token"
+    t1 = load_or_create_token(None, f)
+    assert len(t1) >= 16 and f.stat().st_mode & 0o777 == 0o600
+    assert load_or_create_token(None, f) == t1
+    assert load_or_create_token("configured-token-123", f) == "configured-token-123"
+
+
+def test_token_matching() -> None:
+    t = "abcdefghijklmnopqrstuvwxyz"
+    assert token_matches(t, f"Bearer {t}", None)
+    assert token_matches(t, None, t)
+    assert not token_matches(t, f"Basic {t}", None)
+    assert not token_matches(t, "Bearer wrong", "also-wrong")
+    assert not token_matches(t, None, None)
