@@ -24,6 +24,7 @@ time (the text table adds wall time), so that other work on a shared machine doe
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -192,6 +193,8 @@ def main() -> int:
     ap.add_argument("--real", action="store_true", help="decode rates on the real photos")
     args = ap.parse_args()
     cv2.setNumThreads(1)
+    with contextlib.suppress(AttributeError):  # OpenCV's QR chatter on stderr
+        cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
     decoders = [d for d in args.decoders.split(",") if d]
     for d in decoders:
         if d not in DECODER_NAMES:

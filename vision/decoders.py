@@ -342,7 +342,10 @@ class OpenCvDecoder:
     name = "opencv"
 
     def __init__(self, classic: bool = False) -> None:
-        self._det = cv2.QRCodeDetector() if classic else cv2.QRCodeDetectorAruco()
+        aruco = getattr(cv2, "QRCodeDetectorAruco", None)  # OpenCV >= 4.8
+        if not classic and aruco is None:
+            log.warning("this OpenCV has no QRCodeDetectorAruco; using cv2.QRCodeDetector")
+        self._det = cv2.QRCodeDetector() if classic or aruco is None else aruco()
 
     def decode(self, gray: NDArray[np.uint8]) -> list[RawDetection]:
         gray = as_gray(gray)
