@@ -1,8 +1,9 @@
 """The REST API (FastAPI; OpenAPI docs at ``/docs``) and the dashboard's static files.
 
 Reading endpoints are open unless ``service.auth_read`` is set; acting endpoints need the bearer
-token (``Authorization: Bearer TOKEN``, or ``?token=TOKEN`` for links and <img> tags). Stop is
-always accepted - also in fault - and stops the motors at once. Bad input gets a 422 with a
+token (``Authorization: Bearer TOKEN``, or ``?token=TOKEN`` for links and <img> tags), except
+stop: it is the emergency stop, open to anyone who can reach the car, always accepted - also in
+fault - and stops the motors at once. Bad input gets a 422 with a
 message a person understands; an impossible goal a 409 with the reason; nothing answers 500.
 """
 
@@ -288,8 +289,9 @@ def build_router() -> APIRouter:
             raise HTTPException(422, "mode 'goal' needs a 'goal' {x, y, heading?} or a 'route'")
         return await _start_route(svc, _goals(goals), body.planner)
 
-    @r.post("/stop", response_model=Ack, dependencies=act)
+    @r.post("/stop", response_model=Ack)
     def stop(request: Request) -> Ack:
+        """The emergency stop: needs no token and is always accepted, also in fault."""
         _service(request).loop.stop("stopped from the API")
         return Ack(message="stopped: motors off")
 
