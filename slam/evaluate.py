@@ -60,35 +60,103 @@ RESULT_KEYS = (
 
 @dataclass(frozen=True)
 class MrclamSetting:
-    """How the MRCLAM robots and their sensor are modelled (one setting for all robots).
+    """How the MRCLAM robots and their sensor are modelled: ONE setting for all robots.
 
-    Defaults are the chosen setting; the reasons, measured on Dataset 6:
+    The defaults are the chosen setting. Each value is a physical property measured on
+    Dataset 6 against the Vicon ground truth (not a per-robot fit); see the field comments.
+    `plain` gives the textbook filter it replaces (odometry taken at face value, constant noise,
+    every reading treated as independent).
 
-    (filled in by the tuning; see the field comments)
+    Motion (the odometry reports the *commanded* velocity, held between samples):
+
+    - ``odometry_delay_s = 0.05``, ``control_time_constant_s = 0.2``: the drive follows the
+      command through a first-order lag of 0.2 s after a 0.05 s dead time (mean lag 0.25 s).
+      This minimises the heading error of 2 s odometry windows (0.053 rad RMS with no lag,
+      0.035 with it); a pure 0.25 s delay is nearly as good. Fitting a pure delay plus a scale
+      instead gives the scales of 0.75..0.85 that made the yaw rate look smaller than reported:
+      the misfit of the timing shrinks the fitted scale.
+    - ``yaw_rate_scale = 1.0``: with the lag, the commonest large command (the 0.398 rad/s
+      turn) is realised at 0.98..1.0 on every robot; medium commands (0.1..0.3 rad/s) at
+      0.87..0.95, which the yaw noise below covers. 0.95 or 0.97 worsen every figure.
+    - ``speed_scale = 1.04``, ``speed_loss_per_yaw_rate = 1.0`` [s/rad]: driving straight the
+      robots cover 1.035 times the reported distance; while turning they are slower, the wheel
+      speed saturating (0.95 of it at 0.05 rad/s, 0.77 at 0.25, 0.59 at 0.41):
+      ``v = 1.04 v_cmd max(0, 1 - |omega|)``. This halves the along-track error of 2 s windows.
+    - Process noise, as the std of a white velocity noise over 1 s: speed
+      ``0.2 |v| + 0.005`` m/s, yaw rate ``0.1 |omega| + 0.5 |v| + 0.005`` rad/s. Driving
+      straight the true yaw rate wanders by 0.024 rad/s at 0.065 m/s (0.37 rad/m); turning
+      rates are off by up to 13 %. With these, the NEES of odometry increments against ground
+      truth is 1.5..2.7 (3 dof, expected 3) for windows from 3 s to 60 s: honest, slightly
+      cautious. The floors keep the covariance positive when the robot stands still.
+
+    Readings (range and bearing of a barcode; the camera sits at the robot's centre: a fitted
+    offset is 1 cm):
+
+    - ``range_noise_floor_m = 0.02``, ``range_noise_per_m = 0.05``: the range error RMS is 0.06 m
+      at 1.25 m, 0.12 m at 2.75 m, 0.2 m at 4.25 m (about 4.5 % of range, bigger beyond 5 m).
+    - ``bearing_noise_rad = 0.012``: bearing error RMS 0.010..0.014 rad (0.018 under 1.5 m).
+    - ``correction_inflation = 5``: successive readings of one landmark share most of their
+      error (range error correlation 0.83 after 1 s, 0.44 after 5 s; bearing 0.6 after 1 s,
+      0.3 after 30 s: per-robot camera and per-barcode offsets). At ~4 readings a second a
+      landmark gives one independent reading every few seconds, so a reading of a landmark
+      already in the map corrects with its noise std inflated 5 times (variance 25 times); the
+      first reading, which initialises the landmark, keeps its own noise. Without this the
+      filter believes the map 25 times too much (NEES 73); 4 and 7 give nearly the same.
+    - ``gate_chi2 = 13.8155`` (99.9 %, 2 dof): rejects outliers (ranges off by 0.5..1.5 m,
+      3 % of the readings beyond 4.5 m); without a gate two robots' maps break.
+    - ``min_range_m = 0``, ``max_range_m = inf``: cutting far readings (5 m or 6 m) loses
+      more than it protects; cutting close ones (1.5 m) changes little. Both are kept off.
+
+    ``initial_*_std``: the start pose is the ground truth, known to about 1 cm and 0.01 rad.
+    ``merge_predictions``: one prediction per reading time from pre-integrated odometry (see
+    `Preintegration`); False predicts once per odometry sample with `UnicycleModel`
+    (the same figures to 3 digits, about 5 times slower).
     """
 
-    # --- the odometry (it reports the commanded velocity, not the measured one)
+    # --- motion: the odometry is the commanded velocity
     odometry_delay_s: float = 0.05
-    control_time_constant_s: float = 0.15
-    speed_scale: float = 1.0
+    control_time_constant_s: float = 0.2
+    speed_scale: float = 1.04
+    speed_loss_per_yaw_rate: float = 1.0
     yaw_rate_scale: float = 1.0
-    # --- process noise: std of the control over 1 s, per unit of |control| plus a floor
-    speed_noise_per_speed: float = 0.1
+    # --- process noise: std of a white control noise over 1 s, per |control| plus a floor
+    speed_noise_per_speed: float = 0.2
     speed_noise_floor: float = 0.005
     yaw_noise_per_yaw_rate: float = 0.1
-    yaw_noise_per_speed: float = 0.2
+    yaw_noise_per_speed: float = 0.5
     yaw_noise_floor: float = 0.005
     # --- the camera's range-bearing readings
     range_noise_floor_m: float = 0.02
-    range_noise_per_m: float = 0.04
-    bearing_noise_rad: float = 0.015
+    range_noise_per_m: float = 0.05
+    bearing_noise_rad: float = 0.012
+    correction_inflation: float = 5.0
+    gate_chi2: float | None = 13.8155
     min_range_m: float = 0.0
     max_range_m: float = math.inf
-    gate_chi2: float | None = 13.8155
     # --- start and mechanics
     initial_position_std_m: float = 0.01
     initial_heading_std_rad: float = 0.01
     merge_predictions: bool = True
+
+    @classmethod
+    def plain(cls) -> MrclamSetting:
+        """The textbook filter: odometry at face value, constant noise, independent readings."""
+        return cls(
+            odometry_delay_s=0.0,
+            control_time_constant_s=0.0,
+            speed_scale=1.0,
+            speed_loss_per_yaw_rate=0.0,
+            yaw_rate_scale=1.0,
+            speed_noise_per_speed=0.0,
+            speed_noise_floor=0.02,
+            yaw_noise_per_yaw_rate=0.0,
+            yaw_noise_per_speed=0.0,
+            yaw_noise_floor=0.05,
+            range_noise_floor_m=0.15,
+            range_noise_per_m=0.0,
+            bearing_noise_rad=0.02,
+            correction_inflation=1.0,
+        )
 
     def replace(self, **changes: object) -> MrclamSetting:
         """A copy with some fields changed (unknown names raise TypeError)."""
@@ -123,7 +191,8 @@ def condition_controls(odometry: Odometry, setting: MrclamSetting) -> Controls:
     Each sample holds until the next one. The velocity the robot really drives follows the
     reported (commanded) one through a first-order lag of ``control_time_constant_s`` (applied
     exactly for a held input, then held at its mean over each interval) and a dead time of
-    ``odometry_delay_s``; then it is scaled by ``speed_scale`` / ``yaw_rate_scale``.
+    ``odometry_delay_s``; then it is scaled by ``speed_scale`` / ``yaw_rate_scale``, and the speed
+    drops while turning: ``v *= max(0, 1 - speed_loss_per_yaw_rate * |omega|)``.
     """
     t = odometry.t.astype(float)
     v = odometry.v.astype(float)
@@ -134,11 +203,12 @@ def condition_controls(odometry: Odometry, setting: MrclamSetting) -> Controls:
         v, w = _first_order_lag(v, dt, tau), _first_order_lag(w, dt, tau)
     t_end = t[-1] + (np.median(np.diff(t)) if t.size > 1 else 0.01)
     bounds = np.append(t, t_end) + setting.odometry_delay_s
-    return Controls(t=bounds, v=v * setting.speed_scale, omega=w * setting.yaw_rate_scale)
+    turning = np.maximum(0.0, 1.0 - setting.speed_loss_per_yaw_rate * np.abs(w))
+    return Controls(t=bounds, v=v * setting.speed_scale * turning, omega=w * setting.yaw_rate_scale)
 
 
 def _first_order_lag(u: FloatArray, dt: FloatArray, tau: float) -> FloatArray:
-    """Mean over each interval of ``y' = (u - y) / tau`` with ``u`` held, starting at ``u[0]``.
+    """Mean over each interval of ``y' = (u - y) / tau`` with ``u`` held, starting at rest.
 
     Returns (n,) values for the n intervals (the last one has the median interval length).
     """
@@ -149,7 +219,7 @@ def _first_order_lag(u: FloatArray, dt: FloatArray, tau: float) -> FloatArray:
     # tau / h * (1 - exp(-h / tau)), -> 1 as h -> 0 (repeated time stamps)
     m = np.where(x > 1e-9, -np.expm1(-x) / np.where(x > 1e-9, x, 1.0), 1.0)
     y0 = np.empty_like(u)
-    y = float(u[0])
+    y = 0.0
     # sequential recursion: a plain loop over floats is fast enough (~60k samples, ~20 ms)
     for k in range(u.size):
         y0[k] = y
@@ -449,6 +519,7 @@ def run_robot(
             unicycle = UnicycleModel()
         increment_model = IncrementModel()
         R_of = _reading_covariance(setting)
+        inflation = setting.correction_inflation**2
         i_prev = i_start
         k = 0
         n_read = r_t.size
@@ -469,13 +540,19 @@ def run_robot(
             i_prev = i_next
             t_now = pre.times[i_next]
             while k < n_read and r_t[k] == t_now:
+                lm_id = int(r_id[k])
                 if in_range[k]:
                     z = np.array([r_range[k], r_bearing[k]])
-                    result = ekf.update(int(r_id[k]), z, R_of(r_range[k]))
-                    if result.accepted:
-                        used += 1
+                    R = R_of(r_range[k])
+                    if ekf.has_landmark(lm_id):
+                        result = ekf.correct(lm_id, z, R * inflation)
+                        if result.accepted:
+                            used += 1
+                        else:
+                            gated += 1
                     else:
-                        gated += 1
+                        ekf.add_landmark(lm_id, z, R)
+                        used += 1
                 else:
                     gated += 1
                 k += 1
