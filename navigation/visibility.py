@@ -147,6 +147,13 @@ def _blocked(
     si, oi = si[ring], oi[ring]
     if si.size == 0:
         return blocked
+    reg = obs.is_disc[oi]
+    if reg.any():
+        hit = _ring_hits_regular(A[si[reg]], B[si[reg]], oi[reg], obs)
+        blocked[si[reg][hit]] = True
+    si, oi = si[~reg], oi[~reg]
+    if si.size == 0:
+        return blocked
     a, b, valid = _edges_of(oi, obs)
     sa = A[si][:, None, :]
     sb = B[si][:, None, :]
@@ -155,6 +162,48 @@ def _blocked(
     mid_in = _inside_pairs(0.5 * (A[si] + B[si]), oi, obs)
     blocked[si[cross | mid_in]] = True
     return blocked
+
+
+def _ring_hits_regular(A: FloatArray, B: FloatArray, oi: IntArray, obs: _Obstacles) -> BoolArray:
+    """Exact test for segments passing a regular polygon at a centre distance in [r, R).
+
+    The segment's line is then outside the inscribed disc, so at most one vertex v (the one
+    nearest in angle to the closest point Q of the line) lies beyond it, and the line's chord
+    through the polygon runs between the two edges at v. The segment is blocked when its
+    extent along the line overlaps that chord by more than TOL.
+    """
+    c = obs.center[oi]
+    r = obs.inner[oi]
+    R = obs.outer[oi]
+    n = obs.count[oi].astype(float)
+    step = 2.0 * np.pi / n
+    ab = B - A
+    L = np.hypot(ab[:, 0], ab[:, 1])
+    u = ab / np.where(L > 0.0, L, 1.0)[:, None]
+    # Closest point of the LINE to the centre, and its polar angle about the centre.
+    tq = ((c - A) * u).sum(axis=1)
+    Q = A + tq[:, None] * u
+    qc = Q - c
+    dq = np.hypot(qc[:, 0], qc[:, 1])
+    phi = np.arctan2(qc[:, 1], qc[:, 0])
+    k = np.round(phi / step)
+    theta_v = k * step  # vertex k lies at angle k * step (see geometry2d.regular_polygon)
+    beyond = R * np.cos(theta_v - phi) > dq + TOL
+    # Edge normals at v: theta_v -/+ step / 2; where does the line cross those edge lines?
+    tau = []
+    for sgn in (-1.0, 1.0):
+        ang = theta_v + sgn * step / 2.0
+        ne = np.stack([np.cos(ang), np.sin(ang)], axis=1)
+        un = (u * ne).sum(axis=1)
+        off = (qc * ne).sum(axis=1)
+        tau.append((r - off) / np.where(np.abs(un) > 1e-300, un, 1e-300))
+    lo = np.minimum(tau[0], tau[1])
+    hi = np.maximum(tau[0], tau[1])
+    # Segment extent along the line, measured from Q.
+    sa = -tq
+    sb = L - tq
+    overlap = np.minimum(sb, hi) - np.maximum(sa, lo)
+    return beyond & (overlap > TOL)
 
 
 def _tangent_at(p: FloatArray, prev: FloatArray, nxt: FloatArray, other: FloatArray) -> BoolArray:

@@ -1,18 +1,24 @@
 """Voronoi roadmap: paths along the generalized Voronoi diagram, as far from obstacles as it gets.
 
 The boundaries of the inflated obstacles (each disc, each polygon) and the arena walls are
-sampled; ``scipy.spatial.Voronoi`` of the samples, keeping only ridges between samples of
-DIFFERENT obstacles, approximates the generalized Voronoi diagram (the set of points equally far
-from two obstacles). Ridges are kept when they lie in the arena and their exact clearance (the
-world's segment query, not the sample distances) reaches ``min_clearance``: by default the
-reach of the visibility planner's circumscribing polygons beyond the discs, so a passage the
-polygons close is not taken by either planner.
+sampled; the Voronoi diagram of the samples (``voronoi_ridges``: the same diagram as
+``scipy.spatial.Voronoi``, read off the dual Delaunay triangulation in arrays), keeping only
+ridges between samples of DIFFERENT obstacles, approximates the generalized Voronoi diagram
+(the points equally far from two obstacles). Ridges are kept when they lie in the arena and
+their exact clearance (the world's segment query, not the sample distances) reaches
+``min_clearance``: by default the reach of the visibility planner's circumscribing polygons
+beyond the discs, so a passage the polygons close is taken by neither planner.
 
-Start and goal join the roadmap by collision-free segments to their ``k_connect`` nearest
-nodes (and to each other when the straight segment is free). The path is the one with the
-LARGEST BOTTLENECK CLEARANCE (the maximin path, read off a maximum spanning tree), and among
-paths with that bottleneck the shortest (Dijkstra on the edges that keep it): so no other path
-of the graph passes a narrow place with more room.
+Start and goal join the roadmap by segments to their ``k_connect`` nearest nodes, each keeping
+at least ``min(min_clearance, clearance of the end point)`` (so joining never brings the path
+closer to an obstacle than the roadmap or the end point itself already is; if no node can be
+joined that way, the freest segments are used), and to each other when the straight segment
+keeps that much too.
+
+``objective="shortest"`` (default) takes the shortest path on that graph (Dijkstra): every
+edge runs midway between obstacles. ``objective="maximin"`` takes the path with the LARGEST
+BOTTLENECK clearance (read off a maximum spanning tree) and the shortest among those: the
+widest way, at the price of detours.
 """
 
 from __future__ import annotations
@@ -38,10 +44,11 @@ IntArray = NDArray[np.intp]
 class VoronoiConfig:
     """Sampling and connection settings of the Voronoi roadmap."""
 
-    spacing: float = 0.10  # boundary sample spacing, m
-    min_samples_per_disc: int = 12
+    spacing: float = 0.15  # boundary sample spacing, m
+    min_samples_per_disc: int = 10
     k_connect: int = 8
     min_clearance: float | None = None  # None: the world's polygon margin
+    objective: str = "shortest"  # or "maximin"
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.spacing) and self.spacing > 0.0):
@@ -54,6 +61,10 @@ class VoronoiConfig:
             math.isfinite(self.min_clearance) and self.min_clearance >= 0.0
         ):
             raise ValueError("VoronoiConfig.min_clearance must be None or a number >= 0")
+        if self.objective not in ("shortest", "maximin"):
+            raise ValueError(
+                f"VoronoiConfig.objective must be 'shortest' or 'maximin', got {self.objective!r}"
+            )
 
 
 @dataclass(frozen=True)
@@ -133,6 +144,12 @@ def voronoi_ridges(points: FloatArray) -> tuple[FloatArray, IntArray, IntArray]:
     return centres, np.stack([t, n], axis=1), ridge_points
 
 
+def roadmap_threshold(world: PlanningWorld, cfg: VoronoiConfig) -> float:
+    """Smallest clearance a roadmap edge must keep."""
+    thr = world.polygon_margin if cfg.min_clearance is None else cfg.min_clearance
+    return max(thr, 1e-6)
+
+
 def build_roadmap(world: PlanningWorld, cfg: VoronoiConfig | None = None) -> Roadmap:
     """Generalized Voronoi roadmap of ``world`` (edges with clearance >= the threshold)."""
     cfg = cfg or VoronoiConfig()
@@ -144,8 +161,7 @@ def build_roadmap(world: PlanningWorld, cfg: VoronoiConfig | None = None) -> Roa
     rv = rv[labels[rp[:, 0]] != labels[rp[:, 1]]]
     inside = world.inside_bounds(V, tol=-TOL)
     rv = rv[inside[rv[:, 0]] & inside[rv[:, 1]]]
-    thr = world.polygon_margin if cfg.min_clearance is None else cfg.min_clearance
-    thr = max(thr, 1e-6)
+    thr = roadmap_threshold(world, cfg)
     clr = world.segment_clearance(V[rv[:, 0]], V[rv[:, 1]])
     good = clr >= thr
     rv, clr = rv[good], clr[good]
@@ -154,9 +170,10 @@ def build_roadmap(world: PlanningWorld, cfg: VoronoiConfig | None = None) -> Roa
 
 
 def _connect(
-    world: PlanningWorld, roadmap: Roadmap, p: FloatArray, k: int
+    world: PlanningWorld, roadmap: Roadmap, p: FloatArray, k: int, floor: float
 ) -> tuple[IntArray, FloatArray]:
-    """Up to ``k`` nearest roadmap nodes joined to ``p`` by a free segment, and their clearance."""
+    """Up to ``k`` nearest roadmap nodes joined to ``p`` by a segment keeping ``floor``, and
+    their clearance; if there is none, the ``k`` freest free segments."""
     n = roadmap.nodes.shape[0]
     if n == 0:
         return np.zeros(0, dtype=np.intp), np.zeros(0)
@@ -164,20 +181,30 @@ def _connect(
     order = np.argsort(d)
     found: list[IntArray] = []
     clear: list[FloatArray] = []
+    spare_i: list[IntArray] = []
+    spare_c: list[FloatArray] = []
     got = 0
     lo = 0
     batch = 4 * k
     while lo < n and got < k:
         idx = order[lo : lo + batch]
         c = world.segment_clearance(np.repeat(p[None], idx.size, axis=0), roadmap.nodes[idx])
-        free = c > TOL
-        take = idx[free][: k - got]
+        good = c >= floor - 1e-12
+        take = idx[good][: k - got]
         found.append(take)
-        clear.append(c[free][: k - got])
+        clear.append(c[good][: k - got])
         got += take.size
+        spare = (c > TOL) & ~good
+        spare_i.append(idx[spare])
+        spare_c.append(c[spare])
         lo += batch
         batch *= 4
-    return np.concatenate(found), np.concatenate(clear)
+    if got:
+        return np.concatenate(found), np.concatenate(clear)
+    si = np.concatenate(spare_i)
+    sc = np.concatenate(spare_c)
+    best = np.argsort(-sc)[:k]
+    return si[best], sc[best]
 
 
 def voronoi_route(
@@ -187,21 +214,23 @@ def voronoi_route(
     cfg: VoronoiConfig | None = None,
     roadmap: Roadmap | None = None,
 ) -> tuple[FloatArray, Roadmap]:
-    """Maximin-clearance (then shortest) polyline from ``start`` to ``goal`` on the roadmap.
+    """Polyline from ``start`` to ``goal`` on the roadmap (see the module doc).
 
     Raises ``NoPathError("unreachable", ...)`` when no roadmap path joins them.
     """
     cfg = cfg or VoronoiConfig()
     rm = roadmap if roadmap is not None else build_roadmap(world, cfg)
+    thr = roadmap_threshold(world, cfg)
+    cs, cg = world.point_clearance(np.stack([start, goal]))
     n = rm.nodes.shape[0]
     s, g = n, n + 1
-    si, sc = _connect(world, rm, start, cfg.k_connect)
-    gi, gc = _connect(world, rm, goal, cfg.k_connect)
+    si, sc = _connect(world, rm, start, cfg.k_connect, min(thr, float(cs)))
+    gi, gc = _connect(world, rm, goal, cfg.k_connect, min(thr, float(cg)))
     u = [rm.edges[:, 0], np.full(si.size, s), np.full(gi.size, g)]
     v = [rm.edges[:, 1], si, gi]
     c = [rm.clearance, sc, gc]
     direct = world.segment_clearance(start, goal)[0]
-    if direct > TOL:
+    if direct > TOL and direct >= min(thr, float(cs), float(cg)) - 1e-12:
         u.append(np.array([s]))
         v.append(np.array([g]))
         c.append(np.array([direct]))
@@ -217,7 +246,24 @@ def voronoi_route(
     )
     if U.size == 0:
         raise unreachable
-    # Maximin bottleneck: the path between s and g in a maximum spanning tree.
+    if cfg.objective == "maximin":
+        keep = _bottleneck(U, W, C, s, g, N, unreachable) - 1e-12 <= C
+        U, W = U[keep], W[keep]
+    L = np.hypot(*(nodes[U] - nodes[W]).T) + 1e-15
+    G = coo_matrix((L, (U, W)), shape=(N, N)).tocsr()
+    dist, pred = dijkstra(G, directed=False, indices=s, return_predecessors=True)
+    if not np.isfinite(dist[g]):
+        raise unreachable
+    route = [g]
+    while route[-1] != s:
+        route.append(int(pred[route[-1]]))
+    return nodes[route[::-1]], rm
+
+
+def _bottleneck(
+    U: IntArray, W: IntArray, C: FloatArray, s: int, g: int, N: int, unreachable: Exception
+) -> float:
+    """Largest bottleneck clearance of any s-g path: the s-g path in a maximum spanning tree."""
     top = float(C.max()) + 1.0
     T = minimum_spanning_tree(coo_matrix((top - C, (U, W)), shape=(N, N)).tocsr())
     _, pred = breadth_first_order(T, s, directed=False, return_predecessors=True)
@@ -233,14 +279,4 @@ def voronoi_route(
     order = np.argsort(keys)
     want = np.minimum(a, b).astype(np.int64) * N + np.maximum(a, b)
     pos = order[np.searchsorted(keys, want, sorter=order)]
-    bottleneck = float((top - Tc.data[pos]).min())
-    keep = bottleneck - 1e-12 <= C
-    L = np.hypot(*(nodes[U[keep]] - nodes[W[keep]]).T) + 1e-15
-    G = coo_matrix((L, (U[keep], W[keep])), shape=(N, N)).tocsr()
-    dist, pred2 = dijkstra(G, directed=False, indices=s, return_predecessors=True)
-    if not np.isfinite(dist[g]):  # cannot happen: the tree path keeps the bottleneck
-        raise unreachable
-    route = [g]
-    while route[-1] != s:
-        route.append(int(pred2[route[-1]]))
-    return nodes[route[::-1]], rm
+    return float((top - Tc.data[pos]).min())

@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 
 from navigation.path import NoPathError, Path
-from navigation.planner import plan
+from navigation.planner import VoronoiPlanner, plan
+from navigation.voronoi import VoronoiConfig
 from navigation.world import Disc, PlanningWorld
 
 STEP = 0.002  # dense check spacing, m
@@ -129,6 +130,11 @@ def test_random_worlds_paths_are_free_and_ordered(n: int, seed: int) -> None:
         vis, vor = paths["visibility"], paths["voronoi"]
         assert vis.length_m <= vor.length_m + 1e-9
         assert vor.clearance_m >= vis.clearance_m - 1e-9
+        # The maximin variant: the widest way of the same graph, so never narrower.
+        wide = VoronoiPlanner(VoronoiConfig(objective="maximin")).plan(world, start, goal)
+        assert_valid_path(wide, world, start, goal)
+        assert wide.clearance_m >= vor.clearance_m - 1e-9
+        assert vis.length_m <= wide.length_m + 1e-9
 
 
 def test_enough_random_worlds_have_paths() -> None:
@@ -254,20 +260,34 @@ def test_visibility_matches_brute_force(seed: int) -> None:
 
 
 # --- designed worlds -------------------------------------------------------------------------
-def test_voronoi_takes_the_wide_way_visibility_the_short_one() -> None:
-    """A wall of discs with a narrow gap in the middle and open ends: the visibility path goes
-    through the gap, the Voronoi path around (more room), as its maximin rule says."""
+def test_voronoi_objectives_on_a_wall_with_a_gap() -> None:
+    """A wall of discs with a narrow gap in the middle and open ends. The visibility path and
+    the shortest Voronoi path go through the gap (the Voronoi one midway, with all the room the
+    gap has); the maximin Voronoi path goes round the end of the wall, where there is more."""
     xs = np.arange(1.0, 5.01, 0.5)
     discs = [Disc((x, 2.5), 0.27) for x in xs if abs(x - 3.0) > 0.1]  # gap at x = 3
     world = PlanningWorld((0.0, 0.0, 6.0, 5.0), discs)
-    start, goal = np.array([3.0, 0.6]), np.array([3.0, 4.4])
+    start, goal = np.array([3.0, 0.6]), np.array([1.5, 4.4])  # the straight line is blocked
     vis = plan(world, start, goal, "visibility")
     vor = plan(world, start, goal, "voronoi")
+    widest = VoronoiPlanner(VoronoiConfig(objective="maximin")).plan(world, start, goal)
+    for p in (vis, vor, widest):
+        assert_valid_path(p, world, start, goal)
     gap_clear = (1.0 - 2 * 0.27) / 2.0  # half the gap between the discs at x = 2.5 and 3.5
-    assert vis.length_m < 4.0  # straight through the gap
-    assert vis.clearance_m < gap_clear + 1e-9
-    assert vor.clearance_m > gap_clear + 0.05  # it went round the end of the wall
-    assert vor.length_m > vis.length_m
+
+    def crossing_x(path: Path) -> float:
+        """Where the path crosses the wall's line y = 2.5."""
+        xy = path.xy
+        k = int(np.flatnonzero((xy[:-1, 1] - 2.5) * (xy[1:, 1] - 2.5) <= 0)[0])
+        (x1, y1), (x2, y2) = xy[k], xy[k + 1]
+        return float(x1 + (2.5 - y1) * (x2 - x1) / (y2 - y1))
+
+    assert 2.5 < crossing_x(vis) < 3.5 and 2.5 < crossing_x(vor) < 3.5  # through the gap
+    assert not 0.7 < crossing_x(widest) < 5.3  # round an end of the wall
+    assert vis.clearance_m < 0.01  # round a polygon vertex
+    assert vor.clearance_m == pytest.approx(gap_clear, abs=0.01)  # midway through it
+    assert widest.clearance_m > gap_clear + 0.05  # round the end of the wall
+    assert widest.length_m > vor.length_m >= vis.length_m
 
 
 def test_empty_world_straight_line() -> None:

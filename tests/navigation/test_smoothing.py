@@ -67,8 +67,8 @@ def test_shortcut_keeps_the_clearance_floor(seed: int) -> None:
     xy, _ = shortcut(world, vor.xy, min_clearance=floor)
     want = min(floor, vor.clearance_m)
     assert dense_disc_clearance(world, xy) >= want - 1e-9
-    plain, _ = shortcut(world, vor.xy)
-    assert make_path(world, plain, "x").length_m <= make_path(world, xy, "x").length_m + 1e-12
+    assert make_path(world, xy, "x").length_m <= vor.length_m + 1e-12
+    assert np.array_equal(xy[[0, -1]], vor.xy[[0, -1]])
 
 
 def test_right_angle_corner_is_rounded_to_the_radius() -> None:

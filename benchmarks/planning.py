@@ -1,0 +1,156 @@
+"""Planning time of both planners at 10, 50 and 100 obstacles, beside pyvisgraph.
+
+Each world holds N inflated discs (radius 0.20..0.35 m) placed at random (seeded) with their
+circumscribing polygons (``disc_sides``, 12 by default) at least 5 cm apart, so pyvisgraph,
+which treats polygons as obstacles without an arena, sees the same free space: the arena is
+the obstacle field plus 0.5 m on every side, and start and goal lie inside it, so the arena
+never binds the shortest path (it lies in the convex hull of the polygons, start and goal).
+Start and goal are opposite corners of the field, outside every polygon.
+
+Timed (one thread, median of ``--repeats`` runs after a warm-up):
+  - ours: building the PlanningWorld from the disc list plus ``plan(...)`` (what the loop pays
+    each step when the map changed);
+  - pyvisgraph 0.2.1: making its Points from the same polygons, ``VisGraph.build`` and
+    ``shortest_path`` (what a user pays when the map changes: its graph must be rebuilt).
+``length_diff_m`` is the row's length minus pyvisgraph's (the visibility rows must agree
+within 1e-6 m; on the Voronoi rows it is the price of the clearance).
+
+    .venv/bin/python benchmarks/planning.py [--json] [--repeats 15] [--pv-repeats 3]
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import math  # noqa: E402
+import statistics  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path as FsPath  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+sys.path.insert(0, str(FsPath(__file__).resolve().parents[1]))
+
+from navigation.planner import plan  # noqa: E402
+from navigation.world import Disc, PlanningWorld  # noqa: E402
+
+SIDES = 12
+GAP = 0.05
+
+
+def make_discs(n: int, seed: int) -> tuple[list[tuple[np.ndarray, float]], float]:
+    """N non-overlapping discs (polygons >= GAP apart) in a square field of side ``size``."""
+    rng = np.random.default_rng(seed)
+    size = 1.0 + 0.55 * math.sqrt(n) * 1.6
+    sec = 1.0 / math.cos(math.pi / SIDES)
+    discs: list[tuple[np.ndarray, float]] = []
+    corners = np.array([[0.0, 0.0], [size, size]])
+    tries = 0
+    while len(discs) < n:
+        tries += 1
+        if tries > 200000:
+            raise RuntimeError("could not place the obstacles; enlarge the field")
+        c = rng.uniform(0.0, size, 2)
+        r = float(rng.uniform(0.20, 0.35))
+        if np.min(np.linalg.norm(corners - c, axis=1)) < r * sec + 0.1:
+            continue
+        if all(np.linalg.norm(c - c2) >= (r + r2) * sec + GAP for c2, r2 in discs):
+            discs.append((c, r))
+    return discs, size
+
+
+def build_world(discs: list[tuple[np.ndarray, float]], size: float) -> PlanningWorld:
+    return PlanningWorld(
+        (-0.5, -0.5, size + 0.5, size + 0.5),
+        [Disc(c, r) for c, r in discs],
+        disc_sides=SIDES,
+    )
+
+
+def time_ours(discs, size, start, goal, planner: str, repeats: int):
+    build_world(discs, size)
+    plan(build_world(discs, size), start, goal, planner)  # warm-up
+    ts = []
+    path = None
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        world = build_world(discs, size)
+        path = plan(world, start, goal, planner)
+        ts.append(time.perf_counter() - t0)
+    return statistics.median(ts) * 1e3, path
+
+
+def time_pyvisgraph(world: PlanningWorld, start, goal, repeats: int):
+    import pyvisgraph as vg
+
+    polys = [p.tolist() for p in world.disc_polygons()]
+    ts = []
+    length = math.nan
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        g = vg.VisGraph()
+        g.build([[vg.Point(x, y) for x, y in poly] for poly in polys], workers=1, status=False)
+        route = g.shortest_path(vg.Point(*start), vg.Point(*goal))
+        ts.append(time.perf_counter() - t0)
+        length = sum(math.hypot(b.x - a.x, b.y - a.y) for a, b in zip(route, route[1:]))
+    return statistics.median(ts) * 1e3, length
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--json", action="store_true", help="print one JSON object")
+    ap.add_argument("--repeats", type=int, default=15, help="runs per planner (median)")
+    ap.add_argument("--pv-repeats", type=int, default=3, help="pyvisgraph runs (median)")
+    ap.add_argument("--seed", type=int, default=2026)
+    args = ap.parse_args()
+
+    rows = []
+    for n in (10, 50, 100):
+        discs, size = make_discs(n, args.seed + n)
+        world = build_world(discs, size)
+        start = np.array([0.0, 0.0])
+        goal = np.array([size, size])
+        pv_ms, pv_len = time_pyvisgraph(world, start, goal, args.pv_repeats)
+        for planner in ("voronoi", "visibility"):
+            ms, path = time_ours(discs, size, start, goal, planner, args.repeats)
+            rows.append(
+                {
+                    "obstacles": n,
+                    "planner": planner,
+                    "ms": round(ms, 3),
+                    "length_m": path.length_m,
+                    "clearance_m": path.clearance_m,
+                    "pyvisgraph_ms": round(pv_ms, 1) if planner == "visibility" else None,
+                    "length_diff_m": path.length_m - pv_len,
+                }
+            )
+    if args.json:
+        print(json.dumps({"rows": rows}))
+        return 0
+    print(
+        f"{'obstacles':>9} {'planner':>10} {'ms':>8} {'length_m':>10} {'clearance_m':>11} "
+        f"{'pyvisgraph_ms':>13} {'speedup':>8} {'length_diff_m':>14}"
+    )
+    for r in rows:
+        pv = r["pyvisgraph_ms"]
+        pv_s = f"{pv:13.1f}" if pv is not None else f"{'':>13}"
+        sp = f"{pv / r['ms']:7.0f}x" if pv is not None else f"{'':>8}"
+        print(
+            f"{r['obstacles']:9d} {r['planner']:>10} {r['ms']:8.2f} {r['length_m']:10.4f} "
+            f"{r['clearance_m']:11.4f} {pv_s} {sp} {r['length_diff_m']:14.2e}"
+        )
+    print(
+        f"(one thread; medians of {args.repeats} runs, pyvisgraph {args.pv_repeats}; "
+        f"{SIDES}-sided polygons around each disc; arena does not bind)"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
