@@ -6,6 +6,19 @@ foreign), refine the four outer corners (``vision.refine``), undistort them, sol
 pose (``vision.pose``) and turn it into planar range, bearing and facing in base_link with the
 camera mounting at the given pan and tilt. Per tag over the step: ``vision.fusion``.
 
+Rules worth knowing:
+
+- The tag's side length comes from the registry's entry for its ID, else from the payload's
+  optional size, else the registry's default (``LandmarkRegistry.size_of``).
+- A tag needs ``config.fusion.min_frames`` consistent frames in the step for an observation;
+  when the step holds fewer usable frames than that, all of them are needed instead (so a
+  one-frame call can still observe).
+- ``Observation.stamp`` is the median stamp of the frames kept for that tag;
+  ``sensor_offset`` is the optical centre projected to the ground at the given pan and tilt;
+  ``extras`` hold the spread, the rejected-frame count, the 3D range, the viewing angle from
+  the tag's normal (``incidence_rad``) and the PnP reprojection error.
+- ``SensorStep.foreign_codes`` counts the distinct foreign texts seen in the step.
+
 Nothing from outside makes it raise: bad frames, degenerate or edge-on tags and duplicate IDs
 are reported in ``SensorStep.rejected`` (each with a reason) and logged at debug level.
 """
