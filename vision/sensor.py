@@ -298,8 +298,6 @@ class LandmarkSensor:
             usable.append((float(stamp), image))
         usable.sort(key=lambda p: p[0])
         usable = usable[-self.config.frames_per_step :]
-        for r in rejected:
-            log.debug("frame rejected: %s", r.reason)
 
         readings: dict[int, list[_Reading]] = {}
         foreign: set[str] = set()
@@ -352,6 +350,8 @@ class LandmarkSensor:
                     },
                 )
             )
+        for r in rejected:
+            log.debug("rejected (stamp %s, tag %s): %s", r.stamp, r.tag_id, r.reason)
         return SensorStep(
             observations=observations,
             detections=newest,
