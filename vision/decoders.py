@@ -49,6 +49,7 @@ class RawDetection:
     text: str
     corners: NDArray[np.float64]
     decoder: str = ""
+    modules: int | None = None  # the symbol's side in modules, when the decoder says
 
 
 class Decoder(Protocol):
@@ -194,7 +195,7 @@ class ZxingDecoder:
             # pixel centres: x_roi = (x + 0.5) * s - 0.5
             cr = (self._corners(r) + 0.5) / s - 0.5 + np.array([x0, y0])
             if _valid_corners(cr):
-                out.append(RawDetection(r.text, cr, self.name))
+                out.append(RawDetection(r.text, cr, self.name, _modules(r)))
         return out
 
     def _retry_rectified(
@@ -218,7 +219,7 @@ class ZxingDecoder:
         for r in self._found(warped):
             cr = cv2.perspectiveTransform(self._corners(r).reshape(-1, 1, 2), Hinv).reshape(4, 2)
             if _valid_corners(cr):
-                out.append(RawDetection(r.text, cr.astype(np.float64), self.name))
+                out.append(RawDetection(r.text, cr.astype(np.float64), self.name, _modules(r)))
         return out
 
     def _retry_roi(
@@ -241,7 +242,7 @@ class ZxingDecoder:
                 if not _valid_corners(corners):
                     continue
                 if r.valid:
-                    _add_unique(out, RawDetection(r.text, corners, self.name))
+                    _add_unique(out, RawDetection(r.text, corners, self.name, _modules(r)))
                 else:
                     failed.append(corners)
         for corners in failed:
@@ -250,6 +251,15 @@ class ZxingDecoder:
             for det in self._retry_roi(gray, corners):
                 _add_unique(out, det)
         return out
+
+
+def _modules(r: Any) -> int | None:
+    """Side in modules of a zxing QR result (17 + 4 * version), if zxing reports the version."""
+    try:
+        v = int(r.extra.get("Version"))
+    except (AttributeError, TypeError, ValueError):
+        return None
+    return 17 + 4 * v if 1 <= v <= 40 else None
 
 
 def _same_place(a: NDArray[np.float64], b: NDArray[np.float64]) -> bool:

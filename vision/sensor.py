@@ -237,7 +237,8 @@ class LandmarkSensor:
             det, payload = items[0]
             corners, corners_u, refined = det.corners, None, False
             if self.config.refine:
-                ref = refine_corners(gray, det.corners, self.camera, modules=QR_MODULES)
+                modules = det.modules or QR_MODULES
+                ref = refine_corners(gray, det.corners, self.camera, modules=modules)
                 refined = ref.refined
                 corners, corners_u = ref.corners, ref.corners_undistorted
             if corners_u is None:
