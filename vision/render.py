@@ -248,7 +248,7 @@ def _project(K: NDArray[np.float64], P: NDArray[np.float64]) -> NDArray[np.float
     return uvw[:, :2] / uvw[:, 2:3]
 
 
-def _warp_card(
+def _warp_texture(
     canvas_img: NDArray[np.uint8], tex: NDArray[np.uint8], quad: NDArray[np.float64]
 ) -> None:
     """Warp ``tex`` (its continuous outline) onto ``quad`` (TL TR BR BL) of ``canvas_img``."""
@@ -259,8 +259,8 @@ def _warp_card(
     y1 = min(int(math.ceil(quad[:, 1].max())) + 2, ch)
     if x1 <= x0 or y1 <= y0:
         return
-    n = tex.shape[0]
-    src = np.array([[-0.5, -0.5], [n - 0.5, -0.5], [n - 0.5, n - 0.5], [-0.5, n - 0.5]], np.float32)
+    h, w = tex.shape[:2]
+    src = np.array([[-0.5, -0.5], [w - 0.5, -0.5], [w - 0.5, h - 0.5], [-0.5, h - 0.5]], np.float32)
     dst = (quad - [x0, y0]).astype(np.float32)
     H = cv2.getPerspectiveTransform(src, dst)
     roi = np.ascontiguousarray(canvas_img[y0:y1, x0:x1])
@@ -291,22 +291,9 @@ def _choose_level(quad: NDArray[np.float64], side_modules: int) -> int:
     return level
 
 
-def render_frame(
-    camera: CameraModel,
-    R_world_optical: ArrayLike,
-    t_world_optical: ArrayLike,
-    tags: Sequence[TagPlacement],
-    rng: np.random.Generator,
-    blur_sigma: float = 0.6,
-    noise_sigma: float = 3.0,
-    background: bool = True,
-) -> Render:
-    """Render what ``camera`` at pose (R, t) (``p_world = R @ p_optical + t``) sees of ``tags``.
-
-    ``blur_sigma`` (px, Gaussian, 0 = none) and ``noise_sigma`` (grey levels per channel, 0 =
-    none); ``background=False`` gives a plain mid-grey background. ``rng`` drives the background
-    crop and the noise, so the same seed gives the same image. Tag ids must be unique.
-    """
+def _check_pose(
+    R_world_optical: ArrayLike, t_world_optical: ArrayLike, blur_sigma: float, noise_sigma: float
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     R = np.asarray(R_world_optical, dtype=float)
     t = np.asarray(t_world_optical, dtype=float).reshape(-1)
     if (
@@ -323,18 +310,107 @@ def render_frame(
         or not (math.isfinite(blur_sigma) and math.isfinite(noise_sigma))
     ):
         raise ValueError("blur_sigma and noise_sigma must be finite and >= 0")
+    return R, t
+
+
+def _start(canvas: _Canvas, rng: np.random.Generator, background: bool) -> NDArray[np.uint8]:
+    if background:
+        bg = _background(canvas.height, canvas.width)
+        ox, oy = (int(v) for v in rng.integers(0, _BG_MARGIN + 1, size=2))
+        return bg[oy : oy + canvas.height, ox : ox + canvas.width].copy()
+    return np.full((canvas.height, canvas.width, 3), 128, np.uint8)
+
+
+def _distort(img: NDArray[np.uint8], canvas: _Canvas) -> NDArray[np.uint8]:
+    if canvas.map1 is None:
+        return img
+    return cv2.remap(
+        img,
+        canvas.map1,
+        canvas.map2,
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=(0, 0, 0),
+    )
+
+
+def _degrade(
+    img: NDArray[np.uint8], rng: np.random.Generator, blur_sigma: float, noise_sigma: float
+) -> NDArray[np.uint8]:
+    if blur_sigma > 0:
+        img = cv2.GaussianBlur(img, (0, 0), blur_sigma)
+    if noise_sigma > 0:
+        H, W = img.shape[:2]
+        bank = _noise_bank(H, W)
+        n = H * W * 3
+        start = int(rng.integers(0, bank.size - n + 1))
+        noise = bank[start : start + n].reshape(H, W, 3)
+        img = cv2.addWeighted(img, 1.0, noise, float(noise_sigma), 0.0, dtype=cv2.CV_8U)
+    return img
+
+
+def render_plane(
+    camera: CameraModel,
+    R_world_optical: ArrayLike,
+    t_world_optical: ArrayLike,
+    texture: NDArray[np.uint8],
+    corners_world: ArrayLike,
+    rng: np.random.Generator,
+    blur_sigma: float = 0.6,
+    noise_sigma: float = 3.0,
+    background: bool = True,
+) -> NDArray[np.uint8]:
+    """Render one planar rectangle (a chessboard, a poster) carrying ``texture``.
+
+    ``corners_world`` (4, 3) are the world positions of the texture's outer corners TL, TR, BR,
+    BL (the continuous outline, i.e. pixel (0, 0)'s outer corner is TL). The texture (grey or
+    BGR) is area-resampled towards its projected size first, so it is not aliased. Returns the
+    BGR image; the caller knows the geometry (project its own 3D points with ``camera``).
+    """
+    R, t = _check_pose(R_world_optical, t_world_optical, blur_sigma, noise_sigma)
+    P = np.asarray(corners_world, dtype=float)
+    if P.shape != (4, 3):
+        raise ValueError(f"corners_world must be (4, 3), got {P.shape}")
+    tex = texture if texture.ndim == 3 else cv2.cvtColor(texture, cv2.COLOR_GRAY2BGR)
+    canvas = _canvas(camera)
+    img = _start(canvas, rng, background)
+    P_o = (P - t) @ R
+    if np.all(P_o[:, 2] > NEAR_M):
+        quad = _project(canvas.K, P_o)
+        edges = np.linalg.norm(np.roll(quad, -1, axis=0) - quad, axis=1)
+        h, w = tex.shape[:2]
+        scale = max(edges[0], edges[2]) / w, max(edges[1], edges[3]) / h
+        if max(scale) < 1.0:
+            size = (max(2, int(math.ceil(w * max(scale)))), max(2, int(math.ceil(h * max(scale)))))
+            tex = cv2.resize(tex, size, interpolation=cv2.INTER_AREA)
+        _warp_texture(img, tex, quad)
+    return _degrade(_distort(img, canvas), rng, blur_sigma, noise_sigma)
+
+
+def render_frame(
+    camera: CameraModel,
+    R_world_optical: ArrayLike,
+    t_world_optical: ArrayLike,
+    tags: Sequence[TagPlacement],
+    rng: np.random.Generator,
+    blur_sigma: float = 0.6,
+    noise_sigma: float = 3.0,
+    background: bool = True,
+) -> Render:
+    """Render what ``camera`` at pose (R, t) (``p_world = R @ p_optical + t``) sees of ``tags``.
+
+    ``blur_sigma`` (px, Gaussian, 0 = none) and ``noise_sigma`` (grey levels per channel, 0 =
+    none); ``background=False`` gives a plain mid-grey background. ``rng`` drives the background
+    crop and the noise, so the same seed gives the same image. Tag ids must be unique.
+    """
+    R, t = _check_pose(R_world_optical, t_world_optical, blur_sigma, noise_sigma)
     ids = [tag.tag_id for tag in tags]
     if len(set(ids)) != len(ids):
         raise ValueError(f"tag ids must be unique within one render, got {ids}")
 
     W, H = camera.width, camera.height
     canvas = _canvas(camera)
-    if background:
-        bg = _background(canvas.height, canvas.width)
-        ox, oy = (int(v) for v in rng.integers(0, _BG_MARGIN + 1, size=2))
-        img = bg[oy : oy + canvas.height, ox : ox + canvas.width].copy()
-    else:
-        img = np.full((canvas.height, canvas.width, 3), 128, np.uint8)
+    img = _start(canvas, rng, background)
 
     # Place every card in the optical frame and decide how to draw it.
     items = []
@@ -370,21 +446,13 @@ def render_frame(
         if mode == "code":
             pyramid = card_pyramid(tag.payload)
             level = _choose_level(quad, QR_MODULES + 2 * QUIET_MODULES)
-            _warp_card(img, pyramid[level], quad)
+            _warp_texture(img, pyramid[level], quad)
         else:
             grey = CARD_BACK if mode == "back" else WHITE
             pts = np.round(quad * 16).astype(np.int32)
             cv2.fillConvexPoly(img, pts, (grey, grey, grey), cv2.LINE_AA, shift=4)
 
-    if canvas.map1 is not None:
-        img = cv2.remap(
-            img,
-            canvas.map1,
-            canvas.map2,
-            cv2.INTER_LINEAR,
-            borderMode=cv2.BORDER_CONSTANT,
-            borderValue=(0, 0, 0),
-        )
+    img = _distort(img, canvas)
 
     # Ground truth for the readable codes.
     corners: dict[int, NDArray[np.float64]] = {}
@@ -414,14 +482,7 @@ def render_frame(
         R_wt, t_wt = tag.pose()
         poses[tag.tag_id] = (R.T @ R_wt, R.T @ (t_wt - t))
 
-    if blur_sigma > 0:
-        img = cv2.GaussianBlur(img, (0, 0), blur_sigma)
-    if noise_sigma > 0:
-        bank = _noise_bank(H, W)
-        n = H * W * 3
-        start = int(rng.integers(0, bank.size - n + 1))
-        noise = bank[start : start + n].reshape(H, W, 3)
-        img = cv2.addWeighted(img, 1.0, noise, float(noise_sigma), 0.0, dtype=cv2.CV_8U)
+    img = _degrade(img, rng, blur_sigma, noise_sigma)
     return Render(
         image=img,
         corners=corners,

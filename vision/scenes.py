@@ -14,13 +14,14 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
 from vision.camera import CameraModel
 from vision.mounting import R_BASE_OPTICAL0
 from vision.payload import MAX_ID
-from vision.render import Render, TagPlacement, render_frame
+from vision.render import Render, TagPlacement, render_frame, render_plane
 
 CAMERA_HEIGHT = 0.12
 FACTS_RANGE_M = (0.3, 3.0)
@@ -142,4 +143,87 @@ def facts_scene(
         size_m=size_m,
         blur_sigma=float(rng.uniform(*FACTS_BLUR_PX)),
         noise_sigma=float(rng.uniform(*FACTS_NOISE)),
+    )
+
+
+# --------------------------------------------------------------------------- chessboards
+def chessboard_texture(
+    pattern: tuple[int, int], px_per_square: int = 40, margin_squares: int = 1
+) -> NDArray[np.uint8]:
+    """A grey chessboard with ``pattern`` = (cols, rows) *inner* corners and a white margin."""
+    cols = pattern[0] + 1 + 2 * margin_squares
+    rows = pattern[1] + 1 + 2 * margin_squares
+    cells = np.full((rows, cols), 235, np.uint8)
+    for j in range(margin_squares, rows - margin_squares):
+        for i in range(margin_squares, cols - margin_squares):
+            if (i + j) % 2 == 0:
+                cells[j, i] = 25
+    return cv2.resize(
+        cells, (cols * px_per_square, rows * px_per_square), interpolation=cv2.INTER_NEAREST
+    )
+
+
+def _rot_xyz(ax: float, ay: float, az: float) -> NDArray[np.float64]:
+    rx = cv2.Rodrigues(np.array([ax, 0.0, 0.0]))[0]
+    ry = cv2.Rodrigues(np.array([0.0, ay, 0.0]))[0]
+    rz = cv2.Rodrigues(np.array([0.0, 0.0, az]))[0]
+    return rx @ ry @ rz
+
+
+def chessboard_views(
+    camera: CameraModel,
+    rng: np.random.Generator,
+    n: int,
+    pattern: tuple[int, int] = (11, 8),
+    square_m: float = 0.022,
+    *,
+    distance_m: tuple[float, float] = (0.30, 0.45),
+    blur_sigma: float = 0.7,
+    noise_sigma: float = 2.0,
+) -> list[tuple[str, NDArray[np.uint8]]]:
+    """``n`` rendered calibration shots ``(name, image)`` of a chessboard through ``camera``.
+
+    The board centres are spread over a 4x3 grid of the image, ``distance_m`` away, each board
+    turned partly towards the camera and tilted at random by up to +-0.5 rad (and rolled up to
+    +-0.3 rad), as a careful user would hold it.
+    """
+    px = 40
+    tex = chessboard_texture(pattern, px)
+    h, w = tex.shape
+    Wm, Hm = w / px * square_m, h / px * square_m
+    targets = [(u, v) for v in (0.25, 0.5, 0.75) for u in (0.2, 0.4, 0.6, 0.8)]
+    out = []
+    for k in range(n):
+        u, v = targets[k % len(targets)]
+        u = (u + rng.uniform(-0.03, 0.03)) * camera.width
+        v = (v + rng.uniform(-0.03, 0.03)) * camera.height
+        ray = np.r_[camera.undistort_normalized([[u, v]])[0], 1.0]
+        centre = ray * rng.uniform(*distance_m)
+        R = _rot_xyz(
+            -0.7 * math.atan(ray[1]) + rng.uniform(-0.5, 0.5),
+            0.7 * math.atan(ray[0]) + rng.uniform(-0.5, 0.5),
+            rng.uniform(-0.3, 0.3),
+        )
+        ex, ey = R[:, 0], R[:, 1]
+        tl = centre - ex * Wm / 2 - ey * Hm / 2
+        corners = np.array([tl, tl + ex * Wm, tl + ex * Wm + ey * Hm, tl + ey * Hm])
+        img = render_plane(
+            camera,
+            np.eye(3),
+            np.zeros(3),
+            tex,
+            corners,
+            rng,
+            blur_sigma=blur_sigma,
+            noise_sigma=noise_sigma,
+        )
+        out.append((f"view{k:02d}", img))
+    return out
+
+
+def wide_lens() -> CameraModel:
+    """A PiCar-V-like webcam at 640x480: about 125 deg diagonal field of view, strong barrel
+    distortion (k1 = -0.28), slightly off-centre principal point."""
+    return CameraModel.from_params(
+        330.0, 331.5, 322.0, 236.0, 640, 480, dist=(-0.28, 0.07, 0.0006, -0.0004, -0.006)
     )

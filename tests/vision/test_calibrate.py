@@ -1,0 +1,84 @@
+"""Calibration on rendered chessboards through a known wide lens recovers that lens."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from vision.calibrate import CalibrationError, calibrate, find_board, images_in, parse_pattern
+from vision.scenes import chessboard_views, wide_lens
+
+PATTERN = (11, 8)  # inner corners: a board of 12 x 9 squares
+SQUARE_M = 0.022
+TRUE = wide_lens()  # ~125 deg diagonal, strong barrel distortion
+
+
+@pytest.fixture(scope="module")
+def views() -> list[tuple[str, np.ndarray]]:
+    return chessboard_views(TRUE, np.random.default_rng(42), 28, PATTERN, SQUARE_M)
+
+
+def test_calibration_recovers_the_wide_lens(views: list[tuple[str, np.ndarray]]) -> None:
+    res = calibrate(views, PATTERN, SQUARE_M)
+    cam = res.camera
+    assert res.n_used >= 24
+    assert res.rms_px < 0.2
+    assert set(res.per_image_px) | set(res.rejected) == {name for name, _ in views}
+    assert abs(cam.fx / TRUE.fx - 1) < 0.01 and abs(cam.fy / TRUE.fy - 1) < 0.01
+    assert abs(cam.cx - TRUE.cx) < 2.0 and abs(cam.cy - TRUE.cy) < 2.0
+    # Undistorted corners: each detected corner undistorted by the fitted model and by the true
+    # lens (each with its own K, as the pipeline hands them to PnP).
+    px = np.vstack([find_board(img, PATTERN) for name, img in views if name in res.per_image_px])
+    err = np.linalg.norm(cam.undistort_pixels(px) - TRUE.undistort_pixels(px), axis=1)
+    assert np.sqrt(np.mean(err**2)) < 0.3, (np.median(err), np.percentile(err, 95), err.max())
+    assert np.median(err) < 0.1
+    # Where the wide lens bends least (within 200 px of the centre) every corner is within 0.3 px.
+    inner = np.linalg.norm(px - [TRUE.cx, TRUE.cy], axis=1) < 200
+    assert inner.sum() > 500 and err[inner].max() < 0.3
+
+
+def test_too_few_boards_is_refused_with_a_clear_message(
+    views: list[tuple[str, np.ndarray]],
+) -> None:
+    blank = [(f"blank{k}", np.full((480, 640, 3), 128, np.uint8)) for k in range(5)]
+    msg = r"11x8 board was found in only 3 of 8 images; at least 8"
+    with pytest.raises(CalibrationError, match=msg):
+        calibrate(views[:3] + blank, PATTERN, SQUARE_M)
+    with pytest.raises(CalibrationError, match="differs"):
+        calibrate([views[0], ("small", np.zeros((240, 320, 3), np.uint8))], PATTERN, SQUARE_M)
+    with pytest.raises(CalibrationError, match="no images"):
+        calibrate([], PATTERN, SQUARE_M)
+
+
+def test_wrong_board_size_finds_nothing(views: list[tuple[str, np.ndarray]]) -> None:
+    assert find_board(views[4][1], (13, 10)) is None
+    assert find_board(np.zeros((0, 0), np.uint8), PATTERN) is None
+
+
+def test_images_in_folder(tmp_path: Path, views: list[tuple[str, np.ndarray]]) -> None:
+    for name, img in views[:2]:
+        cv2.imwrite(str(tmp_path / f"{name}.png"), img)
+    (tmp_path / "notes.txt").write_text("not an image")
+    (tmp_path / "broken.jpg").write_bytes(b"\xff\xd8 nonsense")
+    got = list(images_in(tmp_path))
+    assert [n for n, _ in got] == ["broken.jpg", "view00.png", "view01.png"]
+    assert got[0][1].size == 0
+    with pytest.raises(CalibrationError, match="no image files"):
+        list(images_in(tmp_path / "empty" if (tmp_path / "empty").mkdir() is None else tmp_path))
+
+
+def test_parse_pattern() -> None:
+    assert parse_pattern("9x6") == (9, 6)
+    assert parse_pattern("7X5") == (7, 5)
+    for bad in ("9", "9x", "1x5", "axb", "9x6x2"):
+        with pytest.raises(ValueError):
+            parse_pattern(bad)
+
+
+def test_lens_is_really_wide() -> None:
+    corner = TRUE.undistort_normalized([[0.0, 0.0]])[0]
+    assert math.degrees(2 * math.atan(np.hypot(*corner))) > 120

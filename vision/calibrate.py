@@ -1,0 +1,271 @@
+"""Chessboard camera calibration with OpenCV: from images to a :class:`CameraModel`.
+
+The board is given by its number of *inner* corners (columns x rows, e.g. 9x6 for a board of
+10x7 squares) and its square size. Corners are found with ``cv2.findChessboardCornersSB``
+(sub-pixel accurate by itself, robust to strong lens distortion), falling back to
+``cv2.findChessboardCorners`` + ``cv2.cornerSubPix``. ``cv2.calibrateCamera`` then fits K and the
+five coefficients (k1, k2, p1, p2, k3) of OpenCV's standard model, which covers the PiCar-V's
+wide (about 120 deg) webcam lens.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from vision.camera import CameraModel
+
+log = logging.getLogger(__name__)
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".pgm", ".ppm")
+DEFAULT_MIN_BOARDS = 8
+
+
+class CalibrationError(RuntimeError):
+    """Calibration cannot proceed (too few boards, mixed image sizes, no images...)."""
+
+
+@dataclass(frozen=True)
+class BoardView:
+    """One image in which the board was found: its name and the (N, 2) corner pixels."""
+
+    name: str
+    corners: NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class CalibrationResult:
+    """The fitted camera, the overall RMS reprojection error (px), each used image's RMS error,
+    the names of the images where no board was found, and the board poses (rvec, tvec)."""
+
+    camera: CameraModel
+    rms_px: float
+    per_image_px: dict[str, float]
+    rejected: tuple[str, ...]
+    pattern: tuple[int, int]
+    square_m: float
+    rvecs: tuple[NDArray[np.float64], ...] = ()
+    tvecs: tuple[NDArray[np.float64], ...] = ()
+
+    @property
+    def n_used(self) -> int:
+        return len(self.per_image_px)
+
+
+def parse_pattern(text: str) -> tuple[int, int]:
+    """``"9x6"`` -> (9, 6): inner corners per row x per column, each at least 2."""
+    parts = text.lower().replace("*", "x").split("x")
+    try:
+        cols, rows = (int(p) for p in parts)
+    except ValueError:
+        raise ValueError(f"board must look like 9x6 (inner corners), got {text!r}") from None
+    if cols < 2 or rows < 2:
+        raise ValueError(f"board needs at least 2x2 inner corners, got {text!r}")
+    return cols, rows
+
+
+def board_points(pattern: tuple[int, int], square_m: float) -> NDArray[np.float32]:
+    """The inner corners in the board's plane (z = 0), row by row, as OpenCV orders them."""
+    cols, rows = pattern
+    grid = np.zeros((rows * cols, 3), np.float32)
+    grid[:, :2] = np.mgrid[0:cols, 0:rows].T.reshape(-1, 2) * square_m
+    return grid
+
+
+def find_board(image: NDArray[np.uint8], pattern: tuple[int, int]) -> NDArray[np.float64] | None:
+    """The (cols*rows, 2) inner-corner pixels of the board in ``image``, or ``None``."""
+    if image is None or image.size == 0:
+        return None
+    gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    n = pattern[0] * pattern[1]
+    flags = cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY
+    found, corners = cv2.findChessboardCornersSB(gray, pattern, flags=flags)
+    if found and corners is not None and len(corners) == n:
+        return corners.reshape(-1, 2).astype(np.float64)
+    found, corners = cv2.findChessboardCorners(
+        gray, pattern, flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
+    )
+    if not found or corners is None or len(corners) != n:
+        return None
+    criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_MAX_ITER, 50, 1e-3)
+    corners = cv2.cornerSubPix(gray, corners.astype(np.float32), (5, 5), (-1, -1), criteria)
+    return corners.reshape(-1, 2).astype(np.float64)
+
+
+def calibrate(
+    images: Iterable[tuple[str, NDArray[np.uint8]]],
+    pattern: tuple[int, int],
+    square_m: float,
+    *,
+    min_boards: int = DEFAULT_MIN_BOARDS,
+    fix_aspect: bool = False,
+) -> CalibrationResult:
+    """Find the board in each ``(name, image)`` and fit the camera.
+
+    Raises :class:`CalibrationError` if fewer than ``min_boards`` boards were found, or when the
+    images do not all have the same size.
+    """
+    if not (square_m > 0 and math.isfinite(square_m)):
+        raise ValueError(f"square size must be positive, got {square_m}")
+    size: tuple[int, int] | None = None
+    views: list[BoardView] = []
+    rejected: list[str] = []
+    n_images = 0
+    for name, image in images:
+        n_images += 1
+        if image is None or image.ndim not in (2, 3) or image.size == 0:
+            rejected.append(name)
+            log.warning("%s: not an image", name)
+            continue
+        h, w = image.shape[:2]
+        if size is None:
+            size = (w, h)
+        elif size != (w, h):
+            raise CalibrationError(
+                f"{name}: image size {w}x{h} differs from the first image's {size[0]}x{size[1]};"
+                " calibrate images of one camera at one resolution"
+            )
+        corners = find_board(image, pattern)
+        if corners is None:
+            rejected.append(name)
+            log.info("%s: no %dx%d board found", name, *pattern)
+        else:
+            views.append(BoardView(name, corners))
+    if n_images == 0 or size is None:
+        raise CalibrationError("no images to calibrate from")
+    if len(views) < min_boards:
+        raise CalibrationError(
+            f"the {pattern[0]}x{pattern[1]} board was found in only {len(views)} of {n_images} "
+            f"images; at least {min_boards} are needed. Check the board size (inner corners, "
+            "e.g. 9x6 for 10x7 squares), light and focus, and show the board at several angles "
+            "and across the whole image, corners included."
+        )
+    return _fit(views, pattern, square_m, size, tuple(rejected), fix_aspect)
+
+
+def _fit(
+    views: list[BoardView],
+    pattern: tuple[int, int],
+    square_m: float,
+    size: tuple[int, int],
+    rejected: tuple[str, ...],
+    fix_aspect: bool,
+) -> CalibrationResult:
+    obj = board_points(pattern, square_m)
+    object_points = [obj] * len(views)
+    image_points = [v.corners.astype(np.float32).reshape(-1, 1, 2) for v in views]
+    w, h = size
+    # A wide-lens first guess: half the image width as focal length, principal point centred.
+    K0 = np.array([[w / 2.0, 0.0, (w - 1) / 2.0], [0.0, w / 2.0, (h - 1) / 2.0], [0, 0, 1.0]])
+    flags = cv2.CALIB_USE_INTRINSIC_GUESS
+    if fix_aspect:
+        flags |= cv2.CALIB_FIX_ASPECT_RATIO
+    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-12)
+    rms, K, dist, rvecs, tvecs = cv2.calibrateCamera(
+        object_points, image_points, size, K0, np.zeros(5), flags=flags, criteria=criteria
+    )
+    per_image: dict[str, float] = {}
+    for view, rvec, tvec in zip(views, rvecs, tvecs, strict=True):
+        proj, _ = cv2.projectPoints(obj, rvec, tvec, K, dist)
+        err = proj.reshape(-1, 2) - view.corners
+        per_image[view.name] = float(np.sqrt(np.mean(np.sum(err**2, axis=1))))
+    camera = CameraModel(K=K, dist=dist.ravel()[:5], width=w, height=h)
+    log.info(
+        "calibrated from %d boards: RMS %.3f px, fx %.1f fy %.1f",
+        len(views),
+        rms,
+        camera.fx,
+        camera.fy,
+    )
+    return CalibrationResult(
+        camera=camera,
+        rms_px=float(rms),
+        per_image_px=per_image,
+        rejected=rejected,
+        pattern=pattern,
+        square_m=square_m,
+        rvecs=tuple(np.asarray(r).ravel() for r in rvecs),
+        tvecs=tuple(np.asarray(t).ravel() for t in tvecs),
+    )
+
+
+def images_in(folder: str | Path) -> Iterator[tuple[str, NDArray[np.uint8]]]:
+    """``(file name, image)`` for each readable image file in ``folder`` (sorted by name)."""
+    path = Path(folder)
+    if not path.is_dir():
+        raise CalibrationError(f"{path} is not a folder of images")
+    files = sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    if not files:
+        raise CalibrationError(f"{path} holds no image files ({', '.join(IMAGE_SUFFIXES)})")
+    for f in files:
+        image = cv2.imread(str(f), cv2.IMREAD_COLOR)
+        if image is None:
+            log.warning("%s: cannot be read as an image, skipped", f.name)
+            yield f.name, np.zeros((0, 0), np.uint8)
+            continue
+        yield f.name, image
+
+
+def grab_frames(
+    index: int,
+    count: int,
+    pattern: tuple[int, int],
+    *,
+    interval_s: float = 1.0,
+    timeout_s: float = 120.0,
+    width: int | None = None,
+    height: int | None = None,
+    save_dir: str | Path | None = None,
+) -> Iterator[tuple[str, NDArray[np.uint8]]]:
+    """Frames with the board in view from camera ``index`` (``cv2.VideoCapture``), at least
+    ``interval_s`` apart, until ``count`` were taken or ``timeout_s`` passed. Move the board
+    between shots. Optionally saves each kept frame as PNG in ``save_dir``."""
+    cap = cv2.VideoCapture(index)
+    if not cap.isOpened():
+        raise CalibrationError(
+            f"camera {index} cannot be opened (is it plugged in, is /dev/video{index} there, "
+            "and is no other program using it?)"
+        )
+    if width:
+        cap.set(cv2.CAP_PROP_FRAME_WIDTH, width)
+    if height:
+        cap.set(cv2.CAP_PROP_FRAME_HEIGHT, height)
+    out = Path(save_dir) if save_dir else None
+    if out:
+        out.mkdir(parents=True, exist_ok=True)
+    try:
+        taken = 0
+        last = -math.inf
+        start = time.monotonic()
+        failures = 0
+        while taken < count and time.monotonic() - start < timeout_s:
+            ok, frame = cap.read()
+            if not ok or frame is None:
+                failures += 1
+                if failures > 50:
+                    raise CalibrationError(f"camera {index} stopped delivering frames")
+                time.sleep(0.05)
+                continue
+            failures = 0
+            now = time.monotonic()
+            if now - last < interval_s:
+                continue
+            if find_board(frame, pattern) is None:
+                continue
+            last = now
+            taken += 1
+            name = f"live_{taken:03d}.png"
+            if out:
+                cv2.imwrite(str(out / name), frame)
+            log.info("board %d/%d captured", taken, count)
+            yield name, frame
+    finally:
+        cap.release()
