@@ -6,7 +6,9 @@ The state is ``(x, y, theta, l1x, l1y, l2x, l2y, ...)``; landmarks are points kn
 - ``predict``: O(N) - only the robot's rows and columns of P change;
 - ``correct`` / ``update`` of one reading: O(N^2) - the gain is formed from the robot and the
   landmark columns, then P gets one rank-2 update; no full-size Jacobian is ever built;
-- ``update_many`` of K readings: one stacked innovation and one rank-2K update;
+- ``correct_many`` / ``update_many`` of K readings: one stacked innovation and one rank-2K
+  update (``update_many`` falls back to K sequential corrections on small maps, where that is
+  faster);
 - ``add_landmark``: O(N) - the state lives in preallocated buffers that grow geometrically.
 
 P is kept exactly symmetric (every update is applied as ``P -= W W^T``, which numpy forms
@@ -26,6 +28,7 @@ Public API, driven step by step::
     # answers Correction(accepted, mahalanobis2, innovation). Or explicitly:
     ekf.add_landmark(7, z, R); ekf.correct(7, z, R)           # correct: KeyError if unknown
     ekf.update_many(ids, zs (K,2), Rs (K,2,2), offsets (K,2))  # all readings of one step
+    ekf.correct_many(ids, zs, Rs, offsets)                      # known ones, one stacked update
     ekf.pose, ekf.pose_cov, ekf.mean, ekf.cov                   # copies
     ekf.landmark_ids, ekf.landmark_slot(7), ekf.landmark(7)     # order added; slot of x; (xy, cov)
     ekf.stats                                                   # predictions, accepted, gated, ...
@@ -606,25 +609,44 @@ class EkfSlam:
         zs: ArrayLike,
         Rs: ArrayLike,
         sensor_offsets: ArrayLike = (0.0, 0.0),
+        batched: bool | None = None,
     ) -> list[Correction]:
-        """All readings of one step: known landmarks are corrected together
-        (:meth:`correct_many`), then new ones are added from their first reading. Returns one
-        Correction per reading, in input order (new landmarks: accepted, distance 0)."""
+        """All readings of one step: known landmarks are corrected, then new ones are added
+        from their first reading. Returns one Correction per reading, in input order (a new
+        landmark's first reading: accepted, distance 0).
+
+        ``batched=True`` corrects the known landmarks together (:meth:`correct_many`, one
+        stacked update), ``False`` one after the other (:meth:`correct`); ``None`` picks the
+        faster: batched from 3 readings on a map of 20 or more landmarks. Every input is
+        checked before the state changes.
+        """
         ids = [int(i) for i in landmark_ids]
         k = len(ids)
         Z, RR, off = self._check_batch(k, zs, Rs, sensor_offsets)
         known = [i for i in range(k) if ids[i] in self._slots]
+        if known:  # a degenerate reading must fail before anything changes
+            slots = np.array([self._slots[ids[i]] for i in known])
+            try:
+                observe_many(self._x[:3], self._x[slots[:, None] + np.array([0, 1])], off[known])
+            except ValueError:
+                self._stats.refused += 1
+                raise
         seen: set[int] = set()
         new = []
         for i in range(k):
             if ids[i] not in self._slots and ids[i] not in seen:
                 seen.add(ids[i])
                 new.append(i)
+        if batched is None:
+            batched = len(known) >= 3 and self._n >= 43
         result: list[Correction | None] = [None] * k
-        if known:
+        if known and batched:
             res = self.correct_many([ids[i] for i in known], Z[known], RR[known], off[known])
             for i, c in zip(known, res, strict=True):
                 result[i] = c
+        elif known:
+            for i in known:
+                result[i] = self.correct(ids[i], Z[i], RR[i], off[i])
         for i in new:
             self.add_landmark(ids[i], Z[i], RR[i], off[i])
             result[i] = Correction(True, 0.0, np.zeros(2), ids[i])

@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.stats import chi2
 
 FloatArray = NDArray[np.float64]
 
@@ -29,10 +29,13 @@ class Ellipse:
         return math.pi * self.semi_major * self.semi_minor
 
 
+@functools.lru_cache(maxsize=64)
 def chi2_scale(confidence: float, dof: int = 2) -> float:
     """The square root of the chi-square quantile: the ellipse's axes in standard deviations."""
     if not 0.0 < confidence < 1.0:
         raise ValueError(f"confidence must be inside (0, 1), got {confidence!r}")
+    from scipy.stats import chi2  # scipy.stats is slow to import: only when first needed
+
     return math.sqrt(float(chi2.ppf(confidence, dof)))
 
 

@@ -115,10 +115,24 @@ class CircleSimulation:
         zs[:, 1] = wrap_angle(zs[:, 1])
         return ids, zs
 
-    def step(self) -> SimStep:
-        """Move the true car one ``dt`` under noisy control, then sense."""
+    def circle_control(self, estimate: FloatArray, gain_r: float = 0.6, gain_h: float = 1.0):
+        """A steering command that brings the car from ``estimate`` back onto the circle.
+
+        The nominal steering plus corrections for the radial and heading errors (the car is
+        steered by what the filter believes, as a real one would be).
+        """
         sc = self.scenario
-        u = np.array([sc.speed, sc.steering])
+        x, y, th = (float(a) for a in estimate)
+        radial = math.hypot(x, y) - sc.radius
+        heading = float(wrap_angle(th - (math.atan2(y, x) + 0.5 * math.pi)))
+        gamma = sc.steering + gain_r * radial - gain_h * heading
+        return np.array([sc.speed, float(np.clip(gamma, -0.6, 0.6))])
+
+    def step(self, u: FloatArray | None = None) -> SimStep:
+        """Move the true car one ``dt`` under the command ``u`` (default: the nominal circle)
+        plus control noise, then sense."""
+        sc = self.scenario
+        u = np.array([sc.speed, sc.steering]) if u is None else np.asarray(u, dtype=float)
         u_true = u + self.rng.normal(0.0, 1.0, 2) * [sc.sigma_v, sc.sigma_gamma]
         self.pose, _, _ = self.model.step(self.pose, u_true, sc.dt)
         ids, zs = self.sense()

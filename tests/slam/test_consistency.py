@@ -46,7 +46,7 @@ def _monte_carlo(batched: bool, noise_scale: float = 1.0):
             ekf.predict(sim.model, s.u, U, sc.dt)
             if batched:
                 Rs = np.repeat(R[None], len(s.ids), axis=0)
-                ekf.update_many(s.ids.tolist(), s.zs, Rs, sc.sensor_offset)
+                ekf.update_many(s.ids.tolist(), s.zs, Rs, sc.sensor_offset, batched=True)
             else:
                 for i, z in zip(s.ids, s.zs, strict=True):
                     ekf.update(int(i), z, R, sc.sensor_offset)

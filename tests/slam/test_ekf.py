@@ -294,3 +294,37 @@ def test_constructor_validates() -> None:
         EkfSlam((0, 0, 0), -np.eye(3))
     with pytest.raises(ValueError, match="gate"):
         EkfSlam((0, 0, 0), np.eye(3), gate_chi2=-1.0)
+
+
+def test_update_many_batched_and_sequential_agree_closely() -> None:
+    rng = np.random.default_rng(21)
+    lms = rng.uniform(-4, 4, (25, 2))
+    a = EkfSlam((0.0, 0.0, 0.0), np.diag([1e-4, 1e-4, 1e-5]))
+    for i, lm in enumerate(lms):
+        a.add_landmark(100 + i, _reading(rng, a.pose, lm), R, OFFSET)
+    b = a.copy()
+    model = UnicycleModel()
+    true_pose = a.pose
+    for _ in range(5):
+        for e in (a, b):
+            e.predict(model, (0.3, 0.2), U, 0.5)
+        true_pose, _, _ = model.step(true_pose, (0.3, 0.2), 0.5)
+        ids = list(100 + rng.choice(len(lms), 6, replace=False))
+        zs = [_reading(rng, true_pose, lms[i - 100]) for i in ids]
+        ca = a.update_many(ids, zs, [R] * 6, OFFSET, batched=True)
+        cb = b.update_many(ids, zs, [R] * 6, OFFSET, batched=False)
+        assert [c.accepted for c in ca] == [c.accepted for c in cb]
+    # different linearisation points, same information: close, not equal
+    np.testing.assert_allclose(a.mean, b.mean, atol=1e-3)
+    np.testing.assert_allclose(a.cov, b.cov, rtol=0.02, atol=2e-6)
+
+
+def test_update_many_refuses_a_degenerate_reading_before_changing_anything() -> None:
+    ekf = EkfSlam((0.0, 0.0, 0.0), np.eye(3) * 1e-4)
+    ekf.add_landmark(1, (1.0, 0.0), R)
+    ekf.add_landmark(2, (0.1, 0.0), R)  # exactly at a sensor 0.1 m ahead
+    mean, cov = ekf.mean, ekf.cov
+    with pytest.raises(ValueError, match="sensor"):
+        ekf.update_many([1, 2], [(1.0, 0.0), (0.1, 0.0)], [R, R], [(0, 0), (0.1, 0.0)])
+    np.testing.assert_array_equal(ekf.mean, mean)
+    np.testing.assert_array_equal(ekf.cov, cov)
