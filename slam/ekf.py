@@ -355,10 +355,14 @@ class EkfSlam:
             k = int(model.control_dim)
             uu = _finite_vector(u, k, f"{model.name} control")
             UU = _covariance(U, k, f"{model.name} control covariance")
-            if not (isinstance(dt, int | float) and math.isfinite(dt) and dt >= 0.0):
+            try:
+                dtf = float(dt)
+            except (TypeError, ValueError):
+                raise ValueError(f"dt must be a number of seconds, got {dt!r}") from None
+            if not (math.isfinite(dtf) and dtf >= 0.0):
                 raise ValueError(f"dt must be a finite number >= 0, got {dt!r}")
             Q = None if pose_noise is None else _covariance(pose_noise, 3, "pose_noise")
-            new, F_x, F_u = model.step(self._x[:3], uu, float(dt))
+            new, F_x, F_u = model.step(self._x[:3], uu, dtf)
             if not (np.all(np.isfinite(new)) and np.all(np.isfinite(F_x))):
                 raise ValueError("motion model produced a non-finite pose; refused")
         except ValueError:

@@ -328,3 +328,24 @@ def test_update_many_refuses_a_degenerate_reading_before_changing_anything() -> 
         ekf.update_many([1, 2], [(1.0, 0.0), (0.1, 0.0)], [R, R], [(0, 0), (0.1, 0.0)])
     np.testing.assert_array_equal(ekf.mean, mean)
     np.testing.assert_array_equal(ekf.cov, cov)
+
+
+def test_psd_guard_repairs_a_damaged_variance_and_counts_it() -> None:
+    ekf = EkfSlam((0.0, 0.0, 0.0), np.diag([1e-4, 1e-4, 1e-5]))
+    ekf.add_landmark(1, (1.0, 0.3), R)
+    ekf._P[4, 4] = -1e-9  # as rounding might leave it after many updates
+    ekf._P[3, 4] = ekf._P[4, 3] = 0.0
+    ekf.correct(1, (1.0, 0.3), R * 1e6)  # a nearly uninformative reading
+    assert ekf.stats.repaired >= 1
+    assert ekf.cov[4, 4] > 0.0
+    assert np.array_equal(ekf.cov, ekf.cov.T)
+
+
+def test_pose_noise_is_added_to_the_pose_block_only() -> None:
+    a, _, _, _ = _pair(n_lm=3)
+    b = a.copy()
+    Q = np.diag([1e-3, 2e-3, 3e-4])
+    a.predict(UnicycleModel(), (0.2, 0.1), U, np.float32(0.5))
+    b.predict(UnicycleModel(), (0.2, 0.1), U, 0.5, pose_noise=Q)
+    np.testing.assert_allclose(b.pose_cov - a.pose_cov, Q, atol=1e-15)
+    np.testing.assert_array_equal(b.cov[3:, :], a.cov[3:, :])
