@@ -13,6 +13,7 @@ import asyncio
 import contextlib
 import logging
 import math
+import re
 from collections.abc import AsyncIterator, Callable
 from pathlib import Path
 from typing import Annotated, Any
@@ -54,6 +55,7 @@ from slam.ellipse import covariance_ellipse
 log = logging.getLogger(__name__)
 
 WEB_DIR = Path(__file__).resolve().parents[1] / "web"
+MAX_MAP_BYTES = 20_000_000
 
 
 def _service(request: Request) -> Service:
@@ -284,6 +286,8 @@ def build_router() -> APIRouter:
             except LoopFaultError as exc:
                 raise HTTPException(409, str(exc)) from exc
             return Ack(message="driving a circle")
+        if body.goal is not None and body.route is not None:
+            raise HTTPException(422, "give either 'goal' or 'route', not both")
         goals = body.route if body.route is not None else ([body.goal] if body.goal else None)
         if not goals:
             raise HTTPException(422, "mode 'goal' needs a 'goal' {x, y, heading?} or a 'route'")
@@ -351,10 +355,20 @@ def build_router() -> APIRouter:
     async def load_map(request: Request) -> Ack:
         svc = _service(request)
         raw = await request.body()
+        if len(raw) > MAX_MAP_BYTES:
+            raise HTTPException(413, f"a map file is at most {MAX_MAP_BYTES // 1_000_000} MB")
+        if not raw.strip():
+            raise HTTPException(422, "send the map file (JSON, as saved by GET /api/map)")
         try:
-            ekf = filter_from_json(raw, gate_chi2=svc.loop.settings.gate_chi2)
+            ekf = await asyncio.to_thread(
+                filter_from_json, raw, gate_chi2=svc.loop.settings.gate_chi2
+            )
         except MapFileError as exc:
-            raise HTTPException(422, str(exc)) from exc
+            raise HTTPException(422, _upload_message(str(exc))) from exc
+        except (RecursionError, ValueError, TypeError) as exc:  # nested too deep, odd values
+            raise HTTPException(
+                422, f"the uploaded map is not a picar-slam map file ({type(exc).__name__})"
+            ) from exc
         svc.loop.replace_filter(ekf, f"map loaded: {len(ekf.landmark_ids)} landmarks")
         return Ack(message=f"map loaded with {len(ekf.landmark_ids)} landmarks; the car is idle")
 
@@ -364,6 +378,14 @@ def build_router() -> APIRouter:
         return Ack(message="fault cleared")
 
     return r
+
+
+def _upload_message(text: str) -> str:
+    """The map reader's message without the temporary file's path."""
+    return _UPLOAD_PATH.sub("the uploaded map", text, count=1)
+
+
+_UPLOAD_PATH = re.compile(r"^map file \S*uploaded-map\.json")
 
 
 def _camera_jpeg(svc: Service) -> bytes | None:
@@ -377,13 +399,39 @@ def _camera_jpeg(svc: Service) -> bytes | None:
     return jpg.tobytes() if ok else None
 
 
+_MESSAGES = {
+    "finite_number": "must be a finite number (not NaN or infinity)",
+    "float_type": "must be a number (a JSON number such as 1.5, not a string or true/false)",
+    "float_parsing": "must be a number (a JSON number such as 1.5)",
+    "extra_forbidden": "is not a field of this request (see /docs for the fields it takes)",
+    "missing": "is required",
+    "model_attributes_type": "must be a JSON object {...}",
+    "model_type": "must be a JSON object {...}",
+    "dict_type": "must be a JSON object {...}",
+    "list_type": "must be a list [...]",
+    "too_short": "needs at least one item",
+}
+
+
 def _validation_message(exc: RequestValidationError) -> str:
+    """One line a person understands: ``goals.1.x: must be a finite number ...; y: is required``."""
     parts = []
     for e in exc.errors():
-        loc = ".".join(str(x) for x in e.get("loc", ()) if x != "body") or "request"
-        msg = e.get("msg", "invalid")
-        if e.get("type") == "finite_number":
-            msg = "must be a finite number (not NaN or infinity)"
+        kind = e.get("type", "")
+        loc_items = list(e.get("loc", ()))
+        if kind == "json_invalid":
+            where = (e.get("ctx") or {}).get("error", "")
+            parts.append(f"the body is not valid JSON ({where})" if where else "invalid JSON")
+            continue
+        if loc_items and loc_items[0] == "body":
+            loc_items = loc_items[1:]
+            if not loc_items and kind == "missing":
+                parts.append("this request needs a JSON body (Content-Type: application/json)")
+                continue
+        loc = ".".join(str(x) for x in loc_items) or "the body"
+        msg = _MESSAGES.get(kind) or str(e.get("msg", "invalid"))
+        if kind == "value_error" and msg.startswith("Value error, "):
+            msg = msg[len("Value error, ") :]
         parts.append(f"{loc}: {msg}")
     return "; ".join(parts) or "invalid request"
 

@@ -23,19 +23,20 @@ def open_car(config: ServiceConfig) -> tuple[Car, Any]:
         if car is not None:
             return car, None
     from hardware.sim.car import make_sim_car
+    from hardware.sim.config import SimConfig
     from hardware.sim.world import default_world, load_world
 
     world = load_world(config.car.world) if config.car.world else default_world()
-    car = make_sim_car(world, realtime=config.car.realtime, seed=config.car.seed)
+    sim = SimConfig.from_mapping(config.sim, where="sim")
+    car = make_sim_car(world, sim, realtime=config.car.realtime, seed=config.car.seed)
     if kind == "auto":
         log.info('no PiCar-V found: running the SIMULATED car (set car.kind = "picar" to insist)')
     return car, world
 
 
 def _try_picar(config: ServiceConfig, required: bool) -> Car | None:
-    from hardware.picar import make_picar, probe_picar
-
     from hardware.config import load_car_config
+    from hardware.picar import make_picar, probe_picar
 
     car_config = load_car_config(config.car.config)
     try:

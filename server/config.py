@@ -97,12 +97,16 @@ class RecordSection:
 
 @dataclass(frozen=True)
 class ServiceConfig:
+    """All sections. ``sim`` is the simulated car's table (``hardware.sim.config.SimConfig``
+    fields: noise, lag, camera fps, lens file, ...), checked when the simulated car is built."""
+
     service: ServiceSection = field(default_factory=ServiceSection)
     car: CarSection = field(default_factory=CarSection)
     loop: LoopSection = field(default_factory=LoopSection)
     slam: SlamSection = field(default_factory=SlamSection)
     navigation: NavigationSection = field(default_factory=NavigationSection)
     record: RecordSection = field(default_factory=RecordSection)
+    sim: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         _check_ranges(self)
@@ -130,6 +134,8 @@ _NON_NEGATIVE = {
 def _check_ranges(cfg: ServiceConfig) -> None:
     for section in dataclasses.fields(cfg):
         values = getattr(cfg, section.name)
+        if not dataclasses.is_dataclass(values):
+            continue
         for f in dataclasses.fields(values):
             key = f"{section.name}.{f.name}"
             v = getattr(values, f.name)
@@ -216,6 +222,16 @@ def _section(cls: type, data: Any, name: str) -> Any:
     return cls(**kwargs)
 
 
+def _sim_table(value: Any) -> dict[str, Any]:
+    from hardware.sim.config import SimConfig
+
+    try:
+        SimConfig.from_mapping(value, where="sim")
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from exc
+    return dict(value)
+
+
 def config_from_mapping(data: dict[str, Any]) -> ServiceConfig:
     """Build and validate a :class:`ServiceConfig` from parsed TOML."""
     hints = typing.get_type_hints(ServiceConfig)
@@ -225,6 +241,9 @@ def config_from_mapping(data: dict[str, Any]) -> ServiceConfig:
         if name not in sections:
             known = ", ".join(sorted(sections))
             raise ConfigError(f"{name}: unknown section (known sections: {known})")
+        if name == "sim":
+            kwargs[name] = _sim_table(value)
+            continue
         kwargs[name] = _section(hints[name], value, name)
     return ServiceConfig(**kwargs)
 
@@ -252,7 +271,8 @@ def with_overrides(cfg: ServiceConfig, **sections: dict[str, Any]) -> ServiceCon
     """A copy of ``cfg`` with some keys replaced, validated like a file: ``car={"kind": "sim"}``."""
     data: dict[str, Any] = {}
     for f in dataclasses.fields(cfg):
-        data[f.name] = dataclasses.asdict(getattr(cfg, f.name))
+        v = getattr(cfg, f.name)
+        data[f.name] = dataclasses.asdict(v) if dataclasses.is_dataclass(v) else dict(v)
     for name, values in sections.items():
         if name not in data:
             raise ConfigError(f"{name}: unknown section")

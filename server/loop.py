@@ -101,6 +101,7 @@ class ControlLoop:
         self._applied = (0.0, 0.0)
         self._trail: deque[tuple[float, float, float]] = deque(maxlen=settings.trail_length)
         self._step_index = 0
+        self._pending_ops: list[dict[str, Any]] = []
         self.last_perceived: Perceived = Perceived([])
         self.latest: LoopState = self._build_state((0.0, 0.0))
 
@@ -162,6 +163,7 @@ class ControlLoop:
         """Forget the landmarks; the map frame stays where it is (the car keeps its pose)."""
         with self._lock:
             self.ekf = self._new_filter(self.ekf.pose)
+            self._pending_ops.append({"op": "reset", "pose": self.ekf.pose.tolist()})
             self.navigator.set_idle("map reset")
             self.message = "map reset"
         self._republish()
@@ -169,8 +171,11 @@ class ControlLoop:
     def replace_filter(self, ekf: EkfSlam, message: str) -> None:
         """Install a filter (e.g. from a saved map); the car goes idle first."""
         self.stop(message)
+        from server.mapfile import map_json
+
         with self._lock:
             self.ekf = ekf
+            self._pending_ops.append({"op": "load", "map": map_json(ekf)})
         self._republish()
 
     def _refuse_in_fault(self) -> None:
@@ -208,6 +213,8 @@ class ControlLoop:
 
             with self._lock:
                 t = time.perf_counter()
+                record["ops"].extend(self._pending_ops)
+                self._pending_ops.clear()
                 self._estimate(now, perceived, record)
                 snap = self.ekf.snapshot(now)
                 stages["slam"] = time.perf_counter() - t

@@ -11,16 +11,20 @@ Planner = Literal["voronoi", "visibility"]
 
 
 class Strict(BaseModel):
+    """Requests: unknown keys refused, numbers finite and given as JSON numbers (not strings)."""
+
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
 class GoalIn(Strict):
     """A goal pose in the map frame (metres, radians)."""
 
-    x: float = Field(description="metres, map frame")
-    y: float = Field(description="metres, map frame")
+    x: float = Field(strict=True, description="metres, map frame")
+    y: float = Field(strict=True, description="metres, map frame")
     heading: float | None = Field(
-        default=None, description="radians, counter-clockwise from map x; omit for any heading"
+        default=None,
+        strict=True,
+        description="radians, counter-clockwise from map x; omit (or null) for any heading",
     )
 
     @field_validator("heading")

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from server.mapfile import filter_from_json
 from server.recorder import read_log
 from slam.ekf import EkfSlam
 from slam.motion import BicycleModel
@@ -48,6 +49,8 @@ def replay(path: str | Path) -> ReplayResult:
                 )
             elif kind == "reset":
                 ekf = _initial_filter(meta, op["pose"])
+            elif kind == "load":
+                ekf = filter_from_json(op["map"], gate_chi2=float(meta["gate_chi2"]))
             else:
                 raise ValueError(f"step {rec['step']}: unknown filter call {kind!r} in the log")
         max_pose = max(max_pose, float(np.max(np.abs(ekf.pose - np.asarray(rec["pose"])))))

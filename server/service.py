@@ -224,7 +224,10 @@ def build_service(config: ServiceConfig, *, car: Car | None = None, world: Any =
             "gate_chi2": s.gate_chi2,
             "wheelbase": geometry.wheelbase,
             "simulated": car.simulated,
-            "config": {k: asdict(v) for k, v in asdict_sections(config).items()},
+            "config": {
+                k: asdict(v) if hasattr(v, "__dataclass_fields__") else v
+                for k, v in asdict_sections(config).items()
+            },
         }
         try:
             recorder = Recorder(directory, meta, frames=config.record.frames)
@@ -254,7 +257,7 @@ def build_service(config: ServiceConfig, *, car: Car | None = None, world: Any =
 def asdict_sections(config: ServiceConfig) -> dict[str, Any]:
     """The config's sections (the token left out: it must never land in a log)."""
     out = {}
-    for name in ("service", "car", "loop", "slam", "navigation", "record"):
+    for name in ("service", "car", "loop", "slam", "navigation", "record", "sim"):
         section = getattr(config, name)
         if name == "service":
             from dataclasses import replace

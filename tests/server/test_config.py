@@ -75,3 +75,10 @@ def test_token_matching() -> None:
     assert not token_matches(t, f"Basic {t}", None)
     assert not token_matches(t, "Bearer wrong", "also-wrong")
     assert not token_matches(t, None, None)
+
+
+def test_the_sim_table_is_checked_by_the_simulator(tmp_path: Path) -> None:
+    cfg = load_config(write(tmp_path, "[sim]\ncamera_fps = 16.0\n"))
+    assert cfg.sim == {"camera_fps": 16.0}
+    with pytest.raises(ConfigError, match="sim.camera_fpz"):
+        load_config(write(tmp_path, "[sim]\ncamera_fpz = 16.0\n"))

@@ -1,0 +1,114 @@
+"""The whole stack, faster than real time: the simulated car drives the report's circle for three
+simulated minutes, seen through the real rendered-camera pipeline (render -> decode -> refine ->
+PnP -> fusion) and mapped by the EKF through the service's own loop; then it plans and drives
+to goals across the arena; then the recorded log replays to the same estimates.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+from server.config import ServiceConfig, with_overrides
+from server.replay import replay
+from server.service import Service, build_service
+from server.state import GoalPose, LoopState
+from slam.geometry import wrap_angle
+
+CIRCLE_STEPS = 360  # 3 simulated minutes at 0.5 s
+
+
+def _pose_nees(st: LoopState) -> float:
+    assert st.truth is not None
+    e = st.truth.pose - st.pose
+    e[2] = wrap_angle(e[2])
+    return float(e @ np.linalg.solve(st.pose_cov, e))
+
+
+@pytest.fixture(scope="module")
+def mapped(tmp_path_factory: pytest.TempPathFactory) -> tuple[Service, list[float], LoopState]:
+    d = tmp_path_factory.mktemp("run")
+    cfg = with_overrides(
+        ServiceConfig(),
+        car={"kind": "sim", "sensor": "camera", "realtime": False, "seed": 3},
+        record={"enabled": True, "directory": str(d)},
+        service={"token": "t" * 24, "token_file": str(d / "token")},
+        sim={"camera_fps": 16.0},  # 8 rendered frames a step keeps the test quick
+    )
+    svc = build_service(cfg)
+    svc.loop.start_circle()
+    nees = []
+    st = svc.loop.latest
+    for _ in range(CIRCLE_STEPS):
+        svc.car.clock.advance(cfg.loop.period_s)
+        st = svc.loop.step_once()
+        nees.append(_pose_nees(st))
+    return svc, nees, st
+
+
+def test_circle_maps_every_landmark_consistently(mapped) -> None:
+    svc, nees, st = mapped
+    assert st.fault is None
+    assert st.truth is not None
+    assert sorted(lm.landmark_id for lm in st.landmarks) == sorted(st.truth.landmarks)
+    assert st.health["frames_used"] > CIRCLE_STEPS * 4  # the camera pipeline really ran
+
+    err = np.array([lm.mean - st.truth.landmarks[lm.landmark_id] for lm in st.landmarks])
+    rmse = float(np.sqrt(np.mean(np.sum(err**2, axis=1))))
+    assert rmse < 0.10, f"landmark RMSE {rmse:.3f} m"
+
+    # Joint landmark NEES of the final map: chi-square with 2N dof, two-sided 95 %.
+    n = len(st.landmarks)
+    joint = sum(
+        float(e @ np.linalg.solve(lm.cov, e)) for e, lm in zip(err, st.landmarks, strict=True)
+    )
+    lo, hi = chi2.ppf([0.025, 0.975], 2 * n)
+    assert lo <= joint <= hi, f"landmark NEES {joint:.1f} outside [{lo:.1f}, {hi:.1f}]"
+
+    # Pose NEES: successive steps are strongly correlated, so the per-step test is used: the
+    # 3-dof 99 % bound holds in >= 95 % of the steps, and the run's mean is near 3 (an
+    # overconfident filter - the textbook failure - gives tens).
+    nees_arr = np.array(nees[20:])
+    inside = float(np.mean(nees_arr <= chi2.ppf(0.99, 3)))
+    assert inside >= 0.95, f"pose NEES inside the 99 % bound in only {inside:.0%} of steps"
+    assert 1.0 <= float(nees_arr.mean()) <= 6.0, f"mean pose NEES {nees_arr.mean():.2f}"
+
+
+def test_then_plans_and_reaches_goals_across_the_arena_without_contact(mapped) -> None:
+    svc, _, _ = mapped
+    loop = svc.loop
+    loop.stop("mapping done")
+    for goal, planner in (
+        (GoalPose(0.0, 0.75), "voronoi"),
+        (GoalPose(-0.9, -0.4, 0.0), "visibility"),
+    ):
+        legs = loop.start_route([goal], planner)
+        assert legs[0].clearance_m > 0.0
+        st = loop.latest
+        for _ in range(240):
+            svc.car.clock.advance(0.5)
+            st = loop.step_once()
+            if st.mode == "idle":
+                break
+        assert st.route is not None and st.route.state == "reached", st.route
+        assert st.truth is not None
+        assert np.hypot(st.truth.pose[0] - goal.x, st.truth.pose[1] - goal.y) < 0.12
+        if goal.heading is not None:
+            assert abs(wrap_angle(st.truth.pose[2] - goal.heading)) < np.radians(20)
+        assert svc.car.truth.contact is None, svc.car.truth.contact
+        assert st.command == (0.0, 0.0)
+
+
+def test_the_recorded_log_replays_to_the_same_estimates(mapped) -> None:
+    svc, _, _ = mapped
+    svc.loop.reset_map()  # a reset is a recorded filter call too
+    svc.car.clock.advance(0.5)
+    svc.loop.step_once()
+    svc.recorder.close()
+    result = replay(svc.recorder.directory)
+    assert result.steps >= CIRCLE_STEPS
+    assert result.max_pose_diff == 0.0 and result.max_landmark_diff == 0.0
+    assert Path(svc.recorder.directory, "trajectory.tum").read_text().count("\n") == result.steps
