@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml
 
 run: $(STAMP)
 	@scripts/system-deps.sh
-	$(VENV)/bin/picar-slam demo $(ARGS)
+	$(VENV)/bin/picar-slam serve --sim --circle $(ARGS)
 
 test: $(STAMP)
 	@scripts/system-deps.sh --browser
