@@ -4,7 +4,8 @@ A step is what the server's loop asks of the car: ``drive.apply``, the clock's a
 ``camera.frames_since(t_prev)`` (20 frames at 40 fps, each rendered from the true pose at its
 own time) and the ground truth. Measured side by side: frames rendered (default world, 8 codes),
 frames not rendered (``render_frames=False``, what a loop fed by the direct sensor pays), and
-the direct sensor's readings. Medians over the steps, one thread.
+the direct sensor's readings. Medians over the steps, one thread (``--cv-threads`` lets OpenCV
+use more).
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/sim_step.py [--steps 60] [--json]
 """
@@ -18,6 +19,8 @@ import statistics
 import sys
 import time
 from pathlib import Path
+
+import cv2
 
 # the project root first, so that benchmarks/vision.py does not shadow the vision package
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -55,7 +58,9 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=60)
     ap.add_argument("--json", action="store_true", help="print one JSON object")
+    ap.add_argument("--cv-threads", type=int, default=1, help="OpenCV threads (default 1)")
     args = ap.parse_args()
+    cv2.setNumThreads(args.cv_threads)
     _steps(SimConfig(), 4)  # warm caches (render maps, textures)
     rendered, n_frames = _steps(SimConfig(), args.steps)
     blank, _ = _steps(SimConfig(render_frames=False), args.steps)
@@ -67,11 +72,15 @@ def main() -> int:
         "sim_step_direct_sensor_ms": 1e3 * statistics.median(direct),
         "frames_per_step": n_frames,
         "steps": args.steps,
+        "cv_threads": args.cv_threads,
     }
     if args.json:
         print(json.dumps(med))
         return 0
-    print(f"simulated 0.5 s step, default world, {args.steps} steps, medians")
+    print(
+        f"simulated 0.5 s step, default world, {args.steps} steps, medians, "
+        f"{args.cv_threads} OpenCV thread(s)"
+    )
     print(f"{'case':<40} {'ms':>8}")
     print(f"{f'{n_frames} rendered frames':<40} {med['sim_step_20_frames_ms']:8.2f}")
     print(f"{'  per frame':<40} {med['sim_frame_render_ms']:8.2f}")
