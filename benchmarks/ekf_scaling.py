@@ -120,7 +120,7 @@ def steps_for(n: int, mode: str, dense: bool) -> int:
         return 4 if mode == "sequential" and n >= 100 else 8
     if mode == "sequential":
         return {500: 6, 1000: 3}.get(n, 30)
-    return {500: 10, 1000: 5}.get(n, 40)
+    return {200: 60, 500: 12, 1000: 5}.get(n, 40)
 
 
 def fit_exponent(ns: list[int], ms: list[float], n_min: int = 100) -> float:
@@ -172,15 +172,28 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(out))
         return 0
     print(f"EKF-SLAM predict + correct per step ({args.mode}), one thread, median")
-    print(f"{'N':>5} {'obs':>4} {'ms/step':>10} {'dense ms':>10} {'ratio':>8} {'max |dx|':>9}")
+    print(
+        f"{'N':>5} {'obs':>4} {'ms/step':>10} {'us/reading':>10} {'dense ms':>10} {'ratio':>8}"
+        f" {'max |dx|':>9}"
+    )
     for r in rows:
         d = r["dense_ms_per_step"]
         dtxt = f"{d:10.2f}" if d is not None else f"{'-':>10}"
         ratio = f"{d / r['ms_per_step']:8.1f}" if d is not None else f"{'-':>8}"
         diff = f"{r['_max_diff']:9.1e}" if r["_max_diff"] is not None else f"{'-':>9}"
-        print(f"{r['n']:5d} {r['observations']:4d} {r['ms_per_step']:10.3f} {dtxt} {ratio} {diff}")
+        per = 1e3 * r["ms_per_step"] / r["observations"]
+        print(
+            f"{r['n']:5d} {r['observations']:4d} {r['ms_per_step']:10.3f} {per:10.1f} {dtxt}"
+            f" {ratio} {diff}"
+        )
+    per_reading = [r["ms_per_step"] / r["observations"] for r in rows]
     print(f"fitted growth exponent of ms/step vs N (N >= 100): {exponent:.2f}")
-    print("(N/5 readings a step, each an O(N^2) update: O(N^3) per step is the expected growth)")
+    print(
+        "fitted growth exponent of ms per reading vs N (N >= 100): "
+        f"{fit_exponent([r['n'] for r in rows], per_reading):.2f}"
+    )
+    print("(N/5 readings a step, each an O(N^2) update: O(N^3) per step is the expected growth;")
+    print(" dense = slam.dense doing the same update with full-size matrices, same inputs)")
     return 0
 
 
