@@ -39,6 +39,7 @@ from typing import TextIO
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from slam.align import aligned_rmse
 from slam.geometry import wrap_angle, yaw_to_xyzw
 from slam.mrclam import GroundTruth, MrclamDataset, Odometry, RobotRecording
 
@@ -379,27 +380,14 @@ class IncrementModel:
 # Metrics
 
 
-def rigid_align_2d(source: ArrayLike, target: ArrayLike) -> tuple[FloatArray, FloatArray]:
-    """Rotation R (2,2) and translation t (2,) minimising sum |R p + t - q|^2 (no scale).
-
-    Kabsch / Umeyama without scale; needs at least two distinct point pairs.
-    """
-    P = np.asarray(source, dtype=float).reshape(-1, 2)
-    Q = np.asarray(target, dtype=float).reshape(-1, 2)
-    if P.shape != Q.shape or P.shape[0] < 2:
-        raise ValueError("rigid alignment needs two equal-length lists of at least 2 points")
-    mp, mq = P.mean(axis=0), Q.mean(axis=0)
-    H = (P - mp).T @ (Q - mq)
-    U, _, Vt = np.linalg.svd(H)
-    D = np.diag([1.0, float(np.sign(np.linalg.det(Vt.T @ U.T))) or 1.0])
-    R = Vt.T @ D @ U.T
-    return R, mq - R @ mp
-
-
 def landmark_errors(
     estimated: dict[int, FloatArray], truth: dict[int, tuple[float, float]]
 ) -> tuple[float, float]:
-    """(raw RMSE, RMSE after rigid alignment) of the landmarks in both maps [m]."""
+    """(raw RMSE, RMSE after rigid alignment) of the landmarks in both maps [m].
+
+    The alignment is the best 2D rotation + translation (no scale) of the estimated map onto
+    the true one (`slam.align`); with a single landmark both figures are its error.
+    """
     ids = sorted(i for i in estimated if i in truth)
     if not ids:
         return math.nan, math.nan
@@ -408,9 +396,7 @@ def landmark_errors(
     raw = float(np.sqrt(np.mean(np.sum((est - tru) ** 2, axis=1))))
     if len(ids) < 2:
         return raw, raw
-    R, t = rigid_align_2d(est, tru)
-    aligned = est @ R.T + t
-    return raw, float(np.sqrt(np.mean(np.sum((aligned - tru) ** 2, axis=1))))
+    return raw, aligned_rmse(est, tru)
 
 
 def position_ate(times: FloatArray, positions: FloatArray, truth: GroundTruth) -> float:

@@ -1,0 +1,165 @@
+"""``picar-slam eval mrclam DATASET_DIR``: EKF-SLAM on the UTIAS MRCLAM data set, scored.
+
+Registered by `slam.cli` through `add_eval_command`. Prints a table per robot plus the mean, or
+with ``--json`` exactly one JSON object ``{"robots": [{"robot": 1, "landmark_rmse_m": ..,
+"landmark_rmse_aligned_m": .., "ate_m": .., "nees_mean": .., "readings_used": ..,
+"readings_gated": .., "readings_skipped": .., "seconds": ..}, ...], "mean": {the same keys}}``
+(a figure that does not exist, e.g. the map error of dead reckoning, is ``null``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from typing import TextIO
+
+from slam.evaluate import RESULT_KEYS, MrclamSetting, RobotResult, mean_result
+
+ROBOT_CHOICES = (1, 2, 3, 4, 5)
+
+
+def add_eval_command(sub: argparse._SubParsersAction) -> None:
+    """Register ``eval`` (with its data set subcommand ``mrclam``) on the ``picar-slam`` parser."""
+    p = sub.add_parser(
+        "eval",
+        help="run EKF-SLAM on a recorded data set and score it against ground truth",
+        description="Run EKF-SLAM on a recorded data set and score it against ground truth.",
+    )
+    datasets = p.add_subparsers(dest="dataset", metavar="DATASET")
+    datasets.required = True
+    m = datasets.add_parser(
+        "mrclam",
+        help="UTIAS MRCLAM (five robots, barcoded landmarks, Vicon ground truth)",
+        description=(
+            "Run EKF-SLAM with the unicycle model on each robot's odometry and landmark readings "
+            "(readings of other robots and unknown barcodes are skipped and counted), from the "
+            "first ground-truth pose, and print per robot: landmark RMSE (raw and after a 2D "
+            "rigid alignment), position ATE RMSE, mean pose NEES (3 dof), readings used / gated "
+            "/ skipped and run time, then the mean over the robots."
+        ),
+    )
+    m.add_argument("dataset_dir", metavar="DATASET_DIR", help="e.g. .../MRCLAM_Dataset6")
+    m.add_argument(
+        "--robots",
+        type=int,
+        nargs="+",
+        choices=ROBOT_CHOICES,
+        metavar="N",
+        help="robots to run (1..5; default all)",
+    )
+    m.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+    m.add_argument(
+        "--tum-dir",
+        metavar="DIR",
+        help="write robotN_estimate.tum and robotN_groundtruth.tum (for evo) into DIR",
+    )
+    m.add_argument(
+        "--window",
+        type=float,
+        nargs=2,
+        metavar=("START", "END"),
+        help="run only this part of each recording, seconds after its first odometry sample",
+    )
+    mode = m.add_mutually_exclusive_group()
+    mode.add_argument(
+        "--plain",
+        action="store_true",
+        help="the textbook filter instead of the tuned setting (for comparison)",
+    )
+    mode.add_argument(
+        "--dead-reckoning",
+        action="store_true",
+        help="odometry only, no landmark corrections (for comparison)",
+    )
+    m.add_argument(
+        "--per-sample",
+        action="store_true",
+        help="predict once per odometry sample instead of once per reading time (slower)",
+    )
+    m.set_defaults(func=_eval_mrclam)
+
+
+def _eval_mrclam(args: argparse.Namespace) -> int:
+    from slam.evaluate import evaluate_dataset, write_tum_pair
+    from slam.mrclam import MrclamError, load_dataset
+
+    robots = sorted(set(args.robots)) if args.robots else list(ROBOT_CHOICES)
+    if args.window is not None and not args.window[1] > args.window[0] >= 0.0:
+        sys.stderr.write("picar-slam eval mrclam: --window needs 0 <= START < END seconds\n")
+        return 2
+    setting = MrclamSetting.plain() if args.plain else MrclamSetting()
+    if args.per_sample:
+        setting = setting.replace(merge_predictions=False)
+    try:
+        dataset = load_dataset(args.dataset_dir, robots)
+        results = evaluate_dataset(
+            dataset,
+            robots,
+            setting,
+            window=tuple(args.window) if args.window else None,
+            slam=not args.dead_reckoning,
+        )
+    except MrclamError as exc:
+        sys.stderr.write(f"picar-slam eval mrclam: {exc}\n")
+        return 2
+    if args.tum_dir:
+        for res in results:
+            write_tum_pair(args.tum_dir, res, dataset.robots[res.robot].groundtruth)
+    if args.json:
+        write_json(sys.stdout, results)
+    else:
+        write_table(sys.stdout, results, args)
+    return 0
+
+
+def _finite_or_none(value: float | int) -> float | int | None:
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def results_json(results: list[RobotResult]) -> dict[str, object]:
+    """The ``--json`` object of `results`."""
+    robots = [{k: _finite_or_none(v) for k, v in r.as_dict().items()} for r in results]
+    mean = {k: _finite_or_none(v) for k, v in mean_result(results).items()}
+    return {"robots": robots, "mean": mean}
+
+
+def write_json(stream: TextIO, results: list[RobotResult]) -> None:
+    """Write the ``--json`` object as one line."""
+    stream.write(json.dumps(results_json(results)) + "\n")
+
+
+def write_table(stream: TextIO, results: list[RobotResult], args: argparse.Namespace) -> None:
+    """Write the per-robot table and the mean."""
+    what = "dead reckoning" if args.dead_reckoning else "EKF-SLAM, unicycle model"
+    setting = "textbook setting" if args.plain else "MrclamSetting defaults"
+    window = f", window {args.window[0]:g}..{args.window[1]:g} s" if args.window else ""
+    stream.write(f"MRCLAM {args.dataset_dir}: {what}, {setting}{window}\n")
+    head = (
+        f"{'robot':>5} {'lm RMSE m':>9} {'aligned m':>9} {'ATE m':>7} {'NEES':>7} "
+        f"{'used':>6} {'gated':>6} {'skipped':>7} {'s':>6}\n"
+    )
+    stream.write(head)
+
+    def row(label: str, d: dict[str, float | int]) -> str:
+        return (
+            f"{label:>5} {d['landmark_rmse_m']:9.3f} {d['landmark_rmse_aligned_m']:9.3f} "
+            f"{d['ate_m']:7.3f} {d['nees_mean']:7.2f} {d['readings_used']:6.0f} "
+            f"{d['readings_gated']:6.0f} {d['readings_skipped']:7.0f} {d['seconds']:6.2f}\n"
+        )
+
+    for r in results:
+        stream.write(row(str(r.robot), r.as_dict()))
+    stream.write(row("mean", mean_result(results)))
+    stream.write(
+        "lm RMSE: final map vs surveyed landmarks (aligned: after the best 2D rigid fit); ATE: "
+        "position RMSE vs ground truth; NEES: 3-dof pose, mean over reading times (3 is "
+        "consistent); gated: rejected by the Mahalanobis gate; skipped: other robots and "
+        "unknown barcodes.\n"
+    )
+
+
+__all__ = ["RESULT_KEYS", "add_eval_command", "results_json", "write_json", "write_table"]

@@ -1,0 +1,249 @@
+"""EKF-SLAM on MRCLAM: pre-integration, metrics, TUM output, the eval command, and the figures."""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from slam.evaluate import (
+    RESULT_KEYS,
+    Controls,
+    IncrementModel,
+    MrclamSetting,
+    Preintegration,
+    condition_controls,
+    evaluate_dataset,
+    landmark_errors,
+    mean_result,
+    pose_nees,
+    run_robot,
+    write_tum,
+)
+from slam.evaluate_cli import add_eval_command
+from slam.geometry import rot2, wrap_angle
+from slam.motion import UnicycleModel
+from slam.mrclam import GroundTruth, Odometry, load_dataset
+
+ROOT = Path(__file__).resolve().parents[2]
+DATASET6 = ROOT.parent / "shared" / "data" / "mrclam" / "MRCLAM_Dataset6"
+
+
+@pytest.fixture(scope="module")
+def dataset6():
+    return load_dataset(DATASET6)
+
+
+# ------------------------------------------------------------------ pre-integration
+
+
+def _random_controls(rng: np.random.Generator, n: int) -> Controls:
+    t = np.concatenate([[0.0], np.cumsum(rng.uniform(0.005, 0.05, n))])
+    v = rng.uniform(0.0, 0.3, n)
+    w = rng.choice([0.0, 1e-7, 0.4, -0.6], n) + rng.normal(0.0, 0.05, n)
+    return Controls(t=t, v=v, omega=w)
+
+
+def test_preintegration_equals_chained_unicycle_steps() -> None:
+    """One increment (mean and covariance) equals predicting every sample with UnicycleModel."""
+    rng = np.random.default_rng(3)
+    controls = _random_controls(rng, 80)
+    setting = MrclamSetting()
+    extra = rng.uniform(controls.t[0], controls.t[-1], 5)
+    pre = Preintegration(controls, extra, setting)
+    i, j = 7, pre.times.size - 3
+    start = np.array([0.4, -1.2, 2.9])
+    P0 = np.diag([0.01, 0.02, 0.003])
+    pose, P = start.copy(), P0.copy()
+    model = UnicycleModel()
+    for k in range(i, j):
+        pose, F_x, F_u = model.step(pose, (pre.v[k], pre.omega[k]), float(pre.dt[k]))
+        P = F_x @ P @ F_x.T + F_u @ pre.U[k] @ F_u.T
+    u, U = pre.increment(i, j)
+    new, F_x, F_u = IncrementModel().step(start, u)
+    assert new[:2] == pytest.approx(pose[:2], abs=1e-12)
+    assert wrap_angle(new[2] - pose[2]) == pytest.approx(0.0, abs=1e-12)
+    assert F_x @ P0 @ F_x.T + F_u @ U @ F_u.T == pytest.approx(P, abs=1e-12)
+    # and the poses on the grid are the dead-reckoned ones
+    assert pre.poses_from(i, j, start)[-1] == pytest.approx(new, abs=1e-12)
+
+
+def test_increment_model_jacobians(num_jac) -> None:
+    model = IncrementModel()
+    pose, u = np.array([1.0, -2.0, 2.5]), np.array([0.3, -0.1, 0.7])
+    _, F_x, F_u = model.step(pose, u)
+    assert F_x == pytest.approx(
+        num_jac(lambda p: model.step(p, u)[0], pose, angle_outputs=(2,)), abs=1e-8
+    )
+    assert F_u == pytest.approx(
+        num_jac(lambda q: model.step(pose, q)[0], u, angle_outputs=(2,)), abs=1e-8
+    )
+
+
+def test_condition_controls_lag_delay_and_turn_speed_loss() -> None:
+    t = np.arange(0.0, 3.0, 0.01)
+    odo = Odometry(t=t, v=np.full(t.size, 0.1), omega=np.where(t >= 1.0, 0.4, 0.0))
+    plain = condition_controls(odo, MrclamSetting.plain())
+    assert plain.v == pytest.approx(odo.v) and plain.omega == pytest.approx(odo.omega)
+    assert plain.t[:-1] == pytest.approx(t)
+    s = MrclamSetting(odometry_delay_s=0.05, control_time_constant_s=0.2)
+    c = condition_controls(odo, s)
+    assert c.t[0] == pytest.approx(0.05)
+    step = np.searchsorted(t, 1.0)
+    # first-order response to the yaw-rate step: 63 % after one time constant, from rest
+    assert c.omega[step + 20] / s.yaw_rate_scale == pytest.approx(0.4 * (1 - math.exp(-1)), 0.03)
+    assert c.omega[-1] == pytest.approx(0.4 * s.yaw_rate_scale, 1e-4)
+    assert c.v[0] < 0.1 * s.speed_scale * 0.1  # starts at rest
+    # turning costs speed: 1 - 0.4 s/rad * speed_loss_per_yaw_rate
+    expected = 0.1 * s.speed_scale * (1 - 0.4 * s.speed_loss_per_yaw_rate)
+    assert c.v[-1] == pytest.approx(expected, rel=1e-3)
+
+
+# ------------------------------------------------------------------ metrics and output
+
+
+def test_landmark_errors_raw_and_aligned() -> None:
+    rng = np.random.default_rng(1)
+    truth = {i: tuple(rng.uniform(-5, 5, 2)) for i in range(6, 16)}
+    R, t = rot2(0.1), np.array([0.3, -0.2])
+    est = {i: R @ np.array(p) + t for i, p in truth.items()}
+    raw, aligned = landmark_errors(est, truth)
+    assert raw > 0.3 and aligned < 1e-9
+    est[20] = np.array([0.0, 0.0])  # a landmark not in the survey is ignored
+    assert landmark_errors(est, truth) == pytest.approx((raw, aligned), abs=1e-9)
+    noisy = {i: np.array(p) + rng.normal(0, 0.05, 2) for i, p in truth.items()}
+    raw, aligned = landmark_errors(noisy, truth)
+    assert 0.02 < aligned <= raw < 0.1
+
+
+def test_pose_nees_wraps_heading() -> None:
+    cov = np.diag([0.04, 0.04, 0.01])[None]
+    truth = np.array([[0.0, 0.0, math.pi - 0.05]])
+    est = np.array([[0.2, 0.0, -math.pi + 0.05]])  # 0.1 rad apart, across +-pi
+    assert pose_nees(est, cov, truth)[0] == pytest.approx(0.2**2 / 0.04 + 0.1**2 / 0.01)
+
+
+def test_tum_lines() -> None:
+    out = io.StringIO()
+    write_tum(out, [1.5, 2.0], [[1.0, 2.0, math.pi / 2], [0.0, -1.0, -math.pi]])
+    lines = out.getvalue().splitlines()
+    assert len(lines) == 2
+    first = [float(x) for x in lines[0].split()]
+    assert first == pytest.approx(
+        [1.5, 1.0, 2.0, 0.0, 0.0, 0.0, math.sin(math.pi / 4), math.cos(math.pi / 4)]
+    )
+    assert len(lines[1].split()) == 8
+
+
+# ------------------------------------------------------------------ real data
+
+
+def test_robot1_far_better_than_dead_reckoning(dataset6) -> None:
+    """Looser version of the issue's goal on robot 1 (measured: 0.21 / 0.044 / 0.25 / 1.5)."""
+    rec = dataset6.robots[1]
+    res = run_robot(rec, dataset6.landmarks)
+    assert res.landmark_rmse_m <= 0.35
+    assert res.landmark_rmse_aligned_m <= 0.08
+    assert res.ate_m <= 0.40
+    assert 0.5 <= res.nees_mean <= 6.0  # neither overconfident nor uselessly cautious
+    assert sorted(res.landmarks) == list(range(6, 21))
+    assert res.readings_used + res.readings_gated == len(rec.readings)
+    assert res.readings_skipped == 408
+    dead = run_robot(rec, dataset6.landmarks, MrclamSetting.plain(), slam=False)
+    assert dead.ate_m > 2.0  # the issue's dead-reckoning baseline is 2.6 m on this robot
+    assert res.ate_m < dead.ate_m / 5
+
+
+def test_dataset6_goal_with_one_setting(dataset6) -> None:
+    """The issue's goal, averaged over the five robots, with the default setting."""
+    results = evaluate_dataset(dataset6)
+    mean = mean_result(results)
+    assert mean["landmark_rmse_m"] <= 0.45
+    assert mean["landmark_rmse_aligned_m"] <= 0.08
+    assert mean["ate_m"] <= 0.40
+    assert 1.0 <= mean["nees_mean"] <= 6.0
+    for r in results:  # no robot is left behind
+        assert r.landmark_rmse_aligned_m < 0.12 and r.ate_m < 0.6 and r.nees_mean < 10
+
+
+def test_merged_predictions_match_per_sample(dataset6) -> None:
+    rec = dataset6.robots[2]
+    window = (0.0, 60.0)
+    merged = run_robot(rec, dataset6.landmarks, window=window)
+    single = run_robot(
+        rec, dataset6.landmarks, MrclamSetting(merge_predictions=False), window=window
+    )
+    assert merged.readings_used == single.readings_used > 40
+    for key in ("landmark_rmse_m", "landmark_rmse_aligned_m", "ate_m", "nees_mean"):
+        assert getattr(merged, key) == pytest.approx(getattr(single, key), rel=1e-6)
+
+
+def test_eval_command_json_and_tum(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    parser = argparse.ArgumentParser(prog="picar-slam")
+    add_eval_command(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(
+        ["eval", "mrclam", str(DATASET6), "--robots", "3", "--json", "--window", "0", "120"]
+        + ["--tum-dir", str(tmp_path)]
+    )
+    assert args.func(args) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert set(out) == {"robots", "mean"}
+    (row,) = out["robots"]
+    assert list(row) == ["robot", *RESULT_KEYS] and row["robot"] == 3
+    assert set(out["mean"]) == set(RESULT_KEYS)
+    assert row["readings_skipped"] == 1279 and row["readings_used"] > 300
+    # the TUM files: same stamps, and the ATE recomputed from them is the reported one
+    est = np.loadtxt(tmp_path / "robot3_estimate.tum")
+    gt = np.loadtxt(tmp_path / "robot3_groundtruth.tum")
+    assert est.shape == gt.shape and est.shape[1] == 8
+    assert np.array_equal(est[:, 0], gt[:, 0])
+    assert np.allclose(np.linalg.norm(est[:, 4:], axis=1), 1.0)
+    ate = math.sqrt(np.mean(np.sum((est[:, 1:3] - gt[:, 1:3]) ** 2, axis=1)))
+    assert ate == pytest.approx(row["ate_m"], rel=1e-4)
+
+
+def test_eval_command_table_and_bad_directory(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    parser = argparse.ArgumentParser(prog="picar-slam")
+    add_eval_command(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["eval", "mrclam", str(tmp_path / "nowhere")])
+    assert args.func(args) == 2
+    assert "not a directory" in capsys.readouterr().err
+    args = parser.parse_args(
+        [
+            "eval",
+            "mrclam",
+            str(DATASET6),
+            "--robots",
+            "4",
+            "--dead-reckoning",
+            "--window",
+            "0",
+            "60",
+        ]
+    )
+    assert args.func(args) == 0
+    text = capsys.readouterr().out
+    assert "dead reckoning" in text and "mean" in text
+
+
+def test_picar_slam_has_the_eval_command() -> None:
+    from server.cli import build_parser
+
+    args = build_parser().parse_args(["eval", "mrclam", str(DATASET6), "--json"])
+    assert args.func.__name__ == "_eval_mrclam"
+
+
+def test_groundtruth_interpolation_is_used_for_ate() -> None:
+    from slam.evaluate import position_ate
+
+    gt = GroundTruth(t=np.array([0.0, 10.0]), pose=np.array([[0.0, 0, 0], [10.0, 0, 0]]))
+    times = np.array([-1.0, 2.0, 5.0, 11.0])  # outside the span: not scored
+    est = np.array([[50.0, 0], [2.0, 0.3], [5.0, -0.4], [50.0, 0]])
+    assert position_ate(times, est, gt) == pytest.approx(math.sqrt((0.09 + 0.16) / 2))
