@@ -81,12 +81,14 @@ def _bucket_of(r: float) -> int | None:
     return None
 
 
-def make_frames(n: int, seed: int) -> list[tuple[object, np.ndarray, np.ndarray]]:
+def make_frames(
+    n: int, seed: int, camera: CameraModel
+) -> list[tuple[object, np.ndarray, np.ndarray]]:
     """(scene, grey image, true corners) for ``n`` seeded FACTS.md scenes."""
     rng = np.random.default_rng(seed)
     out = []
     while len(out) < n:
-        sc = facts_scene(rng)
+        sc = facts_scene(rng, camera=camera)
         r = sc.render(rng)
         tid = sc.tags[0].tag_id
         if tid not in r.corners:
@@ -149,6 +151,7 @@ def time_steps(name: str, camera: CameraModel, steps: int, seed: int) -> tuple[f
             float(r),
             float(rng.uniform(-1.0, 1.0)),
             rng,
+            camera=camera,
             blur_sigma=float(rng.uniform(0.4, 1.0)),
             noise_sigma=float(rng.uniform(2, 6)),
         )
@@ -189,6 +192,11 @@ def main() -> int:
     ap.add_argument("--steps", type=int, default=10, help="20-frame steps timed per decoder")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--decoders", default=",".join(DECODER_NAMES))
+    ap.add_argument(
+        "--distortion",
+        default="",
+        help="lens distortion k1,k2,p1,p2,k3 for renders and pipeline (e.g. -0.32,0.11,0,0,-0.015)",
+    )
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--real", action="store_true", help="decode rates on the real photos")
     args = ap.parse_args()
@@ -218,7 +226,13 @@ def main() -> int:
         return 0
 
     camera = CameraModel.default()
-    frames = make_frames(args.frames, args.seed)
+    if args.distortion:
+        try:
+            dist = [float(v) for v in args.distortion.split(",")]
+            camera = CameraModel.from_params(600, 600, 320, 240, 640, 480, dist=dist)
+        except ValueError as exc:
+            ap.error(f"--distortion: {exc}")
+    frames = make_frames(args.frames, args.seed, camera)
     result: dict[str, object] = {"default": DEFAULT_DECODER, "decoders": {}}
     wrong_total = 0
     tables = {}
@@ -245,8 +259,9 @@ def main() -> int:
     if args.json:
         print(json.dumps(result))
         return 0
+    lens = f", distortion {camera.dist.tolist()}" if camera.has_distortion else ""
     print(
-        f"{len(frames)} renders (seed {args.seed}), 0.10 m codes, 640x480, fx=fy=600; "
+        f"{len(frames)} renders (seed {args.seed}), 0.10 m codes, 640x480, fx=fy=600{lens}; "
         f"default decoder: {DEFAULT_DECODER}"
     )
     head = (

@@ -201,23 +201,27 @@ def refine_corners(
     normals = orient * np.stack([d[:, 1], -d[:, 0]], axis=1) / side[:, None]
     base_all = _apply_h(H, lay.uv)  # (4S, 2)
     normal_all = normals[lay.edge]
-    prof_x = base_all[:, 0:1] + t[None, :] * normal_all[:, 0:1]  # (4S, T)
-    prof_y = base_all[:, 1:2] + t[None, :] * normal_all[:, 1:2]
-
     # Dark level: finder-pattern centres; light level: the quiet zone just past the window;
     # and the outer module row (module centres half a module in), to classify edge samples.
     quiet = base_all + (0.4 * module_px + half) * normal_all
     extra_u = np.concatenate([_apply_h(H, lay.centres), _apply_h(H, lay.row), quiet])
     if lens.camera is None:
-        px_d, py_d, extra = prof_x, prof_y, extra_u
+        px_d = base_all[:, 0:1] + t[None, :] * normal_all[:, 0:1]  # (4S, T)
+        py_d = base_all[:, 1:2] + t[None, :] * normal_all[:, 1:2]
+        extra = extra_u
     else:
-        d_all = lens.distort(
-            np.concatenate([np.stack([prof_x.ravel(), prof_y.ravel()], axis=1), extra_u])
-        )
-        n_p = prof_x.size
-        px_d = d_all[:n_p, 0].reshape(prof_x.shape)
-        py_d = d_all[:n_p, 1].reshape(prof_x.shape)
-        extra = d_all[n_p:]
+        # Through the lens, each short profile is a quadratic through its distorted ends and
+        # middle (the error of that over a few pixels is far below 0.01 px): 3 points a
+        # profile go through the lens model instead of all T.
+        ends = [base_all - half * normal_all, base_all, base_all + half * normal_all]
+        d_all = lens.distort(np.concatenate([*ends, extra_u]))
+        m = base_all.shape[0]
+        pm, p0, pp = d_all[:m], d_all[m : 2 * m], d_all[2 * m : 3 * m]
+        extra = d_all[3 * m :]
+        u = t[None, :] / half
+        c1, c2 = (pp - pm) / 2.0, (pp - 2.0 * p0 + pm) / 2.0
+        px_d = p0[:, 0:1] + u * c1[:, 0:1] + u * u * c2[:, 0:1]
+        py_d = p0[:, 1:2] + u * c1[:, 1:2] + u * u * c2[:, 1:2]
     if not (np.isfinite(px_d).all() and np.isfinite(py_d).all() and np.isfinite(extra).all()):
         return fallback
     # sample from a float copy of just the region the probes cover
