@@ -97,6 +97,7 @@ class ControlLoop:
         self.message: str | None = None
         self.ekf = self._new_filter(np.asarray(initial_pose, dtype=float))
         self._t_last = car.clock.now()
+        self._started_at = self._t_last
         self._frames_since = self._t_last
         self._applied = (0.0, 0.0)
         self._trail: deque[tuple[float, float, float]] = deque(maxlen=settings.trail_length)
@@ -245,6 +246,10 @@ class ControlLoop:
                 log.exception("publisher %r failed", p)
         if self.recorder is not None:
             record.update(_estimate_record(state))
+            if self.last_perceived.image is not None and self.last_perceived.newest_stamp:
+                self.recorder.write_frame(
+                    self.last_perceived.newest_stamp, self.last_perceived.image
+                )
             try:
                 self.recorder.write_step(record)
             except Exception:
@@ -334,7 +339,8 @@ class ControlLoop:
         stale = self.car.camera.staleness()
         self.health.camera_staleness_s = stale
         s = self.settings
-        if s.watch_camera and stale > s.camera_stale_s and self.navigator.mode != "idle":
+        running_for = self.car.clock.now() - self._started_at
+        if s.watch_camera and stale > s.camera_stale_s and running_for > s.camera_stale_s:
             self._enter_fault(
                 f"camera: no frame for {stale:.1f} s (limit {s.camera_stale_s:.1f} s); "
                 "check the USB cable and that no other program holds the camera"

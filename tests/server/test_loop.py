@@ -1,0 +1,123 @@
+"""The control loop's safety: every failure stops the motors and shows a fault until cleared;
+a stop is never undone by a step that was computing when it came; the schedule does not drift."""
+
+from __future__ import annotations
+
+import asyncio
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from server.config import ServiceConfig, with_overrides
+from server.loop import LoopFaultError
+from server.service import Service, build_service
+
+
+def make(tmp_path: Path, sensor: str = "direct", **loop: object) -> Service:
+    cfg = with_overrides(
+        ServiceConfig(),
+        car={"kind": "sim", "sensor": sensor, "realtime": False},
+        record={"enabled": False},
+        service={"token": "t" * 24, "token_file": str(tmp_path / "token")},
+        loop=dict(loop),
+        sim={"camera_fps": 8.0},
+    )
+    return build_service(cfg)
+
+
+def run_steps(svc: Service, n: int) -> None:
+    for _ in range(n):
+        svc.car.clock.advance(svc.config.loop.period_s)
+        svc.loop.step_once()
+
+
+def test_drive_fault_stops_the_car_and_holds_until_cleared(tmp_path: Path) -> None:
+    svc = make(tmp_path)
+    svc.loop.start_circle()
+    run_steps(svc, 4)
+    assert svc.car.drive.state.speed > 0
+    svc.car.drive.inject_fault("I2C error 121 (simulated)")
+    run_steps(svc, 1)
+    st = svc.loop.latest
+    assert st.fault is not None and "121" in st.fault and st.mode == "idle"
+    assert svc.car.drive.state.speed == 0.0 and st.command == (0.0, 0.0)
+    with pytest.raises(LoopFaultError, match="clear the fault"):
+        svc.loop.start_circle()
+    svc.loop.stop("user")  # stop is always accepted, also in fault
+    assert svc.loop.latest.fault is not None
+    svc.car.drive.clear_fault()
+    svc.loop.clear_fault()
+    svc.loop.start_circle()
+    run_steps(svc, 3)
+    assert svc.loop.latest.fault is None and svc.car.drive.state.speed > 0
+
+
+def test_a_dropped_camera_stops_the_car_with_the_reason(tmp_path: Path) -> None:
+    svc = make(tmp_path, sensor="camera", camera_stale_s=1.0)
+    svc.loop.start_circle()
+    run_steps(svc, 4)
+    assert svc.loop.latest.fault is None
+    svc.car.camera.drop_frames()
+    run_steps(svc, 4)
+    st = svc.loop.latest
+    assert st.fault is not None and st.fault.startswith("camera: no frame for")
+    assert "USB" in st.fault and svc.car.drive.state.speed == 0.0
+
+
+def test_an_estimator_error_faults_instead_of_crashing(tmp_path: Path) -> None:
+    svc = make(tmp_path)
+    svc.loop.start_circle()
+    run_steps(svc, 2)
+
+    def broken(*_: object, **__: object) -> None:
+        raise FloatingPointError("covariance blew up")
+
+    svc.loop.ekf.predict = broken  # type: ignore[method-assign]
+    run_steps(svc, 1)
+    st = svc.loop.latest
+    assert st.fault is not None and "covariance blew up" in st.fault
+    assert svc.car.drive.state.speed == 0.0
+
+
+def test_a_stop_during_a_step_wins_over_its_command(tmp_path: Path) -> None:
+    svc = make(tmp_path)
+    svc.loop.start_circle()
+    run_steps(svc, 2)
+    original = svc.loop.navigator.step
+
+    def step_then_stop(*args: object) -> object:
+        cmd = original(*args)
+        svc.loop.stop("pressed during the step")  # what the API thread does
+        return cmd
+
+    svc.loop.navigator.step = step_then_stop  # type: ignore[method-assign]
+    svc.car.clock.advance(0.5)
+    st = svc.loop.step_once()
+    assert st.command == (0.0, 0.0) and svc.car.drive.state.speed == 0.0 and st.mode == "idle"
+
+
+def test_deadlines_are_absolute_and_overruns_counted(tmp_path: Path) -> None:
+    svc = make(tmp_path, period_s=0.1)
+    loop = svc.loop
+    starts: list[float] = []
+    original = loop.step_once
+
+    def timed(lateness: float = 0.0, deadline: float | None = None):
+        starts.append(svc.car.clock.now())
+        if len(starts) == 5:  # one slow step: 0.35 s of a 0.1 s period
+            svc.car.clock.advance(0.35)
+        return original(lateness, deadline)
+
+    loop.step_once = timed  # type: ignore[method-assign]
+
+    async def go() -> None:
+        await loop.run(should_stop=lambda: len(starts) >= 12)
+
+    asyncio.run(go())
+    t = np.array(starts) - starts[0]
+    k = np.round(t / 0.1)
+    assert np.allclose(t, k * 0.1, atol=1e-9), "steps start on the period grid, no drift"
+    assert loop.health.overruns == 1
+    assert np.diff(k)[4] == 4, "the missed deadlines are skipped, not run late in a burst"
+    assert svc.car.drive.state.speed == 0.0  # run() ends with the motors stopped
