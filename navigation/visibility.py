@@ -115,29 +115,53 @@ def _blocked(
     B: FloatArray,
     obs: _Obstacles,
     disc_only: BoolArray | None = None,
+    hint: IntArray | None = None,
 ) -> BoolArray:
     """(S,) True where segment A-B enters the interior of some obstacle polygon.
 
     ``disc_only`` (S, O) marks (segment, obstacle) pairs tested against the exact disc instead
-    of its polygon (a start or goal inside the thin ring between them).
+    of its polygon (a start or goal inside the thin ring between them). ``hint`` (S, K) lists
+    obstacles likely to block each segment (those nearest its end points): they are tested
+    first, and only the segments they leave free are tested against every obstacle.
     """
     S, O = A.shape[0], obs.verts.shape[0]
     blocked = np.zeros(S, dtype=bool)
     if S == 0 or O == 0:
         return blocked
-    # Cheap first pass: distance from each centre to the segment's LINE. Beyond the bounding
-    # radius the obstacle cannot be touched, whatever the segment's extent.
-    abx = (B[:, 0] - A[:, 0])[:, None]
-    aby = (B[:, 1] - A[:, 1])[:, None]
+    if hint is not None and hint.size:
+        si = np.repeat(np.arange(S), hint.shape[1])
+        oi = hint.ravel()
+        _mark_blocked(A, B, si, oi, obs, disc_only, blocked)
+    rest = np.flatnonzero(~blocked)
+    if rest.size == 0:
+        return blocked
+    # Cheap pass over all obstacles: distance from the centre to the segment's LINE. Beyond
+    # the bounding radius the obstacle cannot be touched, whatever the segment's extent.
+    Ar, Br = A[rest], B[rest]
+    abx = (Br[:, 0] - Ar[:, 0])[:, None]
+    aby = (Br[:, 1] - Ar[:, 1])[:, None]
     lab = np.hypot(abx, aby)
     lab = np.where(lab > 0.0, lab, 1.0)
-    apx = obs.center[None, :, 0] - A[:, 0][:, None]
-    apy = obs.center[None, :, 1] - A[:, 1][:, None]
-    line_d = np.abs(abx * apy - aby * apx) / lab
-    near = line_d < obs.outer[None] - TOL
-    si, oi = np.nonzero(near)
+    apx = obs.center[None, :, 0] - Ar[:, 0][:, None]
+    apy = obs.center[None, :, 1] - Ar[:, 1][:, None]
+    near = np.abs(abx * apy - aby * apx) < (obs.outer[None] - TOL) * lab
+    ri, oi = np.nonzero(near)
+    _mark_blocked(A, B, rest[ri], oi, obs, disc_only, blocked)
+    return blocked
+
+
+def _mark_blocked(
+    A: FloatArray,
+    B: FloatArray,
+    si: IntArray,
+    oi: IntArray,
+    obs: _Obstacles,
+    disc_only: BoolArray | None,
+    blocked: BoolArray,
+) -> None:
+    """Exact test of the (segment si, obstacle oi) pairs; sets ``blocked[si]`` on a hit."""
     if si.size == 0:
-        return blocked
+        return
     d = point_segment_distance(obs.center[oi], A[si], B[si])
     hit_inner = d < obs.inner[oi] - TOL
     blocked[si[hit_inner]] = True
@@ -146,14 +170,14 @@ def _blocked(
         ring &= ~disc_only[si, oi]
     si, oi = si[ring], oi[ring]
     if si.size == 0:
-        return blocked
+        return
     reg = obs.is_disc[oi]
     if reg.any():
         hit = _ring_hits_regular(A[si[reg]], B[si[reg]], oi[reg], obs)
         blocked[si[reg][hit]] = True
     si, oi = si[~reg], oi[~reg]
     if si.size == 0:
-        return blocked
+        return
     a, b, valid = _edges_of(oi, obs)
     sa = A[si][:, None, :]
     sb = B[si][:, None, :]
@@ -161,7 +185,6 @@ def _blocked(
     # No proper crossing: the segment is wholly inside or wholly outside; test its midpoint.
     mid_in = _inside_pairs(0.5 * (A[si] + B[si]), oi, obs)
     blocked[si[cross | mid_in]] = True
-    return blocked
 
 
 def _ring_hits_regular(A: FloatArray, B: FloatArray, oi: IntArray, obs: _Obstacles) -> BoolArray:
@@ -355,7 +378,16 @@ def visibility_route(
         disc_only |= (u == V)[:, None] & ring_in[0][None]
         disc_only |= (u == V + 1)[:, None] & ring_in[1][None]
         disc_only |= (v == V + 1)[:, None] & ring_in[1][None]
-    free = ~_blocked(A, B, obs, disc_only)
+    # Obstacles nearest each node (by gap to their bounding circle) block most segments from
+    # it: test those first.
+    hint = None
+    k_hint = min(3, O - 1)
+    if k_hint > 0:
+        dn = np.hypot(*(nodes[:, None, :] - obs.center[None]).transpose(2, 0, 1)) - obs.outer
+        dn[np.arange(V), oidx] = np.inf  # a vertex's own polygon does not block its tangents
+        near_obs = np.argpartition(dn, k_hint - 1, axis=1)[:, :k_hint]
+        hint = np.concatenate([near_obs[u], near_obs[v]], axis=1)
+    free = ~_blocked(A, B, obs, disc_only, hint)
     u, v = u[free], v[free]
     w = np.hypot(*(nodes[u] - nodes[v]).T) + 1e-15
     n = V + 2

@@ -194,12 +194,33 @@ class PlanningWorld:
         B = np.asarray(b, dtype=float).reshape(-1, 2)
         # Distance to a wall is linear along a segment, so its minimum is at an end point.
         c = np.minimum(self.wall_clearance(A), self.wall_clearance(B))
-        if self.radii.size:
-            d = point_segment_distance(self.centers[None, :, :], A[:, None, :], B[:, None, :])
-            c = np.minimum(c, (d - self.radii[None, :]).min(axis=1))
+        if self.radii.size and A.shape[0]:
+            c = np.minimum(c, self._segment_disc_clearance(A, B, c))
         for poly in self.polygons:
             c = np.minimum(c, segments_polygon_clearance(A, B, poly))
         return c
+
+    def _segment_disc_clearance(self, A: FloatArray, B: FloatArray, cap: FloatArray) -> FloatArray:
+        """Exact min over discs of the segment clearance where it is below ``cap`` (else >= cap).
+
+        The distance from a centre to the midpoint, minus half the segment's length, bounds the
+        distance to the segment from below; only discs whose bound beats the best clearance
+        known so far (at the midpoint, or ``cap``) get the exact segment distance.
+        """
+        mid = 0.5 * (A + B)
+        half = 0.5 * np.hypot(B[:, 0] - A[:, 0], B[:, 1] - A[:, 1])
+        dx = self.centers[None, :, 0] - mid[:, 0][:, None]
+        dy = self.centers[None, :, 1] - mid[:, 1][:, None]
+        gap = np.sqrt(dx * dx + dy * dy) - self.radii[None, :]  # clearance of the midpoint
+        ub = np.minimum(cap, gap.min(axis=1))
+        si, di = np.nonzero(gap - half[:, None] < ub[:, None])
+        out = np.full(A.shape[0], np.inf)
+        if si.size == 0:
+            return out
+        d = point_segment_distance(self.centers[di], A[si], B[si]) - self.radii[di]
+        rows, starts = np.unique(si, return_index=True)
+        out[rows] = np.minimum.reduceat(d, starts)
+        return out
 
     def segments_free(self, a: ArrayLike, b: ArrayLike, min_clearance: float = 0.0) -> BoolArray:
         """(S,) True where the segment keeps at least ``min_clearance`` (touching counts free)."""
