@@ -112,7 +112,7 @@ def _finite_vector(a: ArrayLike, n: int, what: str) -> FloatArray:
         raise ValueError(f"{what} must be {n} numbers: {exc}") from None
     if arr.shape != (n,):
         raise ValueError(f"{what} must have {n} values, got shape {arr.shape}")
-    if not np.all(np.isfinite(arr)):
+    if not np.isfinite(arr).all():
         raise ValueError(f"{what} is not finite: {arr.tolist()}; refused, state unchanged")
     return arr
 
@@ -124,7 +124,7 @@ def _covariance(a: ArrayLike, n: int, what: str, allow_singular: bool = True) ->
         raise ValueError(f"{what} must be a {n}x{n} matrix: {exc}") from None
     if arr.shape != (n, n):
         raise ValueError(f"{what} must be {n}x{n}, got shape {arr.shape}")
-    if not np.all(np.isfinite(arr)):
+    if not np.isfinite(arr).all():
         raise ValueError(f"{what} is not finite; refused, state unchanged")
     if n == 2:  # the common case (a reading or a control): closed form, no LAPACK call
         a, b, c, d = (float(v) for v in arr.reshape(-1))
@@ -363,7 +363,7 @@ class EkfSlam:
                 raise ValueError(f"dt must be a finite number >= 0, got {dt!r}")
             Q = None if pose_noise is None else _covariance(pose_noise, 3, "pose_noise")
             new, F_x, F_u = model.step(self._x[:3], uu, dtf)
-            if not (np.all(np.isfinite(new)) and np.all(np.isfinite(F_x))):
+            if not (np.isfinite(new).all() and np.isfinite(F_x).all()):
                 raise ValueError("motion model produced a non-finite pose; refused")
         except ValueError:
             self._stats.refused += 1
