@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -29,11 +30,15 @@ from numpy.typing import ArrayLike, NDArray
 from navigation.command import DriveCommand
 from navigation.controller import CarLimits, PolarController, PolarGains, ramp
 from navigation.maneuver import (
-    FreeFn,
+    ClearanceFn,
     KPointTurn,
     Maneuver,
     ManeuverSettings,
+    PathTracker,
+    Polyline,
     choose_maneuver,
+    keeps_clear,
+    simulate,
     within,
 )
 from navigation.path import Path
@@ -51,20 +56,24 @@ class FollowerConfig:
 
     position_tolerance: float = 0.05
     heading_tolerance: float = math.radians(10.0)
-    lookahead: float = 0.25
+    lookahead: float = 0.15
     final_approach: float = 0.6
     cruise_speed: float = 0.25
-    align_threshold: float = math.radians(80.0)
+    align_threshold: float = math.radians(30.0)
+    align_tolerance: float = math.radians(12.0)
     stall_time: float = 3.0
     stall_distance: float = 0.02
     no_progress_time: float = 10.0
     max_recoveries: int = 3
     time_limit: float | None = None  # None: 40 s + path length / (cruise_speed / 2)
-    control_period: float = 0.1  # nominal dt for the first step and for prediction
+    control_period: float = 0.1  # nominal dt for the first step
+    prediction_period: float = 0.2  # time step of the simulations that choose a manoeuvre
+    prediction_horizon: float = 30.0  # simulated seconds a manoeuvre may take
     gains: PolarGains = field(default_factory=PolarGains)
-    tracking_gains: PolarGains = field(
-        default_factory=lambda: PolarGains(k_rho=1.0, k_alpha=3.0, k_beta=-1.0)
-    )
+    tracking_gains: PolarGains = field(default_factory=PolarGains)
+    clearance_allowance: float = 0.015
+    guard_horizon: float = 2.0  # s of path tracking simulated ahead to check it keeps clear
+    max_corner_turns: int = 8
     reverse_hysteresis: float = 0.35
     maneuver: ManeuverSettings = field(default_factory=ManeuverSettings)
 
@@ -78,6 +87,8 @@ class FollowerConfig:
             "stall_distance",
             "no_progress_time",
             "control_period",
+            "prediction_period",
+            "prediction_horizon",
         )
         for name in positive:
             value = getattr(self, name)
@@ -85,6 +96,11 @@ class FollowerConfig:
                 raise ValueError(
                     f"follower config: {name} must be a positive number; got {value!r}"
                 )
+        if not 0.0 <= self.clearance_allowance < 0.1:
+            raise ValueError(
+                "follower config: clearance_allowance must be in [0, 0.1) m; "
+                f"got {self.clearance_allowance!r}"
+            )
         if self.final_approach < 0 or self.max_recoveries < 0:
             raise ValueError("follower config: final_approach and max_recoveries must be >= 0")
         if self.time_limit is not None and not self.time_limit > 0:
@@ -107,10 +123,11 @@ class FollowStatus:
 class PathFollower:
     """Drive a path to its goal pose; one :meth:`step` per control period.
 
-    ``is_free`` (optional) tells which (N, 2) points are free of (inflated) obstacles; the
-    manoeuvres the follower simulates are checked against it, so a k-point turn next to an
-    obstacle is refused in favour of one that keeps clear. It may be replaced between steps
-    when the map changes.
+    ``clearance`` (optional) gives the signed clearance (m) of (N, 2) points from the inflated
+    obstacles and walls, e.g. ``world.point_clearance`` of the newest
+    :class:`~navigation.world.PlanningWorld`; every manoeuvre the follower simulates must keep
+    clear of them (see :func:`~navigation.maneuver.keeps_clear`), so a k-point turn next to an
+    obstacle is refused in favour of one that fits. Assign a new one when the map changes.
     """
 
     def __init__(
@@ -118,15 +135,15 @@ class PathFollower:
         limits: CarLimits | None = None,
         config: FollowerConfig | None = None,
         *,
-        is_free: FreeFn | None = None,
+        clearance: ClearanceFn | None = None,
     ) -> None:
         self.limits = limits or CarLimits()
         self.config = config or FollowerConfig()
-        self.is_free = is_free
+        self.clearance = clearance
         c = self.config
         self._model = BicycleModel(self.limits.wheelbase)
         self._polar = PolarController(c.gains, self.limits, reverse_hysteresis=c.reverse_hysteresis)
-        self._tracker = PolarController(c.tracking_gains, self.limits, allow_reverse=False)
+        self._tracker: PathTracker | None = None
         self._path: NDArray[np.float64] | None = None
         self._goal = np.zeros(3)
         self._state: FollowState = "failed"
@@ -151,23 +168,20 @@ class PathFollower:
         if not math.isfinite(heading):
             raise ValueError(f"goal_heading must be finite; got {goal_heading!r}")
         self._path = wp[:, :2].copy()
-        seg = np.diff(self._path, axis=0)
-        self._seg_len = np.hypot(seg[:, 0], seg[:, 1])
-        self._seg_dir = np.arctan2(seg[:, 1], seg[:, 0]) if len(seg) else np.zeros(0)
-        self._cum = np.concatenate([[0.0], np.cumsum(self._seg_len)])
+        self._line = Polyline(self._path)
         self._goal = np.array([wp[-1, 0], wp[-1, 1], wrap_angle(heading)])
         c = self.config
-        length = float(self._cum[-1])
+        length = self._line.length
         self._time_limit = (
             c.time_limit if c.time_limit is not None else 40.0 + length / (0.5 * c.cruise_speed)
         )
         self._state = "driving"
         self._reason = None
         self._mode = "begin"
-        self._s = 0.0
-        self._segment = 0
         self._maneuver: Maneuver | None = None
         self._recoveries = 0
+        self._corner_turns = 0
+        self._guard_ok_until: float | None = None
         self._t0: float | None = None
         self._last_t: float | None = None
         self._best_cost = math.inf
@@ -176,7 +190,12 @@ class PathFollower:
         self._moved_t = 0.0
         self._commanded_since: float | None = None
         self._polar.reset()
-        self._tracker.reset()
+        self._tracker = PathTracker(
+            self._line,
+            PolarController(c.tracking_gains, self.limits, allow_reverse=False),
+            lookahead=c.lookahead,
+            cruise_speed=c.cruise_speed,
+        )
 
     def go_to(self, goal: ArrayLike) -> None:
         """Drive to the pose ``goal`` (x, y, theta) directly (no planned path)."""
@@ -262,13 +281,23 @@ class PathFollower:
                 return cmd
             self._mode = "track"
         if self._mode == "track":
-            self._advance(p)
-            if self._remaining() <= self.config.final_approach:
+            assert self._tracker is not None
+            self._tracker.advance(p)
+            if self._tracker.remaining <= self.config.final_approach:
                 self._enter_final(p)
+            elif self._track_is_safe(p):
+                cmd = self._tracker.step(p, self.last_speed)
+                assert cmd is not None  # a tracker without end tolerance never ends
+                return cmd
             else:
-                return self._track_command(p)
-        if self._mode == "final":
-            assert self._maneuver is not None
+                # following the path from here would enter an obstacle (a corner sharper than
+                # the turning radius, or the car off the path): stop and turn onto it
+                self._turn_onto_path(p, "the path ahead turns tighter than the car can")
+                if self._mode == "align" and self._maneuver is not None:
+                    cmd = self._maneuver.step(p, self.last_speed)
+                    if cmd is not None:
+                        return cmd
+        if self._mode == "final" and self._state == "driving" and self._maneuver is not None:
             cmd = self._maneuver.step(p, self.last_speed)
             if cmd is not None:
                 return cmd
@@ -281,25 +310,126 @@ class PathFollower:
         return DriveCommand(0.0, self.last_steering)
 
     def _begin(self, p: NDArray[np.float64]) -> None:
-        assert self._path is not None
-        self._advance(p)
-        if len(self._path) < 2 or self._remaining() <= self.config.final_approach:
+        assert self._path is not None and self._tracker is not None
+        self._tracker.advance(p)
+        if len(self._path) < 2 or self._tracker.remaining <= self.config.final_approach:
             self._enter_final(p)
             return
-        direction = float(self._seg_dir[self._segment])
-        if abs(float(wrap_angle(direction - p[2]))) > self.config.align_threshold:
-            m = self.config.maneuver
-            turn = KPointTurn(
-                direction,
-                self.limits,
-                speed=m.speed,
-                max_arc=m.max_arc,
-                tolerance=math.radians(20.0),
+        direction = self._path_direction_ahead()
+        error = abs(float(wrap_angle(direction - p[2])))
+        self._mode = "track"
+        if error > self.config.align_threshold or not self._track_is_safe(p):
+            self._turn_onto_path(p, "cannot turn onto the path here", start=True)
+
+    def _path_direction_ahead(self) -> float:
+        """Direction from the car's place on the path to the point a lookahead further on."""
+        assert self._tracker is not None
+        line, s = self._line, self._tracker.s
+        a, _, _ = line.point_at(s)
+        b, heading, _ = line.point_at(s + max(self.config.lookahead, 0.15))
+        d = b - a
+        if float(np.hypot(*d)) < 1e-9:
+            return heading
+        return math.atan2(float(d[1]), float(d[0]))
+
+    def _track_is_safe(self, p: NDArray[np.float64]) -> bool:
+        """Would tracking the path from here for ``guard_horizon`` s keep clear?"""
+        if self.clearance is None or self._tracker is None:
+            return True
+        t = self._last_t if self._last_t is not None else 0.0
+        if self._guard_ok_until is not None and t < self._guard_ok_until:
+            return True
+        ok = self._tracking_keeps_clear(p, self.last_speed)
+        # a clear look ahead of guard_horizon s holds for a while: look again in a quarter of it
+        self._guard_ok_until = t + 0.25 * self.config.guard_horizon if ok else None
+        return ok
+
+    def _tracking_keeps_clear(self, p: NDArray[np.float64], last_speed: float) -> bool:
+        assert self._tracker is not None
+        sim = self._tracker.clone()
+        _, _, _, traj, _ = simulate(
+            p,
+            sim.step,
+            self.limits,
+            dt=self.config.prediction_period,
+            horizon_s=self.config.guard_horizon,
+            last_speed=last_speed,
+            model=self._model,
+        )
+        return keeps_clear(traj, self.clearance, self.config.clearance_allowance)
+
+    def _turn_onto_path(self, p: NDArray[np.float64], why: str, *, start: bool = False) -> None:
+        """Stop and k-point-turn onto the path's direction (checked); else fail (or, at the
+        start with the path behind, follow it in reverse)."""
+        assert self._tracker is not None
+        self._corner_turns += 1
+        if self._corner_turns > self.config.max_corner_turns:
+            self._finish(
+                "failed",
+                f"blocked: {why} (after {self.config.max_corner_turns} turns onto the path)",
             )
+            return
+        direction = self._path_direction_ahead()
+        turn = self._choose_align(p, direction)
+        if turn is not None:
             self._maneuver = Maneuver("align", [turn])
             self._mode = "align"
-        else:
-            self._mode = "track"
+            return
+        error = abs(float(wrap_angle(direction - p[2])))
+        if start and error > math.pi / 2:
+            # no room to turn round here: drive the path in reverse instead
+            log.info("no room to turn onto the path: following it in reverse")
+            self._tracker.reverse = True
+            self._tracker.controller.allow_reverse = True
+            if self._track_is_safe(p):
+                return
+            self._tracker.reverse = False
+            self._tracker.controller.allow_reverse = False
+        if self.clearance is None:
+            return  # nothing to check against: track as well as the car can
+        x, y = float(p[0]), float(p[1])
+        self._finish(
+            "failed",
+            f"blocked: {why} at ({x:.2f}, {y:.2f}) and no turn there keeps clear of the "
+            "obstacles (replan, or smooth the path for the turning radius)",
+        )
+
+    def _choose_align(self, p: NDArray[np.float64], direction: float) -> KPointTurn | None:
+        """The quickest k-point turn onto ``direction`` that keeps to free space and after which
+        tracking the path keeps clear too."""
+        m = self.config.maneuver
+        best: tuple[float, KPointTurn] | None = None
+        for first in (1, -1):
+            for arc in (m.max_arc, 0.5 * m.max_arc, 0.25 * m.max_arc):
+
+                def make(first: int = first, arc: float = arc) -> KPointTurn:
+                    return KPointTurn(
+                        direction,
+                        self.limits,
+                        speed=m.speed,
+                        max_arc=arc,
+                        tolerance=self.config.align_tolerance,
+                        first=first,
+                    )
+
+                trial = make()
+                end, speed, finished, traj, t = simulate(
+                    p,
+                    trial.step,
+                    self.limits,
+                    dt=self.config.prediction_period,
+                    horizon_s=self.config.prediction_horizon,
+                    last_speed=self.last_speed,
+                    model=self._model,
+                )
+                if not finished or (best is not None and t >= best[0]):
+                    continue
+                if not keeps_clear(traj, self.clearance, self.config.clearance_allowance):
+                    continue
+                if self.clearance is not None and not self._tracking_keeps_clear(end, speed):
+                    continue
+                best = (t, make())
+        return None if best is None else best[1]
 
     def _enter_final(self, p: NDArray[np.float64]) -> None:
         self._mode = "final"
@@ -315,9 +445,12 @@ class PathFollower:
             position_tol=c.position_tolerance,
             heading_tol=c.heading_tolerance,
             last_speed=self.last_speed,
-            dt=c.control_period,
-            is_free=self.is_free,
+            dt=c.prediction_period,
+            horizon_s=c.prediction_horizon,
+            clearance=self.clearance,
+            allowance=c.clearance_allowance,
             model=self._model,
+            arrive=self._arrive_factory(),
         )
         if choice.maneuver is None:
             tried = ", ".join(f"{name}: {outcome}" for name, outcome in choice.tried)
@@ -344,49 +477,24 @@ class PathFollower:
         self._choose(p)
 
     # ------------------------------------------------------------------ path tracking
-    def _advance(self, p: NDArray[np.float64]) -> None:
-        """Move the projection of the car on the path forward (never back)."""
-        assert self._path is not None
-        if len(self._path) < 2:
-            return
-        best_s, best_d, best_i = self._s, math.inf, self._segment
-        # look at the current segment and the next few ahead
-        for i in range(self._segment, min(self._segment + 4, len(self._seg_len))):
-            a = self._path[i]
-            u = np.array([math.cos(self._seg_dir[i]), math.sin(self._seg_dir[i])])
-            along = float(np.clip((p[:2] - a) @ u, 0.0, self._seg_len[i]))
-            d = float(np.hypot(*(a + along * u - p[:2])))
-            s = float(self._cum[i]) + along
-            if d < best_d - 1e-12 and s >= self._s - 1e-9:
-                best_s, best_d, best_i = s, d, i
-        self._s, self._segment = best_s, best_i
+    def _arrive_factory(self) -> Callable[[], PathTracker] | None:
+        """Makes trackers that drive the rest of the path to its end (None off a path)."""
+        tracker = self._tracker
+        if self._path is None or len(self._path) < 2 or tracker is None:
+            return None
+        snapshot = tracker.clone()
+        tol = self.config.position_tolerance
 
-    def _remaining(self) -> float:
-        assert self._path is not None
-        return float(self._cum[-1]) - self._s
+        def make() -> PathTracker:
+            return snapshot.clone(end_tolerance=tol)
 
-    def _point_at(self, s: float) -> tuple[NDArray[np.float64], float, int]:
-        assert self._path is not None
-        s = min(max(s, 0.0), float(self._cum[-1]))
-        i = int(np.searchsorted(self._cum, s, side="right")) - 1
-        i = min(max(i, 0), len(self._seg_len) - 1)
-        u = np.array([math.cos(self._seg_dir[i]), math.sin(self._seg_dir[i])])
-        return self._path[i] + (s - self._cum[i]) * u, float(self._seg_dir[i]), i
-
-    def _track_command(self, p: NDArray[np.float64]) -> DriveCommand:
-        c = self.config
-        xy, heading, _ = self._point_at(self._s + c.lookahead)
-        out = self._tracker.desired(p, np.array([xy[0], xy[1], heading]))
-        steer = out.command.steering
-        speed = c.cruise_speed * (1.0 - 0.5 * abs(steer) / self.limits.max_steering)
-        return DriveCommand(min(speed, self.limits.max_speed), steer)
+        return make
 
     def _waypoint_index(self) -> int:
         assert self._path is not None
-        if self._mode in ("final", "begin") or len(self._path) < 2:
+        if self._mode in ("final", "begin") or len(self._path) < 2 or self._tracker is None:
             return len(self._path) - 1
-        _, _, i = self._point_at(self._s + self.config.lookahead)
-        return i + 1
+        return self._tracker.carrot_index()
 
     # ------------------------------------------------------------------ monitors
     def _check_stall(self, p: NDArray[np.float64], t: float) -> str | None:

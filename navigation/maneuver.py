@@ -26,8 +26,27 @@ from navigation.controller import CarLimits, PolarController, ramp
 from slam.geometry import to_local, wrap_angle
 from slam.motion import BicycleModel
 
-FreeFn = Callable[[NDArray[np.float64]], NDArray[np.bool_]]
-"""Tells which of (N, 2) points are free of obstacles (True = free)."""
+ClearanceFn = Callable[[NDArray[np.float64]], NDArray[np.float64]]
+"""Signed clearance (m) of (N, 2) points from the (inflated) obstacles and walls: >= 0 is free
+(``PlanningWorld.point_clearance`` is one)."""
+
+
+def keeps_clear(
+    trajectory: ArrayLike, clearance: ClearanceFn | None, allowance: float = 0.0
+) -> bool:
+    """Does the trajectory ((N, 2+) positions) stay in free space?
+
+    ``allowance`` (m) is how far into the inflated obstacles' margin a simulated trajectory may
+    go (path tracking cuts corners by about a centimetre; keep it below the planner's margin).
+    A car that starts deeper than that may only move out: no point deeper than its start.
+    """
+    if clearance is None:
+        return True
+    c = np.asarray(clearance(np.asarray(trajectory, dtype=float)[:, :2]), dtype=float)
+    if c.size == 0:
+        return True
+    return bool(np.all(c >= min(-allowance, float(c[0])) - 1e-9))
+
 
 _STOPPED = 1e-3
 
@@ -196,7 +215,8 @@ def predict_polar(
     dt: float = 0.1,
     horizon_s: float = 30.0,
     last_speed: float = 0.0,
-    is_free: FreeFn | None = None,
+    clearance: ClearanceFn | None = None,
+    allowance: float = 0.0,
     model: BicycleModel | None = None,
 ) -> Prediction:
     """Would the polar law (a copy of ``controller``'s settings) bring the car from ``pose`` to
@@ -225,7 +245,7 @@ def predict_polar(
         done=done,
         model=model,
     )
-    collided = bool(is_free is not None and not np.all(is_free(traj[:, :2])))
+    collided = not keeps_clear(traj, clearance, allowance)
     return Prediction(reached and not collided, t, traj, collided)
 
 
@@ -278,6 +298,140 @@ class PolarApproach:
         return out.command
 
 
+class Polyline:
+    """A path's polyline: arc length, segment directions, projection, points by arc length."""
+
+    def __init__(self, xy: ArrayLike) -> None:
+        self.xy = np.asarray(xy, dtype=float).reshape(-1, 2).copy()
+        seg = np.diff(self.xy, axis=0)
+        self.seg_len = np.hypot(seg[:, 0], seg[:, 1])
+        self.seg_dir = np.arctan2(seg[:, 1], seg[:, 0]) if len(seg) else np.zeros(0)
+        self.cum = np.concatenate([[0.0], np.cumsum(self.seg_len)])
+        self.length = float(self.cum[-1])
+        self._unit = [(math.cos(float(h)), math.sin(float(h))) for h in self.seg_dir]
+
+    def end_direction(self, span: float = 0.15) -> float:
+        """Direction of arrival at the end: from the point ``span`` metres back along the path
+        to the end (robust to a tiny last segment)."""
+        if len(self.seg_len) == 0:
+            return 0.0
+        back, _, _ = self.point_at(self.length - span)
+        d = self.xy[-1] - back
+        if float(np.hypot(*d)) < 1e-9:
+            return float(self.seg_dir[-1])
+        return math.atan2(float(d[1]), float(d[0]))
+
+    def point_at(self, s: float) -> tuple[NDArray[np.float64], float, int]:
+        """(point, direction, segment index) at arc length ``s`` (clamped to the path)."""
+        if len(self.seg_len) == 0:
+            return self.xy[0].copy(), 0.0, 0
+        s = min(max(s, 0.0), self.length)
+        i = int(np.searchsorted(self.cum, s, side="right")) - 1
+        i = min(max(i, 0), len(self.seg_len) - 1)
+        u = np.array([math.cos(self.seg_dir[i]), math.sin(self.seg_dir[i])])
+        return self.xy[i] + (s - self.cum[i]) * u, float(self.seg_dir[i]), i
+
+    def project(
+        self, p: ArrayLike, s_min: float, segment: int, window: int = 4
+    ) -> tuple[float, int]:
+        """Arc length and segment of the point of the path nearest ``p`` among the segments
+        ``segment .. segment + window - 1``, never behind ``s_min``."""
+        q = np.asarray(p, dtype=float)
+        qx, qy = float(q[0]), float(q[1])
+        best_s, best_d, best_i = s_min, math.inf, segment
+        for i in range(segment, min(segment + window, len(self.seg_len))):
+            ax, ay = float(self.xy[i, 0]), float(self.xy[i, 1])
+            ux, uy = self._unit[i]
+            along = min(max((qx - ax) * ux + (qy - ay) * uy, 0.0), float(self.seg_len[i]))
+            d = math.hypot(ax + along * ux - qx, ay + along * uy - qy)
+            s = float(self.cum[i]) + along
+            if d < best_d - 1e-12 and s >= s_min - 1e-9:
+                best_s, best_d, best_i = s, d, i
+        return best_s, best_i
+
+
+class PathTracker:
+    """Follow a polyline: steer with the polar law for the point ``lookahead`` metres further
+    along the path (with the path's direction there), at ``cruise_speed`` (less in tight
+    turns). ``reverse`` backs along the path. With ``end_tolerance`` set the phase drives to the
+    path's end, slowing down, and is done within that distance of it (or once past it);
+    without, it never ends by itself."""
+
+    def __init__(
+        self,
+        line: Polyline,
+        controller: PolarController,
+        *,
+        lookahead: float,
+        cruise_speed: float,
+        s: float = 0.0,
+        segment: int = 0,
+        reverse: bool = False,
+        end_tolerance: float | None = None,
+    ) -> None:
+        self.line = line
+        self.controller = controller
+        self.lookahead = lookahead
+        self.cruise_speed = cruise_speed
+        self.s = s
+        self.segment = segment
+        self.reverse = reverse
+        self.end_tolerance = end_tolerance
+
+    def clone(self, *, end_tolerance: float | None = None) -> PathTracker:
+        """A copy at the same place on the path, with its own controller state."""
+        c = self.controller
+        return PathTracker(
+            self.line,
+            PolarController(
+                c.gains,
+                c.limits,
+                reverse_hysteresis=c.reverse_hysteresis,
+                allow_reverse=c.allow_reverse,
+            ),
+            lookahead=self.lookahead,
+            cruise_speed=self.cruise_speed,
+            s=self.s,
+            segment=self.segment,
+            reverse=self.reverse,
+            end_tolerance=end_tolerance,
+        )
+
+    @property
+    def remaining(self) -> float:
+        return self.line.length - self.s
+
+    def advance(self, pose: ArrayLike) -> None:
+        if len(self.line.seg_len):
+            self.s, self.segment = self.line.project(pose, self.s, self.segment)
+
+    def carrot_index(self) -> int:
+        """Index of the waypoint at the end of the segment the carrot is on."""
+        return self.line.point_at(self.s + self.lookahead)[2] + 1
+
+    def step(self, pose: ArrayLike, last_speed: float) -> DriveCommand | None:
+        p = np.asarray(pose, dtype=float)
+        self.advance(p)
+        limits = self.controller.limits
+        end = self.line.xy[-1]
+        d_end = float(np.hypot(*(p[:2] - end)))
+        if self.end_tolerance is not None:
+            last = self.line.end_direction() if len(self.line.seg_dir) else p[2]
+            past = (p[0] - end[0]) * math.cos(last) + (p[1] - end[1]) * math.sin(last) >= 0.0
+            if d_end <= self.end_tolerance or past or len(self.line.seg_len) == 0:
+                return None
+        xy, heading, _ = self.line.point_at(self.s + self.lookahead)
+        if self.reverse:  # backing along the path: the car faces the other way
+            heading = float(wrap_angle(heading + math.pi))
+        out = self.controller.desired(p, np.array([xy[0], xy[1], heading]))
+        steer = out.command.steering
+        speed = self.cruise_speed * (1.0 - 0.5 * abs(steer) / limits.max_steering)
+        speed = min(speed, limits.max_speed)
+        if self.end_tolerance is not None:
+            speed = min(speed, 0.03 + d_end)
+        return DriveCommand(speed if out.direction > 0 else -speed, steer)
+
+
 class Maneuver:
     """A named sequence of phases (objects with ``step(pose, last_speed)``) run in turn."""
 
@@ -314,6 +468,10 @@ class ManeuverSettings:
     max_arc: float = math.radians(50.0)
 
 
+def _label(first: int, arc: float) -> str:
+    return f"{'fwd' if first > 0 else 'rev'}{round(math.degrees(arc))}"
+
+
 def candidate_maneuvers(
     pose: ArrayLike,
     goal: ArrayLike,
@@ -321,28 +479,32 @@ def candidate_maneuvers(
     settings: ManeuverSettings,
     position_tol: float,
     heading_tol: float,
+    arrive: Callable[[], PathTracker] | None = None,
 ) -> list[Callable[[], Maneuver]]:
-    """Factories of the manoeuvres worth trying from ``pose``, simplest first:
-    the polar law alone; turn round, then the polar law; turn round, back away to a staging pose
-    on the goal's axis (behind it or in front of it), then drive in."""
+    """Factories of the manoeuvres worth trying from ``pose``, simplest first.
+
+    Each is the polar law to the goal at the end, after one of: nothing (``polar``); a k-point
+    turn to the goal heading (``turn_fwd50``: forward first, 50 deg arcs; reverse first; short
+    arcs for tight places); a turn and a straight move to a staging pose ``staging_distance``
+    behind or ahead of the goal on its axis (``stage_behind`` / ``stage_ahead``). With
+    ``arrive`` (a factory of a :class:`PathTracker` that drives the rest of the planned path)
+    the same list again, prefixed by driving the path to its end (``arrive+...``): the safe
+    choice next to obstacles, where a shortcut of the polar law would cut a corner.
+    """
     g = np.asarray(goal, dtype=float)[:3].copy()
     limits = controller.limits
-    along, _across, heading_error = goal_frame(pose, g)
-    local_goal = to_local(np.asarray(pose, dtype=float), g[:2])
-    first = 1 if local_goal[0] >= 0.0 else -1
-    needs_turn = abs(heading_error) > settings.turn_threshold
     D = settings.staging_distance
-    sides = (-1.0, 1.0) if along <= 0.0 else (1.0, -1.0)
+    short_arc = 0.5 * settings.max_arc
 
     def approach() -> PolarApproach:
         return PolarApproach(g, controller, position_tol, heading_tol)
 
-    def turn() -> KPointTurn:
+    def turn(first: int, arc: float) -> KPointTurn:
         return KPointTurn(
             float(g[2]),
             limits,
             speed=settings.speed,
-            max_arc=settings.max_arc,
+            max_arc=arc,
             tolerance=settings.turn_tolerance,
             first=first,
         )
@@ -350,24 +512,45 @@ def candidate_maneuvers(
     def stage(side: float) -> StraightMove:
         return StraightMove(g[:2], float(g[2]), side * D, limits, speed=settings.speed)
 
-    out: list[Callable[[], Maneuver]] = [lambda: Maneuver("polar", [approach()])]
-    if needs_turn:
-        out.append(lambda: Maneuver("turn+polar", [turn(), approach()]))
-    for side in sides:
-        name = "behind" if side < 0 else "ahead"
+    def middles(at: NDArray[np.float64]) -> list[tuple[str, Callable[[], list]]]:  # type: ignore[type-arg]
+        along, _across, heading_error = goal_frame(at, g)
+        local_goal = to_local(at, g[:2])
+        first = 1 if local_goal[0] >= 0.0 else -1
+        sides = (-1.0, 1.0) if along <= 0.0 else (1.0, -1.0)
+        out: list[tuple[str, Callable[[], list]]] = [("", list)]  # type: ignore[type-arg]
+        needs_turn = abs(heading_error) > settings.turn_threshold
         if needs_turn:
-            out.append(
-                lambda side=side, name=name: Maneuver(
-                    f"turn+stage_{name}+polar", [turn(), stage(side), approach()]
+            for f, arc in (
+                (first, settings.max_arc),
+                (-first, settings.max_arc),
+                (first, short_arc),
+            ):
+                out.append((f"turn_{_label(f, arc)}+", lambda f=f, arc=arc: [turn(f, arc)]))
+        for side in sides:
+            name = f"stage_{'behind' if side < 0 else 'ahead'}+"
+            if needs_turn:
+                out.append(
+                    ("turn+" + name, lambda side=side: [turn(first, settings.max_arc), stage(side)])
+                )
+            else:
+                out.append((name, lambda side=side: [stage(side)]))
+        return out
+
+    p = np.asarray(pose, dtype=float)[:3].copy()
+    result: list[Callable[[], Maneuver]] = []
+    for name, make in middles(p):
+        result.append(lambda name=name, make=make: Maneuver(name + "polar", [*make(), approach()]))
+    if arrive is not None:
+        line = arrive().line
+        end_heading = line.end_direction() if len(line.seg_dir) else float(p[2])
+        at_end = np.array([line.xy[-1, 0], line.xy[-1, 1], end_heading])
+        for name, make in middles(at_end):
+            result.append(
+                lambda name=name, make=make: Maneuver(
+                    "arrive+" + name + "polar", [arrive(), *make(), approach()]
                 )
             )
-        else:
-            out.append(
-                lambda side=side, name=name: Maneuver(
-                    f"stage_{name}+polar", [stage(side), approach()]
-                )
-            )
-    return out
+    return result
 
 
 @dataclass(frozen=True)
@@ -390,8 +573,10 @@ def choose_maneuver(
     last_speed: float = 0.0,
     dt: float = 0.1,
     horizon_s: float = 40.0,
-    is_free: FreeFn | None = None,
+    clearance: ClearanceFn | None = None,
+    allowance: float = 0.0,
     model: BicycleModel | None = None,
+    arrive: Callable[[], PathTracker] | None = None,
 ) -> ManeuverChoice:
     """Simulate each candidate (with slightly tighter tolerances than asked, as a margin) and
     return the quickest that reaches the goal without leaving free space."""
@@ -401,7 +586,8 @@ def choose_maneuver(
     g = np.asarray(goal, dtype=float)
     best: tuple[float, Callable[[], Maneuver]] | None = None
     tried: list[tuple[str, str]] = []
-    for factory in candidate_maneuvers(pose, goal, controller, settings, p_tol, h_tol):
+    candidates = candidate_maneuvers(pose, goal, controller, settings, p_tol, h_tol, arrive=arrive)
+    for factory in candidates:
         m = factory()
         # The simulated polar phases need their own direction state.
         _reset_polar(m)
@@ -414,7 +600,7 @@ def choose_maneuver(
             last_speed=last_speed,
             model=model,
         )
-        if is_free is not None and not np.all(is_free(traj[:, :2])):
+        if not keeps_clear(traj, clearance, allowance):
             tried.append((m.name, "collides"))
             continue
         if not (finished and within(traj[-1], g, p_tol, h_tol)):
@@ -423,8 +609,8 @@ def choose_maneuver(
         tried.append((m.name, "reached"))
         if best is None or t < best[0] - 1e-9:
             best = (t, factory)
-        if m.name == "polar":
-            break  # the plain law works: no need to manoeuvre
+        if m.name in ("polar", "arrive+polar"):
+            break  # the plain law (after the path) works: no need to manoeuvre
     controller.reset()
     if best is None:
         return ManeuverChoice(None, math.inf, tuple(tried))

@@ -138,8 +138,8 @@ def test_choice_for_a_pure_rotation_turns_first():
 def test_choice_respects_free_space_and_says_why_when_nothing_fits():
     ctrl = PolarController(limits=LIMITS)
 
-    def nothing_free(points):
-        return np.zeros(len(points), dtype=bool)
+    def nothing_free(points):  # walls all round, 1 cm away
+        return 0.01 - np.hypot(points[:, 0], points[:, 1])
 
     choice = choose_maneuver(
         [0.0, 0.0, 2.0],
@@ -148,14 +148,15 @@ def test_choice_respects_free_space_and_says_why_when_nothing_fits():
         ManeuverSettings(),
         position_tol=0.05,
         heading_tol=0.17,
-        is_free=nothing_free,
+        clearance=nothing_free,
     )
     assert choice.maneuver is None
-    assert choice.tried and all(outcome == "collides" for _, outcome in choice.tried)
+    outcomes = [outcome for _, outcome in choice.tried]
+    assert "collides" in outcomes and set(outcomes) <= {"collides", "misses"}
 
     # a wall just behind the car: the manoeuvre chosen never goes there
     def no_reverse_room(points):
-        return points[:, 0] > -0.25
+        return points[:, 0] + 0.25
 
     start, goal = np.array([0.0, 0.0, 0.0]), np.array([0.0, 0.1, math.pi / 2])
     choice = choose_maneuver(
@@ -165,7 +166,7 @@ def test_choice_respects_free_space_and_says_why_when_nothing_fits():
         ManeuverSettings(),
         position_tol=0.05,
         heading_tol=0.17,
-        is_free=no_reverse_room,
+        clearance=no_reverse_room,
     )
     assert choice.maneuver is not None
     _, _, traj, _ = run(choice.maneuver.step, start)

@@ -1,0 +1,105 @@
+"""Following planned paths among obstacles: the car never drives through one.
+
+Seeded worlds of 5..20 landmark stands (radius 0.10 m) in a 4 x 4 m arena; nav-plan's planners
+(Voronoi and visibility) plan on the world inflated by the car radius (0.16 m) plus the default
+margin (0.03 m) and 2 sigma of a small position uncertainty; the follower drives the simulated
+car (shared bicycle model) along the path to a random goal heading, its manoeuvres checked
+against that same planning world. The property checked is on the TRUE car centre, densely
+along the motion: it never enters a stand disc grown by the car radius (stand + car = 0.26 m).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from navigation.controller import CarLimits
+from navigation.follower import FollowerConfig, PathFollower
+from navigation.path import NoPathError
+from navigation.planner import plan
+from navigation.world import ObstacleConfig, world_from_map
+from slam.geometry import wrap_angle
+from slam.motion import BicycleModel
+
+LIMITS = CarLimits(wheelbase=0.14, max_steering=0.6, max_speed=0.3, max_accel=0.6)
+STAND, CAR = 0.10, 0.16
+OBSTACLES = ObstacleConfig(stand_radius=STAND, car_radius=CAR, margin=0.03, k_sigma=2.0)
+ARENA = (0.0, 0.0, 4.0, 4.0)
+DT, SUBSTEPS, SIM_TIME = 0.1, 4, 90.0
+
+
+def make_world(rng):
+    n = int(rng.integers(5, 21))
+    centers = rng.uniform(0.3, 3.7, (n, 2))
+    sigma = rng.uniform(0.0, 0.01, n)  # up to 1 cm of landmark uncertainty
+    covs = np.array([np.eye(2) * s**2 for s in sigma])
+    return centers, world_from_map(centers, covs, OBSTACLES, ARENA)
+
+
+def free_endpoints(rng, world):
+    while True:
+        s, g = rng.uniform(0.3, 3.7, 2), rng.uniform(0.3, 3.7, 2)
+        if np.all(world.point_clearance(np.array([s, g])) >= 0.0) and np.hypot(*(s - g)) > 1.0:
+            return s, g
+
+
+def drive(world, path, start, goal_heading):
+    follower = PathFollower(LIMITS, FollowerConfig(), clearance=world.point_clearance)
+    follower.start(path, goal_heading)
+    model = BicycleModel(LIMITS.wheelbase)
+    pose = np.asarray(start, dtype=float).copy()
+    trace = [pose.copy()]
+    t, status = 0.0, None
+    while t <= SIM_TIME:
+        status = follower.step(pose, t)
+        if status.state != "driving":
+            break
+        u = (status.command.speed, status.command.steering)
+        for _ in range(SUBSTEPS):  # the same exact arc, cut in pieces for a dense check
+            pose = model.step(pose, u, DT / SUBSTEPS)[0]
+            trace.append(pose.copy())
+        t += DT
+    return status, pose, np.array(trace)
+
+
+def test_planned_paths_are_followed_without_entering_an_obstacle():
+    rng = np.random.default_rng(42)
+    cases = reached = 0
+    reasons = []
+    worst = math.inf
+    for _ in range(12):
+        centers, world = make_world(rng)
+        for planner in ("voronoi", "visibility"):
+            s, g = free_endpoints(rng, world)
+            start = np.array([*s, rng.uniform(-math.pi, math.pi)])
+            goal_heading = float(rng.uniform(-math.pi, math.pi))
+            try:
+                path = plan(world, start, g, planner, goal_heading=goal_heading)
+            except NoPathError:
+                continue
+            cases += 1
+            status, pose, trace = drive(world, path, start, goal_heading)
+            d = np.hypot(
+                trace[:, None, 0] - centers[None, :, 0], trace[:, None, 1] - centers[None, :, 1]
+            )
+            clearance = float((d - (STAND + CAR)).min())
+            worst = min(worst, clearance)
+            assert clearance > 0.0, (
+                f"{planner}: the car centre came {-clearance:.3f} m into a stand"
+            )
+            assert status.state in ("reached", "failed")
+            assert status.command.speed == 0.0
+            if status.state == "reached":
+                reached += 1
+                assert math.hypot(*(pose[:2] - g)) <= 0.05
+                assert abs(wrap_angle(pose[2] - goal_heading)) <= math.radians(10)
+            else:
+                assert status.reason
+                reasons.append(status.reason.split(":")[0])
+    print(
+        f"\nobstacle worlds: reached {reached}/{cases}, failures {reasons}, "
+        f"smallest clearance to a stand + car disc {worst:.3f} m"
+    )
+    assert cases >= 20
+    assert reached >= 0.85 * cases
