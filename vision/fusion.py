@@ -2,6 +2,9 @@
 
 Per tag, over the step's frames (default 20):
 
+0. with frame stamps, a robust linear trend in time (Theil-Sen: the median of pairwise
+   slopes) is taken out of range, bearing and facing, so that a car moving during the step
+   does not look like noise; the reading is then the one at the median stamp;
 1. the median range and (circular) median bearing;
 2. frames whose range or bearing lies more than ``outlier_k`` robust standard deviations
    (1.4826 * MAD, with a floor so that near-identical frames do not reject everything) from the
@@ -65,6 +68,8 @@ class FusionConfig:
     outlier_k: float = 3.5
     range_spread_floor_frac: float = 0.003  # MAD floor, as a fraction of the range
     bearing_spread_floor_rad: float = math.radians(0.05)
+    detrend: bool = True  # take a robust linear trend in time out first (car moving)
+    detrend_min_frames: int = 5
     noise: NoiseModel = field(default_factory=NoiseModel)
 
     def __post_init__(self) -> None:
@@ -87,6 +92,9 @@ class FusedReading:
     range_spread_m: float
     bearing_spread_rad: float
     inliers: NDArray[np.bool_]
+    stamp: float = float("nan")  # the time the reading is for (median stamp), NaN without stamps
+    range_rate: float = 0.0  # the trend taken out (m/s, rad/s); 0 without stamps
+    bearing_rate: float = 0.0
 
 
 def circular_median(angles: ArrayLike) -> float:
@@ -97,6 +105,16 @@ def circular_median(angles: ArrayLike) -> float:
     return float(wrap_angle(ref + float(np.median(d))))
 
 
+def _theil_sen_slope(t: NDArray[np.float64], x: NDArray[np.float64]) -> float:
+    """Median of the pairwise slopes (robust to a few outliers)."""
+    i, j = np.triu_indices(t.size, 1)
+    dt = t[j] - t[i]
+    keep = np.abs(dt) > 1e-9
+    if not np.any(keep):
+        return 0.0
+    return float(np.median((x[j] - x[i])[keep] / dt[keep]))
+
+
 def fuse_readings(
     ranges: ArrayLike,
     bearings: ArrayLike,
@@ -105,10 +123,14 @@ def fuse_readings(
     size_m: float,
     config: FusionConfig | None = None,
     min_frames: int | None = None,
+    stamps: ArrayLike | None = None,
 ) -> FusedReading | None:
     """Robust average of one tag's per-frame (range, bearing[, facing]); None if too few frames.
 
     ``min_frames`` overrides ``config.min_frames`` (the sensor lowers it for short steps).
+    With ``stamps`` (and ``config.detrend``), a robust linear trend in time (Theil-Sen) is
+    taken out first, so that a car moving during the step neither inflates the spread nor
+    has its frames rejected; the reading is then the one at the median stamp.
     """
     cfg = config or FusionConfig()
     need = cfg.min_frames if min_frames is None else min_frames
@@ -119,34 +141,63 @@ def fuse_readings(
     f = None if facings is None else np.asarray(facings, dtype=float).reshape(-1)
     if f is not None and f.shape != r.shape:
         raise ValueError(f"facings {f.shape} and ranges {r.shape} differ in length")
+    t = None if stamps is None else np.asarray(stamps, dtype=float).reshape(-1)
+    if t is not None and t.shape != r.shape:
+        raise ValueError(f"stamps {t.shape} and ranges {r.shape} differ in length")
     finite = np.isfinite(r) & np.isfinite(b) & (r > 0)
+    if t is not None:
+        finite &= np.isfinite(t)
     if not np.any(finite) or int(finite.sum()) < need:
         return None
 
-    r_med = float(np.median(r[finite]))
-    b_med = circular_median(b[finite])
-    db = np.asarray(wrap_angle(b - b_med), dtype=float)
-    r_mad = float(np.median(np.abs(r[finite] - r_med)))
-    b_mad = float(np.median(np.abs(db[finite])))
+    # bearings (and facings) unwrapped about their circular median: continuous numbers
+    b_c = circular_median(b[finite])
+    bu = b_c + np.asarray(wrap_angle(b - b_c), dtype=float)
+    fu = None
+    if f is not None and np.all(np.isfinite(f[finite])):
+        f_c = circular_median(f[finite])
+        fu = f_c + np.asarray(wrap_angle(f - f_c), dtype=float)
+
+    t_ref = float(np.median(t[finite])) if t is not None else float("nan")
+    dt = np.zeros_like(r) if t is None else np.where(finite, t - t_ref, 0.0)
+    slope_r = slope_b = slope_f = 0.0
+    if (
+        t is not None
+        and cfg.detrend
+        and int(finite.sum()) >= cfg.detrend_min_frames
+        and float(np.ptp(t[finite])) > 0
+    ):
+        slope_r = _theil_sen_slope(t[finite], r[finite])
+        slope_b = _theil_sen_slope(t[finite], bu[finite])
+        if fu is not None:
+            slope_f = _theil_sen_slope(t[finite], fu[finite])
+    r0 = r - slope_r * dt
+    b0 = bu - slope_b * dt
+
+    r_med = float(np.median(r0[finite]))
+    b_med = float(np.median(b0[finite]))
+    r_mad = float(np.median(np.abs(r0[finite] - r_med)))
+    b_mad = float(np.median(np.abs(b0[finite] - b_med)))
     r_sig = max(MAD_TO_SIGMA * r_mad, cfg.range_spread_floor_frac * r_med)
     b_sig = max(MAD_TO_SIGMA * b_mad, cfg.bearing_spread_floor_rad)
-    inl = (
-        finite
-        & (np.abs(r - r_med) <= cfg.outlier_k * r_sig)
-        & (np.abs(db) <= cfg.outlier_k * b_sig)
-    )
+    with np.errstate(invalid="ignore"):
+        inl = (
+            finite
+            & (np.abs(r0 - r_med) <= cfg.outlier_k * r_sig)
+            & (np.abs(b0 - b_med) <= cfg.outlier_k * b_sig)
+        )
     n = int(inl.sum())
     if n < need:
         return None
 
-    r_out = float(np.median(r[inl]))
-    b_out = circular_median(b[inl])
+    r_out = float(np.median(r0[inl]))
+    b_med2 = float(np.median(b0[inl]))
+    b_out = float(wrap_angle(b_med2))
     f_out = None
-    if f is not None and np.all(np.isfinite(f[inl])):
-        f_out = circular_median(f[inl])
-    r_spread = MAD_TO_SIGMA * float(np.median(np.abs(r[inl] - r_out))) if n > 1 else 0.0
-    b_dev = np.asarray(wrap_angle(b[inl] - b_out), dtype=float)
-    b_spread = MAD_TO_SIGMA * float(np.median(np.abs(b_dev))) if n > 1 else 0.0
+    if fu is not None:
+        f_out = float(wrap_angle(float(np.median((fu - slope_f * dt)[inl]))))
+    r_spread = MAD_TO_SIGMA * float(np.median(np.abs(r0[inl] - r_out))) if n > 1 else 0.0
+    b_spread = MAD_TO_SIGMA * float(np.median(np.abs(b0[inl] - b_med2))) if n > 1 else 0.0
     noise = cfg.noise
     var_r = noise.range_var(r_out, focal_px, size_m) + r_spread**2
     var_b = noise.bearing_var(focal_px) + b_spread**2
@@ -160,4 +211,7 @@ def fuse_readings(
         range_spread_m=r_spread,
         bearing_spread_rad=b_spread,
         inliers=inl,
+        stamp=t_ref,
+        range_rate=slope_r,
+        bearing_rate=slope_b,
     )

@@ -13,7 +13,8 @@ Rules worth knowing:
 - A tag needs ``config.fusion.min_frames`` consistent frames in the step for an observation;
   when the step holds fewer usable frames than that, all of them are needed instead (so a
   one-frame call can still observe).
-- ``Observation.stamp`` is the median stamp of the frames kept for that tag;
+- ``Observation.stamp`` is the median stamp of that tag's frames (the reading is for that
+  time: a linear trend over the step, the car moving, is taken out before averaging);
   ``sensor_offset`` is the optical centre projected to the ground at the given pan and tilt;
   ``extras`` hold the spread, the rejected-frame count, the 3D range, the viewing angle from
   the tag's normal (``incidence_rad``) and the PnP reprojection error.
@@ -319,6 +320,7 @@ class LandmarkSensor:
                 size_m=rs[0].size_m,
                 config=self.config.fusion,
                 min_frames=need,
+                stamps=[r.stamp for r in rs],
             )
             if fused is None:
                 rejected.append(
@@ -336,13 +338,15 @@ class LandmarkSensor:
                     range_m=fused.range_m,
                     bearing_rad=fused.bearing_rad,
                     covariance=fused.covariance,
-                    stamp=float(np.median([r.stamp for r in used])),
+                    stamp=fused.stamp,
                     sensor_offset=used[-1].sensor_offset,
                     n_frames=fused.n_used,
                     facing_rad=fused.facing_rad,
                     tag_size_m=rs[0].size_m,
                     extras={
                         "n_rejected": float(fused.n_rejected),
+                        "range_rate_mps": fused.range_rate,
+                        "bearing_rate_radps": fused.bearing_rate,
                         "range_spread_m": fused.range_spread_m,
                         "bearing_spread_rad": fused.bearing_spread_rad,
                         "range_3d_m": float(np.median([r.range_3d_m for r in used])),

@@ -68,3 +68,26 @@ def test_bad_arguments() -> None:
         FusionConfig(min_frames=0)
     with pytest.raises(ValueError, match="corner_sigma_px"):
         NoiseModel(corner_sigma_px=float("nan"))
+
+
+def test_a_moving_car_is_detrended_not_rejected() -> None:
+    """Range falling 0.1 m and bearing turning 10 deg over the step: the trend is taken out,
+    the reading is the one at the median stamp, the spread stays that of the noise."""
+    rng = np.random.default_rng(4)
+    t = np.arange(20) * 0.025
+    r = 1.2 - 0.2 * t + rng.normal(0, 0.002, 20)
+    b = 0.3 + math.radians(20.0) * t + rng.normal(0, 0.0005, 20)
+    r[5] = 1.6  # one misread frame
+    fused = fuse_readings(r, b, b, F, S, stamps=t)
+    assert fused is not None
+    t_mid = float(np.median(t))
+    assert fused.stamp == pytest.approx(t_mid)
+    assert fused.range_m == pytest.approx(1.2 - 0.2 * t_mid, abs=0.003)
+    assert fused.bearing_rad == pytest.approx(0.3 + math.radians(20.0) * t_mid, abs=0.001)
+    assert fused.range_rate == pytest.approx(-0.2, abs=0.03)
+    assert fused.n_rejected == 1 and not fused.inliers[5]
+    assert fused.bearing_spread_rad < math.radians(0.1)
+    flat = fuse_readings(r, b, None, F, S, FusionConfig(detrend=False), stamps=t)
+    assert flat is not None
+    assert flat.bearing_spread_rad > 5 * fused.bearing_spread_rad  # the motion seen as spread
+    assert flat.covariance[1, 1] > fused.covariance[1, 1]

@@ -233,3 +233,23 @@ def test_pose_fix_from_a_surveyed_tag() -> None:
     fix = fixes[12]
     assert math.hypot(*(fix[:2] - car[:2])) < 0.03  # a few cm at 1.2 m
     assert abs(math.remainder(fix[2] - car[2], 2 * math.pi)) < math.radians(2.0)
+
+
+def test_camera_moving_during_the_step() -> None:
+    """Driving 0.10 m towards the tag over the step: the reading is the range at the median
+    stamp, with a small spread, and no frame is thrown away for the motion."""
+    tag = TagPlacement(2, 1.2, 0.15, CAMERA_HEIGHT, math.pi, 0.10)
+    frames = []
+    for i in range(20):
+        x = 0.1 * i / 19
+        t_wo = np.array([x, 0.0, CAMERA_HEIGHT])
+        img = render_frame(CAM, R_BASE_OPTICAL0, t_wo, (tag,), np.random.default_rng(i), 0.6, 3.0)
+        frames.append(F(0.025 * i, img.image))
+    (obs,) = LandmarkSensor(CAM, MOUNT).process(frames).observations
+    t_mid = 0.025 * 9.5
+    x_mid = 0.1 * (t_mid / 0.025) / 19
+    assert obs.stamp == pytest.approx(t_mid)
+    assert obs.range_m == pytest.approx(math.hypot(1.2 - x_mid, 0.15), rel=0.005)
+    assert obs.n_frames == 20
+    assert obs.extras["range_rate_mps"] == pytest.approx(-0.1 / 0.475, rel=0.2)
+    assert obs.extras["range_spread_m"] < 0.005
