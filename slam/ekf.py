@@ -35,7 +35,10 @@ Public API, driven step by step::
     snap = ekf.snapshot(stamp)                                  # an immutable MapSnapshot
 
 Non-finite or malformed input (control, covariance, reading, dt) raises ``ValueError`` and
-leaves the state unchanged (counted in ``stats.refused``).
+leaves the state unchanged (counted in ``stats.refused``). Ellipses for display:
+``snap.landmark_ellipse(7, 0.95)``, ``snap.pose_ellipse()`` (see :mod:`slam.ellipse`).
+
+An EkfSlam is not thread-safe: drive it from one task and hand snapshots to readers.
 """
 
 from __future__ import annotations

@@ -7,6 +7,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from slam.ellipse import Ellipse, covariance_ellipse
+
 FloatArray = NDArray[np.float64]
 
 
@@ -65,3 +67,14 @@ class MapSnapshot:
         """``(xy (2,), cov (2, 2))`` of one landmark."""
         i = self.index_of(landmark_id)
         return self.landmark_means[i], self.landmark_covs[i]
+
+    def landmark_ellipse(
+        self, landmark_id: int, confidence: float = 0.95, n_points: int = 64
+    ) -> Ellipse:
+        """The covariance ellipse of one landmark at ``confidence``."""
+        xy, cov = self.landmark(landmark_id)
+        return covariance_ellipse(xy, cov, confidence, n_points)
+
+    def pose_ellipse(self, confidence: float = 0.95, n_points: int = 64) -> Ellipse:
+        """The covariance ellipse of the robot's position (x, y) at ``confidence``."""
+        return covariance_ellipse(self.pose[:2], self.pose_cov[:2, :2], confidence, n_points)

@@ -255,6 +255,10 @@ def test_accessors_snapshot_and_copies() -> None:
         np.testing.assert_array_equal(snap.landmark(lid)[0], xy)
     with pytest.raises(ValueError):
         snap.pose[0] = 1.0  # read-only
+    e = snap.landmark_ellipse(101, 0.95, 16)
+    np.testing.assert_allclose(e.center, snap.landmark(101)[0])
+    assert e.points.shape == (16, 2) and e.semi_major >= e.semi_minor > 0
+    assert snap.pose_ellipse().semi_major > 0
     m = ekf.mean
     m[0] = 99.0
     assert ekf.pose[0] != 99.0
