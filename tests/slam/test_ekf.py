@@ -58,9 +58,13 @@ def test_sparse_prediction_matches_dense_textbook_prediction(model) -> None:
     sparse, dense, _, _ = _pair()
     for k in range(5):
         u = (0.4, 0.2 - 0.1 * k)
+        before = sparse.cov
         sparse.predict(model, u, U, 0.5)
         dense.predict(model, u, U, 0.5)
         _assert_same(sparse, dense)
+        # only the robot's rows and columns change
+        np.testing.assert_array_equal(sparse.cov[3:, 3:], before[3:, 3:])
+        assert np.array_equal(sparse.cov, sparse.cov.T)
 
 
 def test_sparse_correction_matches_dense_textbook_correction() -> None:
