@@ -92,6 +92,9 @@ class ViserMap:
             section_size=1.0,
             position=(cx, cy, 0.0),
         )
+        span = max(xmax - xmin, ymax - ymin)
+        server.initial_camera.look_at = (cx, cy, 0.0)
+        server.initial_camera.position = (cx, cy - 0.45 * span, 0.65 * span)
         corners = np.array([[xmin, ymin], [xmax, ymin], [xmax, ymax], [xmin, ymax]])
         scene.add_line_segments(
             "/arena", polyline_segments(corners, 0.005, closed=True), (60, 60, 60), thickness=0.015
