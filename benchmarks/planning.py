@@ -16,6 +16,7 @@ Timed (one thread, median of ``--repeats`` runs after a warm-up):
 within 1e-6 m; on the Voronoi rows it is the price of the clearance).
 
     .venv/bin/python benchmarks/planning.py [--json] [--repeats 15] [--pv-repeats 3]
+                                            [--clock wall|cpu] [--seed 2026]
 """
 
 from __future__ import annotations
@@ -73,16 +74,19 @@ def build_world(discs: list[tuple[np.ndarray, float]], size: float) -> PlanningW
     )
 
 
-def time_ours(discs, size, start, goal, planner: str, repeats: int):
+CLOCKS = {"wall": time.perf_counter, "cpu": time.process_time}
+
+
+def time_ours(discs, size, start, goal, planner: str, repeats: int, clock=time.perf_counter):
     build_world(discs, size)
     plan(build_world(discs, size), start, goal, planner)  # warm-up
     ts = []
     path = None
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0 = clock()
         world = build_world(discs, size)
         path = plan(world, start, goal, planner)
-        ts.append(time.perf_counter() - t0)
+        ts.append(clock() - t0)
     return statistics.median(ts) * 1e3, path
 
 
@@ -114,18 +118,18 @@ def path_enters_polygons(xy: np.ndarray, polys: list[np.ndarray]) -> bool:
     return any(crosses_polygon(a, b, q) for a, b in zip(xy[:-1], xy[1:]) for q in polys)
 
 
-def time_pyvisgraph(world: PlanningWorld, start, goal, repeats: int):
+def time_pyvisgraph(world: PlanningWorld, start, goal, repeats: int, clock=time.perf_counter):
     import pyvisgraph as vg
 
     polys = [p.tolist() for p in world.disc_polygons()]
     ts = []
     length = math.nan
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0 = clock()
         g = vg.VisGraph()
         g.build([[vg.Point(x, y) for x, y in poly] for poly in polys], workers=1, status=False)
         route = g.shortest_path(vg.Point(*start), vg.Point(*goal))
-        ts.append(time.perf_counter() - t0)
+        ts.append(clock() - t0)
         length = sum(math.hypot(b.x - a.x, b.y - a.y) for a, b in zip(route, route[1:]))
     xy = np.array([[p.x, p.y] for p in route])
     valid = not path_enters_polygons(xy, world.disc_polygons())
@@ -138,7 +142,14 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=15, help="runs per planner (median)")
     ap.add_argument("--pv-repeats", type=int, default=3, help="pyvisgraph runs (median)")
     ap.add_argument("--seed", type=int, default=2026)
+    ap.add_argument(
+        "--clock",
+        choices=sorted(CLOCKS),
+        default="wall",
+        help="wall: perf_counter (default); cpu: process_time, steadier on a loaded machine",
+    )
     args = ap.parse_args()
+    clock = CLOCKS[args.clock]
 
     rows = []
     notes: list[tuple[int, bool]] = []
@@ -147,10 +158,10 @@ def main() -> int:
         world = build_world(discs, size)
         start = np.array([0.0, 0.0])
         goal = np.array([size, size])
-        pv_ms, pv_len, pv_valid = time_pyvisgraph(world, start, goal, args.pv_repeats)
+        pv_ms, pv_len, pv_valid = time_pyvisgraph(world, start, goal, args.pv_repeats, clock)
         notes.append((n, pv_valid))
         for planner in ("voronoi", "visibility"):
-            ms, path = time_ours(discs, size, start, goal, planner, args.repeats)
+            ms, path = time_ours(discs, size, start, goal, planner, args.repeats, clock)
             if path_enters_polygons(path.xy, world.disc_polygons()) and planner == "visibility":
                 raise AssertionError(f"our visibility path enters a polygon at {n} obstacles")
             rows.append(
@@ -180,7 +191,8 @@ def main() -> int:
             f"{r['clearance_m']:11.4f} {pv_s} {sp} {r['length_diff_m']:14.2e}"
         )
     print(
-        f"(one thread; medians of {args.repeats} runs, pyvisgraph {args.pv_repeats}; "
+        f"({args.clock} clock, one thread; medians of {args.repeats} runs, "
+        f"pyvisgraph {args.pv_repeats}; "
         f"{SIDES}-sided polygons around each disc; arena does not bind)"
     )
     for n, ok in notes:
