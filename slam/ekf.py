@@ -596,7 +596,11 @@ class EkfSlam:
             S = S[np.ix_(sel, sel)]
             PHt = PHt[:, sel]
         ya = y[ok].reshape(-1)
-        L = np.linalg.cholesky(S)
+        try:
+            L = np.linalg.cholesky(S)
+        except np.linalg.LinAlgError:
+            self._stats.refused += 1
+            raise ValueError("stacked innovation covariance is not positive definite") from None
         rhs = np.empty((ya.size, n + 1))
         rhs[:, :n] = PHt.T
         rhs[:, n] = ya
