@@ -2,10 +2,10 @@
 
 The board is given by its number of *inner* corners (columns x rows, e.g. 9x6 for a board of
 10x7 squares) and its square size. Corners are found with ``cv2.findChessboardCornersSB``
-(sub-pixel accurate by itself, robust to strong lens distortion), falling back to
-``cv2.findChessboardCorners`` + ``cv2.cornerSubPix``. ``cv2.calibrateCamera`` then fits K and the
-five coefficients (k1, k2, p1, p2, k3) of OpenCV's standard model, which covers the PiCar-V's
-wide (about 120 deg) webcam lens.
+(sub-pixel accurate by itself, robust to strong lens distortion). ``cv2.calibrateCamera`` fits K
+and the five coefficients (k1, k2, p1, p2, k3) of OpenCV's standard model, which covers the
+PiCar-V's wide (about 120 deg) webcam lens. A view far worse than the others is dropped and the
+fit repeated.
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ import logging
 import math
 import time
 from collections.abc import Iterable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -27,6 +27,8 @@ log = logging.getLogger(__name__)
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".pgm", ".ppm")
 DEFAULT_MIN_BOARDS = 8
+OUTLIER_FACTOR = 5.0  # a view whose RMS is this many times the median is dropped ...
+OUTLIER_MIN_PX = 1.0  # ... if it is also above this
 
 
 class CalibrationError(RuntimeError):
@@ -44,7 +46,8 @@ class BoardView:
 @dataclass(frozen=True)
 class CalibrationResult:
     """The fitted camera, the overall RMS reprojection error (px), each used image's RMS error,
-    the names of the images where no board was found, and the board poses (rvec, tvec)."""
+    the names of the images not used (no board found, or dropped as an outlier), and the board
+    poses (rvec, tvec) and detected corners of the used images."""
 
     camera: CameraModel
     rms_px: float
@@ -54,6 +57,7 @@ class CalibrationResult:
     square_m: float
     rvecs: tuple[NDArray[np.float64], ...] = ()
     tvecs: tuple[NDArray[np.float64], ...] = ()
+    corners: dict[str, NDArray[np.float64]] = field(default_factory=dict)
 
     @property
     def n_used(self) -> int:
@@ -81,22 +85,22 @@ def board_points(pattern: tuple[int, int], square_m: float) -> NDArray[np.float3
 
 
 def find_board(image: NDArray[np.uint8], pattern: tuple[int, int]) -> NDArray[np.float64] | None:
-    """The (cols*rows, 2) inner-corner pixels of the board in ``image``, or ``None``."""
-    if image is None or image.size == 0:
+    """The (cols*rows, 2) inner-corner pixels of the board in ``image``, or ``None``.
+
+    ``cv2.findChessboardCornersSB`` only: its corners are sub-pixel accurate without
+    ``cornerSubPix``, and unlike the classic ``findChessboardCorners`` it does not report a
+    smaller pattern inside a larger board (which would silently spoil the calibration).
+    """
+    if image is None or image.ndim not in (2, 3) or image.size == 0:
         return None
     gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    if gray.dtype != np.uint8:
+        return None
     n = pattern[0] * pattern[1]
     flags = cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY
     found, corners = cv2.findChessboardCornersSB(gray, pattern, flags=flags)
-    if found and corners is not None and len(corners) == n:
-        return corners.reshape(-1, 2).astype(np.float64)
-    found, corners = cv2.findChessboardCorners(
-        gray, pattern, flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
-    )
     if not found or corners is None or len(corners) != n:
         return None
-    criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_MAX_ITER, 50, 1e-3)
-    corners = cv2.cornerSubPix(gray, corners.astype(np.float32), (5, 5), (-1, -1), criteria)
     return corners.reshape(-1, 2).astype(np.float64)
 
 
@@ -148,7 +152,18 @@ def calibrate(
             "e.g. 9x6 for 10x7 squares), light and focus, and show the board at several angles "
             "and across the whole image, corners included."
         )
-    return _fit(views, pattern, square_m, size, tuple(rejected), fix_aspect)
+    result = _fit(views, pattern, square_m, size, tuple(rejected), fix_aspect)
+    # A view far worse than the rest (a misdetected or bent board) is dropped and the fit redone.
+    errs = np.array(list(result.per_image_px.values()))
+    limit = max(OUTLIER_MIN_PX, OUTLIER_FACTOR * float(np.median(errs)))
+    bad = [v.name for v in views if result.per_image_px[v.name] > limit]
+    if bad and len(views) - len(bad) >= min_boards:
+        log.warning(
+            "dropping %d outlier view(s) above %.2f px: %s", len(bad), limit, ", ".join(bad)
+        )
+        kept = [v for v in views if v.name not in bad]
+        result = _fit(kept, pattern, square_m, size, tuple(rejected) + tuple(bad), fix_aspect)
+    return result
 
 
 def _fit(
@@ -194,6 +209,7 @@ def _fit(
         square_m=square_m,
         rvecs=tuple(np.asarray(r).ravel() for r in rvecs),
         tvecs=tuple(np.asarray(t).ravel() for t in tvecs),
+        corners={v.name: v.corners for v in views},
     )
 
 

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from vision.calibrate import CalibrationError, calibrate, find_board, images_in, parse_pattern
+from vision.camera import CameraModel
 from vision.scenes import chessboard_views, wide_lens
 
 PATTERN = (11, 8)  # inner corners: a board of 12 x 9 squares
@@ -32,7 +33,7 @@ def test_calibration_recovers_the_wide_lens(views: list[tuple[str, np.ndarray]])
     assert abs(cam.cx - TRUE.cx) < 2.0 and abs(cam.cy - TRUE.cy) < 2.0
     # Undistorted corners: each detected corner undistorted by the fitted model and by the true
     # lens (each with its own K, as the pipeline hands them to PnP).
-    px = np.vstack([find_board(img, PATTERN) for name, img in views if name in res.per_image_px])
+    px = np.vstack(list(res.corners.values()))
     err = np.linalg.norm(cam.undistort_pixels(px) - TRUE.undistort_pixels(px), axis=1)
     assert np.sqrt(np.mean(err**2)) < 0.3, (np.median(err), np.percentile(err, 95), err.max())
     assert np.median(err) < 0.1
@@ -82,3 +83,56 @@ def test_parse_pattern() -> None:
 def test_lens_is_really_wide() -> None:
     corner = TRUE.undistort_normalized([[0.0, 0.0]])[0]
     assert math.degrees(2 * math.atan(np.hypot(*corner))) > 120
+
+
+def test_calibrate_command_writes_a_loadable_camera_file(
+    tmp_path: Path, views: list[tuple[str, np.ndarray]], capsys: pytest.CaptureFixture[str]
+) -> None:
+    from server.cli import main
+
+    folder = tmp_path / "shots"
+    folder.mkdir()
+    for name, img in views[:10]:
+        cv2.imwrite(str(folder / f"{name}.png"), img)
+    cv2.imwrite(str(folder / "empty.png"), np.full((480, 640, 3), 90, np.uint8))
+    out = tmp_path / "camera.json"
+    rc = main(
+        [
+            "calibrate",
+            "--images",
+            str(folder),
+            "--board",
+            "11x8",
+            "--square-mm",
+            "22",
+            "--out",
+            str(out),
+        ]
+    )
+    text = capsys.readouterr().out
+    assert rc == 0, text
+    assert "RMS reprojection error" in text and "empty.png" in text and "no board" in text
+    cam = CameraModel.load(out)
+    assert abs(cam.fx / TRUE.fx - 1) < 0.02
+    # too few boards: refused, exit code 1, nothing written
+    few = tmp_path / "few"
+    few.mkdir()
+    for name, img in views[:2]:
+        cv2.imwrite(str(few / f"{name}.png"), img)
+    cv2.imwrite(str(few / "empty.png"), np.full((480, 640, 3), 90, np.uint8))
+    out2 = tmp_path / "camera2.json"
+    rc = main(["calibrate", "--images", str(few), "--board", "11x8", "--out", str(out2)])
+    assert rc == 1 and not out2.exists()
+    assert "found in only 2 of 3 images; at least 8" in capsys.readouterr().out
+    assert main(["calibrate", "--images", str(tmp_path / "nope"), "--out", str(out2)]) == 1
+    assert main(["calibrate", "--images", str(folder), "--board", "11", "--out", str(out2)]) == 2
+
+
+def test_tags_command(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from server.cli import main
+
+    assert main(["tags", "--ids", "1", "2", "3", "--size-mm", "60", "--out", str(tmp_path)]) == 0
+    assert (tmp_path / "tags.pdf").exists() and (tmp_path / "tags_p1.png").exists()
+    assert "PSLAM1:3:60" in capsys.readouterr().out
+    assert main(["tags", "--ids", "1", "--size-mm", "400", "--out", str(tmp_path)]) == 2
+    assert "more than fits" in capsys.readouterr().out

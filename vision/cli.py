@@ -1,0 +1,149 @@
+"""``picar-slam calibrate`` and ``picar-slam tags``."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from pathlib import Path
+
+log = logging.getLogger(__name__)
+
+
+def add_commands(sub: argparse._SubParsersAction) -> None:
+    cal = sub.add_parser(
+        "calibrate",
+        help="compute the camera file from chessboard images (or live frames)",
+        description=(
+            "Chessboard calibration with OpenCV. Show a flat printed chessboard at many angles "
+            "and positions, the image corners included (the PiCar-V's wide lens distorts most "
+            "there). --board counts INNER corners: a board of 12 x 9 squares is 11x8."
+        ),
+    )
+    src = cal.add_mutually_exclusive_group(required=True)
+    src.add_argument("--images", type=Path, help="folder of chessboard photos")
+    src.add_argument("--camera", type=int, metavar="INDEX", help="grab frames live from a camera")
+    cal.add_argument("--board", default="9x6", help="inner corners, cols x rows (default 9x6)")
+    cal.add_argument("--square-mm", type=float, default=25.0, help="square side (default 25)")
+    cal.add_argument(
+        "--out",
+        type=Path,
+        default=Path("camera.json"),
+        help="camera file to write (.json, or .yaml for OpenCV YAML)",
+    )
+    cal.add_argument("--min-boards", type=int, default=8, help="refuse below this (default 8)")
+    cal.add_argument("--count", type=int, default=20, help="live: boards to capture")
+    cal.add_argument("--interval", type=float, default=1.5, help="live: seconds between shots")
+    cal.add_argument("--timeout", type=float, default=180.0, help="live: give up after seconds")
+    cal.add_argument("--width", type=int, default=640, help="live: frame width (default 640)")
+    cal.add_argument("--height", type=int, default=480, help="live: frame height (default 480)")
+    cal.add_argument("--save-frames", type=Path, help="live: keep the captured frames here")
+    cal.set_defaults(func=_calibrate)
+
+    tags = sub.add_parser(
+        "tags",
+        help="print a sheet of landmark tags (PDF and PNG) at exact size",
+        description=(
+            "Writes tags.pdf and tags_p<N>.png. Print at 100 % ('actual size'), cut along the "
+            "crop marks, keep the white border (the quiet zone), and mount the cards flat and "
+            "upright. --size-mm is the side of the code's black square."
+        ),
+    )
+    tags.add_argument("--ids", type=int, nargs="+", required=True, help="landmark IDs (0..9999)")
+    tags.add_argument("--size-mm", type=float, default=100.0, help="code side (default 100)")
+    tags.add_argument("--out", type=Path, default=Path("tags"), help="output folder")
+    tags.add_argument("--paper", default="A4", help="A4 (default), A3 or letter")
+    tags.add_argument("--dpi", type=int, default=300, help="PNG resolution (default 300)")
+    tags.add_argument(
+        "--no-size",
+        action="store_true",
+        help="leave the size out of the payload (the registry then gives it)",
+    )
+    tags.set_defaults(func=_tags)
+
+
+def _calibrate(args: argparse.Namespace) -> int:
+    from vision.calibrate import CalibrationError, calibrate, grab_frames, images_in, parse_pattern
+
+    try:
+        pattern = parse_pattern(args.board)
+    except ValueError as exc:
+        print(f"error: {exc}")
+        return 2
+    if not args.square_mm > 0:
+        print("error: --square-mm must be positive")
+        return 2
+    try:
+        if args.images is not None:
+            source = images_in(args.images)
+        else:
+            source = grab_frames(
+                args.camera,
+                args.count,
+                pattern,
+                interval_s=args.interval,
+                timeout_s=args.timeout,
+                width=args.width,
+                height=args.height,
+                save_dir=args.save_frames,
+            )
+            print(
+                f"hold the {args.board} board in front of camera {args.camera}; "
+                f"{args.count} shots, {args.interval:g} s apart - move it between shots"
+            )
+        result = calibrate(source, pattern, args.square_mm / 1000.0, min_boards=args.min_boards)
+    except CalibrationError as exc:
+        print(f"calibration refused: {exc}")
+        return 1
+    cam = result.camera
+    print(f"{'image':<32} {'RMS px':>8}")
+    for name, err in result.per_image_px.items():
+        flag = "  <- high: check this image" if err > 3 * max(result.rms_px, 0.1) else ""
+        print(f"{name:<32} {err:8.3f}{flag}")
+    for name in result.rejected:
+        print(f"{name:<32} {'no board':>8}")
+    print(f"boards used: {result.n_used}, rejected: {len(result.rejected)}")
+    print(f"RMS reprojection error: {result.rms_px:.3f} px")
+    print(
+        f"fx {cam.fx:.2f}  fy {cam.fy:.2f}  cx {cam.cx:.2f}  cy {cam.cy:.2f}  "
+        f"({cam.width}x{cam.height})"
+    )
+    print("distortion k1 k2 p1 p2 k3: " + " ".join(f"{d:.5f}" for d in cam.dist[:5]))
+    if result.rms_px > 1.0:
+        print("warning: RMS above 1 px - blurred or bent board, or a wrong --board size?")
+    cam.save(
+        args.out,
+        extra={
+            "rms_px": round(result.rms_px, 4),
+            "n_images": result.n_used,
+            "board": args.board,
+            "square_mm": args.square_mm,
+        },
+    )
+    print(f"camera file written: {args.out}")
+    return 0
+
+
+def _tags(args: argparse.Namespace) -> int:
+    from vision.tags import write_sheet
+
+    try:
+        files = write_sheet(
+            args.out,
+            args.ids,
+            args.size_mm / 1000.0,
+            args.paper,
+            args.dpi,
+            include_size=not args.no_size,
+        )
+    except ValueError as exc:
+        print(f"error: {exc}")
+        return 2
+    for page, tags in enumerate(files.layout.pages, start=1):
+        for tag in tags:
+            print(f"page {page}: ID {tag.tag_id:<5} payload {tag.payload}")
+    print(
+        f"written: {files.pdf} and {len(files.pngs)} PNG page(s) at {args.dpi} dpi in "
+        f"{args.out} - print at 100 % (actual size) and check the code measures "
+        f"{args.size_mm:g} mm"
+    )
+    return 0
