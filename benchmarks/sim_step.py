@@ -31,7 +31,8 @@ from hardware.sim.direct_sensor import DirectSensor  # noqa: E402
 from hardware.sim.world import default_world  # noqa: E402
 
 
-def _steps(config: SimConfig, n: int, direct: bool = False) -> tuple[list[float], int]:
+def _steps(config: SimConfig, n: int, direct: bool = False) -> tuple[list[float], list[float], int]:
+    """Wall and CPU seconds of each step, and the frames per step."""
     world = default_world()
     car = make_sim_car(world, config, realtime=False, seed=0)
     sensor = DirectSensor(world, car) if direct else None
@@ -39,9 +40,11 @@ def _steps(config: SimConfig, n: int, direct: bool = False) -> tuple[list[float]
     gamma = math.atan(config.wheelbase / 0.8)
     t_prev = car.clock.now()
     times = []
+    cpu = []
     frames_per_step = 0
     for _ in range(n):
         t0 = time.perf_counter()
+        c0 = time.process_time()
         car.drive.apply(0.2, gamma)
         car.clock.advance(0.5)
         frames = car.camera.frames_since(t_prev)
@@ -49,9 +52,10 @@ def _steps(config: SimConfig, n: int, direct: bool = False) -> tuple[list[float]
             sensor.process(frames, car.mount.pan, car.mount.tilt)
         car.truth.true_pose()
         times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
         frames_per_step = len(frames)
         t_prev = car.clock.now()
-    return times, frames_per_step
+    return times, cpu, frames_per_step
 
 
 def main() -> int:
@@ -62,11 +66,12 @@ def main() -> int:
     args = ap.parse_args()
     cv2.setNumThreads(args.cv_threads)
     _steps(SimConfig(), 4)  # warm caches (render maps, textures)
-    rendered, n_frames = _steps(SimConfig(), args.steps)
-    blank, _ = _steps(SimConfig(render_frames=False), args.steps)
-    direct, _ = _steps(SimConfig(render_frames=False), args.steps, direct=True)
+    rendered, rendered_cpu, n_frames = _steps(SimConfig(), args.steps)
+    blank, _, _ = _steps(SimConfig(render_frames=False), args.steps)
+    direct, _, _ = _steps(SimConfig(render_frames=False), args.steps, direct=True)
     med = {
         "sim_step_20_frames_ms": 1e3 * statistics.median(rendered),
+        "sim_step_20_frames_cpu_ms": 1e3 * statistics.median(rendered_cpu),
         "sim_frame_render_ms": 1e3 * statistics.median(rendered) / n_frames,
         "sim_step_no_render_ms": 1e3 * statistics.median(blank),
         "sim_step_direct_sensor_ms": 1e3 * statistics.median(direct),
@@ -83,6 +88,7 @@ def main() -> int:
     )
     print(f"{'case':<40} {'ms':>8}")
     print(f"{f'{n_frames} rendered frames':<40} {med['sim_step_20_frames_ms']:8.2f}")
+    print(f"{'  CPU time (process)':<40} {med['sim_step_20_frames_cpu_ms']:8.2f}")
     print(f"{'  per frame':<40} {med['sim_frame_render_ms']:8.2f}")
     print(f"{'frames not rendered':<40} {med['sim_step_no_render_ms']:8.2f}")
     print(f"{'not rendered + direct sensor':<40} {med['sim_step_direct_sensor_ms']:8.2f}")
