@@ -31,10 +31,10 @@ from __future__ import annotations
 import logging
 import math
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import TextIO
+from typing import TYPE_CHECKING, TextIO
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -42,6 +42,9 @@ from numpy.typing import ArrayLike, NDArray
 from slam.align import aligned_rmse
 from slam.geometry import wrap_angle, yaw_to_xyzw
 from slam.mrclam import GroundTruth, MrclamDataset, Odometry, RobotRecording
+
+if TYPE_CHECKING:
+    from slam.ekf import EkfSlam
 
 FloatArray = NDArray[np.float64]
 
@@ -446,10 +449,34 @@ class RobotResult:
         return out
 
 
-def _new_filter(pose: FloatArray, cov: FloatArray, gate: float | None):  # noqa: ANN202
-    from slam.ekf import EkfSlam  # imported late: evaluate's reader and metrics work without it
+def _new_filter(pose: FloatArray, cov: FloatArray, gate: float | None) -> EkfSlam:
+    from slam.ekf import EkfSlam  # imported late: the reader and metrics work without it
 
     return EkfSlam(pose, cov, gate_chi2=gate)
+
+
+def _use_reading(
+    ekf: EkfSlam,
+    landmark_id: int,
+    range_m: float,
+    bearing_rad: float,
+    R: FloatArray,
+    inflation: float,
+) -> bool:
+    """Add (first reading) or correct with one reading; False if gated or refused.
+
+    A landmark's first reading initialises it with the reading's own noise ``R``; later
+    readings correct with ``R * inflation`` (see `MrclamSetting.correction_inflation`).
+    """
+    z = np.array([range_m, bearing_rad])
+    try:
+        if ekf.has_landmark(landmark_id):
+            return bool(ekf.correct(landmark_id, z, R * inflation).accepted)
+        ekf.add_landmark(landmark_id, z, R)
+        return True
+    except ValueError as exc:  # a degenerate reading (e.g. zero range): refused, counted
+        logger.warning("reading of landmark %d refused: %s", landmark_id, exc)
+        return False
 
 
 def run_robot(
@@ -509,54 +536,44 @@ def run_robot(
         i_prev = i_start
         k = 0
         n_read = r_t.size
-        boundaries = [pre.index(float(s)) for s in stamps] + [i_end]
-        for i_next in boundaries:
+
+        def advance(i_next: int) -> None:
+            """Predict from grid index i_prev to i_next, recording the poses in between."""
+            traj_t.append(pre.times[i_prev:i_next])
+            traj.append(pre.poses_from(i_prev, i_next, ekf.pose)[:-1])
+            if unicycle is None:
+                u, U = pre.increment(i_prev, i_next)
+                ekf.predict(increment_model, u, U, float(pre.times[i_next] - pre.times[i_prev]))
+                return
+            for j in range(i_prev, i_next):
+                if pre.dt[j] > 0:
+                    ekf.predict(unicycle, (pre.v[j], pre.omega[j]), pre.U[j], float(pre.dt[j]))
+
+        for stamp in stamps:
+            i_next = pre.index(float(stamp))
             if i_next > i_prev:
-                traj_t.append(pre.times[i_prev:i_next])
-                traj.append(pre.poses_from(i_prev, i_next, ekf.pose)[:-1])
-                if unicycle is None:
-                    u, U = pre.increment(i_prev, i_next)
-                    ekf.predict(increment_model, u, U, float(pre.times[i_next] - pre.times[i_prev]))
-                else:
-                    for j in range(i_prev, i_next):
-                        if pre.dt[j] > 0:
-                            ekf.predict(
-                                unicycle, (pre.v[j], pre.omega[j]), pre.U[j], float(pre.dt[j])
-                            )
-            i_prev = i_next
-            t_now = pre.times[i_next]
-            while k < n_read and r_t[k] == t_now:
-                lm_id = int(r_id[k])
-                if in_range[k]:
-                    z = np.array([r_range[k], r_bearing[k]])
-                    R = R_of(r_range[k])
-                    if ekf.has_landmark(lm_id):
-                        result = ekf.correct(lm_id, z, R * inflation)
-                        if result.accepted:
-                            used += 1
-                        else:
-                            gated += 1
-                    else:
-                        ekf.add_landmark(lm_id, z, R)
-                        used += 1
+                advance(i_next)
+                i_prev = i_next
+            while k < n_read and r_t[k] == stamp:
+                if in_range[k] and _use_reading(
+                    ekf, int(r_id[k]), r_range[k], r_bearing[k], R_of(r_range[k]), inflation
+                ):
+                    used += 1
                 else:
                     gated += 1
                 k += 1
-            post_t.append(float(t_now))
+            post_t.append(float(stamp))
             post_pose.append(ekf.pose)
             post_cov.append(ekf.pose_cov)
+        if i_end > i_prev:
+            advance(i_end)
         traj_t.append(np.array([pre.times[i_end]]))
         traj.append(ekf.pose[None, :])
         for lm_id in ekf.landmark_ids:
             estimated[int(lm_id)] = ekf.landmark(lm_id)[0]
 
-    # replace the prior at each reading time by the posterior there
     times = np.concatenate(traj_t)
     poses = np.concatenate(traj)
-    if post_t:
-        pt = np.asarray(post_t)
-        pos = np.searchsorted(times, pt)
-        poses[pos] = np.asarray(post_pose)
     ate = position_ate(times, poses[:, :2], recording.groundtruth)
     if post_t:
         pt = np.asarray(post_t)
@@ -586,7 +603,7 @@ def run_robot(
     )
 
 
-def _reading_covariance(setting: MrclamSetting):  # noqa: ANN202
+def _reading_covariance(setting: MrclamSetting) -> Callable[[float], FloatArray]:
     """Function range -> 2x2 reading covariance of the setting."""
     sb2 = setting.bearing_noise_rad**2
 
