@@ -81,7 +81,8 @@ class MrclamSetting:
       the misfit of the timing shrinks the fitted scale.
     - ``yaw_rate_scale = 1.0``: with the lag, the commonest large command (the 0.398 rad/s
       turn) is realised at 0.98..1.0 on every robot; medium commands (0.1..0.3 rad/s) at
-      0.87..0.95, which the yaw noise below covers. 0.95 or 0.97 worsen every figure.
+      0.87..0.95, which the yaw noise below covers. A scale of 0.95 worsens the raw map
+      error, ATE and NEES (0.45 m / 0.39 m / 5.0); 0.8 doubles them.
     - ``speed_scale = 1.04``, ``speed_loss_per_yaw_rate = 1.0`` [s/rad]: driving straight the
       robots cover 1.035 times the reported distance; while turning they are slower, the wheel
       speed saturating (0.95 of it at 0.05 rad/s, 0.77 at 0.25, 0.59 at 0.41):
@@ -91,7 +92,9 @@ class MrclamSetting:
       straight the true yaw rate wanders by 0.024 rad/s at 0.065 m/s (0.37 rad/m); turning
       rates are off by up to 13 %. With these, the NEES of odometry increments against ground
       truth is 1.5..2.7 (3 dof, expected 3) for windows from 3 s to 60 s: honest, slightly
-      cautious. The floors keep the covariance positive when the robot stands still.
+      cautious. The floors keep the covariance positive when the robot stands still. (On
+      Dataset 6 a well-chosen constant noise, 0.02 m/s and 0.05 rad/s, gives the same figures;
+      the speed-dependent form is kept because a robot standing still does not drift.)
 
     Readings (range and bearing of a barcode; the camera sits at the robot's centre: a fitted
     offset is 1 cm):
@@ -101,15 +104,21 @@ class MrclamSetting:
     - ``bearing_noise_rad = 0.012``: bearing error RMS 0.010..0.014 rad (0.018 under 1.5 m).
     - ``correction_inflation = 5``: successive readings of one landmark share most of their
       error (range error correlation 0.83 after 1 s, 0.44 after 5 s; bearing 0.6 after 1 s,
-      0.3 after 30 s: per-robot camera and per-barcode offsets). At ~4 readings a second a
-      landmark gives one independent reading every few seconds, so a reading of a landmark
-      already in the map corrects with its noise std inflated 5 times (variance 25 times); the
-      first reading, which initialises the landmark, keeps its own noise. Without this the
-      filter believes the map 25 times too much (NEES 73); 4 and 7 give nearly the same.
-    - ``gate_chi2 = 13.8155`` (99.9 %, 2 dof): rejects outliers (ranges off by 0.5..1.5 m,
-      3 % of the readings beyond 4.5 m); without a gate two robots' maps break.
+      0.3 after 30 s: per-robot camera and per-barcode offsets), so they are far from
+      independent. A reading belongs to a run of sightings of its landmark that lasts 13 s on
+      average (readings-weighted) with a reading every 0.45 s; with that correlation the run
+      carries the information of n / 28 independent readings, so a reading of a landmark already
+      in the map corrects with its noise std inflated sqrt(28) ~ 5 times. The first reading,
+      which initialises the landmark, keeps its own noise. Without this the filter trusts the
+      map far too much (NEES 67); 3.5 and 7 give nearly the same figures as 5.
+    - ``gate_chi2 = 13.8155`` (99.9 %, 2 dof): rejects outliers (ranges off by 0.5..1.5 m:
+      3 % of the readings at 4.5..5.5 m, 9..22 % beyond); without a gate two robots' maps
+      break; the 99 % gate gives the same figures.
     - ``min_range_m = 0``, ``max_range_m = inf``: cutting far readings (5 m or 6 m) loses
       more than it protects; cutting close ones (1.5 m) changes little. Both are kept off.
+      Initialising landmarks only from readings under 3..5 m was worse too (long stretches of
+      dead reckoning), and so was splitting odometry gaps (up to 1 s) at their middle instead
+      of holding the last command through them.
 
     ``initial_*_std``: the start pose is the ground truth, known to about 1 cm and 0.01 rad.
     ``merge_predictions``: one prediction per reading time from pre-integrated odometry (see
