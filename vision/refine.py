@@ -12,8 +12,10 @@ gradient-orthogonality refinement on a small window locks onto the wrong structu
    code's dark (finder-pattern centres) and light (quiet zone) levels: a sub-pixel edge point.
 3. Fit a line to each edge's points, robustly: first on the stretches where the outer module row
    is dark for certain (the finder patterns: 7 modules at each end of the top and left edges,
-   the first 7 of the right and bottom edges), then adding the other points within a fraction of
-   a module of that line (an outer module that is light puts its crossing one module inside).
+   the first 7 of the right and bottom edges; a module in from their ends), then using the
+   points within a fraction of a module of that line whose neighbours one module away along the
+   edge are on it too (an outer module that is light puts its crossing one module inside, and
+   next to one, blur along the edge pulls the crossing inwards by up to 0.3 px).
 4. Intersect adjacent lines: the four corners, undistorted; then distort them again.
 
 Everything geometric is done in *undistorted* pixel coordinates (``CameraModel.undistort_pixels``)
@@ -123,9 +125,7 @@ class _Layout:
     s: FloatArray  # (S,) positions along an edge, modules from its start corner
     uv: FloatArray  # (4S, 2) edge sample points, module coordinates
     edge: NDArray[np.intp]  # (4S,) edge index of each sample
-    sure: NDArray[np.bool_]  # (4S,) outer module certainly dark (finder pattern)
-    mod: NDArray[np.intp]  # (4S,) index of the sample's module along its edge
-    row: FloatArray  # (4n, 2) outer-row module centres, half a module inside
+    sure: NDArray[np.bool_]  # (4S,) this and the neighbouring outer modules are finder modules
     centres: FloatArray  # (3, 2) finder-pattern centres
 
 
@@ -140,25 +140,14 @@ def _layout(n: int, samples_per_module: int) -> _Layout:
         edge.append(np.full(s.size, e))
         m = np.zeros(s.size, dtype=bool)
         for lo, hi in _sure_ranges(n)[e]:
-            m |= (s >= lo) & (s <= hi)
+            m |= (s >= lo + 1.0) & (s <= hi - 1.0)  # one module in from the stretch's ends
         sure.append(m)
-    k = np.arange(n) + 0.5
-    row = np.concatenate(
-        [
-            np.stack([k, np.full(n, 0.5)], axis=1),  # top, from TL
-            np.stack([np.full(n, n - 0.5), k], axis=1),  # right, from TR
-            np.stack([n - k, np.full(n, n - 0.5)], axis=1),  # bottom, from BR
-            np.stack([np.full(n, 0.5), n - k], axis=1),  # left, from BL
-        ]
-    )
     centres = np.array([[3.5, 3.5], [n - 3.5, 3.5], [3.5, n - 3.5]])
     return _Layout(
         s=s,
         uv=np.concatenate(uv),
         edge=np.concatenate(edge),
         sure=np.concatenate(sure),
-        mod=np.tile(np.floor(s).astype(np.intp), 4),
-        row=row,
         centres=centres,
     )
 
@@ -170,6 +159,7 @@ def refine_corners(
     modules: int = QR_MODULES,
     samples_per_module: int = 2,
     step_px: float = 0.5,
+    _second_pass: bool = True,
 ) -> RefinedCorners:
     """Refine a QR code's outer corners (TL, TR, BR, BL, distorted pixels) to sub-pixel accuracy.
 
@@ -201,10 +191,9 @@ def refine_corners(
     normals = orient * np.stack([d[:, 1], -d[:, 0]], axis=1) / side[:, None]
     base_all = _apply_h(H, lay.uv)  # (4S, 2)
     normal_all = normals[lay.edge]
-    # Dark level: finder-pattern centres; light level: the quiet zone just past the window;
-    # and the outer module row (module centres half a module in), to classify edge samples.
+    # Dark level: finder-pattern centres; light level: the quiet zone just past the window.
     quiet = base_all + (0.4 * module_px + half) * normal_all
-    extra_u = np.concatenate([_apply_h(H, lay.centres), _apply_h(H, lay.row), quiet])
+    extra_u = np.concatenate([_apply_h(H, lay.centres), quiet])
     if lens.camera is None:
         px_d = base_all[:, 0:1] + t[None, :] * normal_all[:, 0:1]  # (4S, T)
         py_d = base_all[:, 1:2] + t[None, :] * normal_all[:, 1:2]
@@ -241,10 +230,8 @@ def refine_corners(
         (extra[:, 1:2] - y0).astype(np.float32),
         **remap,
     ).ravel()
-    n_row = lay.row.shape[0]
     dark_v = ev[:3]
-    row_v = ev[3 : 3 + n_row].reshape(4, n)
-    light_v = ev[3 + n_row :]
+    light_v = ev[3:]
     light_v = np.sort(light_v[light_v >= 0])
     if (dark_v < 0).any() or light_v.size < 4:
         return fallback
@@ -258,13 +245,7 @@ def refine_corners(
     T = prof.shape[1]
     below = prof < thr
     last = T - 1 - np.argmax(below[:, ::-1], axis=1)
-    # Clean samples: the outer module and both its neighbours along the edge are dark (so blur
-    # along the edge does not move the crossing); beyond an edge's ends lies the quiet zone.
-    dark_row = np.zeros((4, n + 2), dtype=bool)
-    dark_row[:, 1:-1] = row_v < thr
-    clean = dark_row[lay.edge, lay.mod] & dark_row[lay.edge, lay.mod + 1]
-    clean &= dark_row[lay.edge, lay.mod + 2]
-    has = below.any(axis=1) & (last < T - 1) & (prof.min(axis=1) >= 0) & clean
+    has = below.any(axis=1) & (last < T - 1) & (prof.min(axis=1) >= 0)
     rows = np.arange(prof.shape[0])
     j = np.clip(last, 0, T - 2)
     i0, i1 = prof[rows, j], prof[rows, j + 1]
@@ -276,15 +257,26 @@ def refine_corners(
     ok = has.reshape(4, S)
 
     # Robust line per edge (all four at once): seed on the finder stretches, then take in the
-    # points near the line (a light outer module puts its crossing a module inside).
+    # points on the line (a light outer module puts its crossing a module inside) whose
+    # neighbours a module away along the edge are on it too (so their outer modules are dark
+    # and blur along the edge does not move the crossing; beyond an edge's ends: quiet zone).
     tol = max(0.4 * module_px, 0.5)
+    spm = samples_per_module
+    pad = np.zeros((4, spm), dtype=bool)
     use = ok & lay.sure.reshape(4, S)
-    for _ in range(3):
+    for it in range(4):
         if (use.sum(axis=1) < 3).any():
             return fallback
         la, lb, lc = _fit_lines(ex, ey, use)
         res = np.abs(la[:, None] * ex + lb[:, None] * ey - lc[:, None])
-        use = ok & (res < tol)
+        if it >= 2:  # then tighten to the spread of the points in use (per edge)
+            ranked = np.sort(np.where(use, res, np.inf), axis=1)  # np.nanmedian is slow
+            spread = ranked[np.arange(4), (use.sum(axis=1) - 1) // 2] * 1.4826
+            tol_e = np.clip(4.0 * spread, 0.3, tol)[:, None]
+        else:
+            tol_e = tol
+        on = np.concatenate([pad, ok & (res < tol_e), pad], axis=1)
+        use = on[:, spm:-spm] & on[:, : -2 * spm] & on[:, 2 * spm :]
     if (use.sum(axis=1) < 3).any():
         return fallback
     la, lb, lc = _fit_lines(ex, ey, use)
@@ -302,6 +294,13 @@ def refine_corners(
     if not np.isfinite(out_u).all() or float(move.max()) > 1.5 * module_px + 1.0:
         return fallback
     out = lens.distort(out_u)
+    if _second_pass and float(move.max()) > max(0.5 * module_px, 2.0):
+        # the rough quad was far off (zxing's BR corner can be): sample again from this one
+        again = refine_corners(
+            gray, out, camera, modules, samples_per_module, step_px, _second_pass=False
+        )
+        if again.refined:
+            return again
     return RefinedCorners(
         corners=out,
         corners_undistorted=out_u,
