@@ -25,10 +25,12 @@ def open_car(config: ServiceConfig) -> tuple[Car, Any]:
     from hardware.sim.car import make_sim_car
     from hardware.sim.config import SimConfig
     from hardware.sim.world import default_world, load_world
+    from vision.camera import CameraModel
 
     world = load_world(config.car.world) if config.car.world else default_world()
     sim = SimConfig.from_mapping(config.sim, where="sim")
-    car = make_sim_car(world, sim, realtime=config.car.realtime, seed=config.car.seed)
+    lens = CameraModel.load(config.car.camera_file) if config.car.camera_file else None
+    car = make_sim_car(world, sim, realtime=config.car.realtime, seed=config.car.seed, camera=lens)
     if kind == "auto":
         log.info('no PiCar-V found: running the SIMULATED car (set car.kind = "picar" to insist)')
     return car, world

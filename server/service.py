@@ -149,11 +149,13 @@ def build_service(config: ServiceConfig, *, car: Car | None = None, world: Any =
         direct = DirectSensor(world, car, seed=config.car.seed + 1)
         perception = DirectPerception(direct.observe, car.clock.now)
     else:
-        camera_model = (
-            CameraModel.load(config.car.camera_file)
-            if config.car.camera_file
-            else CameraModel.default()
-        )
+        lens = getattr(car.camera, "model", None)  # the simulator's lens, when it has one
+        if config.car.camera_file:
+            camera_model = CameraModel.load(config.car.camera_file)
+        elif isinstance(lens, CameraModel):
+            camera_model = lens
+        else:
+            camera_model = CameraModel.default()
         registry = _registry(config, world)
         surveyed = {
             info.tag_id: np.array(info.position[:2], dtype=float)
