@@ -38,7 +38,7 @@ def serve(args: argparse.Namespace) -> int:
 
     try:
         cfg = load_config(args.config)
-        service = {
+        listen = {
             k: v
             for k, v in (("host", args.host), ("port", args.port), ("viser_port", args.viser_port))
             if v is not None
@@ -46,11 +46,16 @@ def serve(args: argparse.Namespace) -> int:
         car = {"kind": "sim"} if args.sim else {}
         loop = {"start_mode": "circle"} if args.circle else {}
         record = {"enabled": False} if args.no_record else {}
-        cfg = with_overrides(cfg, service=service, car=car, loop=loop, record=record)
+        cfg = with_overrides(cfg, service=listen, car=car, loop=loop, record=record)
         token = load_or_create_token(cfg.service.token, cfg.service.token_file)
         cfg = with_overrides(cfg, service={"token": token})
     except ConfigError as exc:
         print(f"picar-slam: bad configuration: {exc}")
+        return 2
+    try:
+        service = build_service(cfg)  # before the server starts: a bad file is a clear message
+    except (ConfigError, ValueError, OSError, RuntimeError) as exc:
+        print(f"picar-slam: cannot start: {exc}")
         return 2
     host = cfg.service.host
     shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
@@ -60,7 +65,7 @@ def serve(args: argparse.Namespace) -> int:
         f"  API docs:             http://{shown}:{cfg.service.port}/docs\n",
         flush=True,
     )
-    app = create_app(lambda: build_service(cfg))
+    app = create_app(lambda: service)
     uvicorn.run(app, host=host, port=cfg.service.port, log_level="info")
     return 0
 
