@@ -62,13 +62,12 @@ def add_eval_command(sub: argparse._SubParsersAction) -> None:
         metavar=("START", "END"),
         help="run only this part of each recording, seconds after its first odometry sample",
     )
-    mode = m.add_mutually_exclusive_group()
-    mode.add_argument(
+    m.add_argument(
         "--plain",
         action="store_true",
-        help="the textbook filter instead of the tuned setting (for comparison)",
+        help="the textbook setting instead of the tuned one (for comparison)",
     )
-    mode.add_argument(
+    m.add_argument(
         "--dead-reckoning",
         action="store_true",
         help="odometry only, no landmark corrections (for comparison)",
