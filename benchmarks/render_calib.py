@@ -1,10 +1,12 @@
 """Renderer speed and calibration accuracy (vision-a's figures for issue 3).
 
-Render: ms per 640x480 frame with 5 tags in view (blur 0.6, noise 3, background), median over
-frames, OpenCV on one thread, for the FACTS.md pinhole camera and for a wide (~125 deg) lens
-with strong barrel distortion (the remap path). Calibration: chessboards (11x8 inner corners,
-22 mm) rendered through that wide lens, calibrated with ``vision.calibrate``; focal error and
-the error of undistorted corners against the true lens, for several seeds.
+Render: ms (wall and CPU) per 640x480 frame with 5 tags in view (blur 0.6, noise 3,
+background), median over frames, OpenCV on one thread, for the FACTS.md pinhole camera and for
+a wide (~125 deg) lens with strong barrel distortion (the remap path).
+
+Calibration: chessboards (11x8 inner corners, 22 mm) rendered through that wide lens and
+calibrated with ``vision.calibrate``; the focal error and the error of the undistorted corners
+against the true lens, for several seeds.
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/render_calib.py [--frames 200] [--json]
 """
@@ -55,14 +57,17 @@ def render_speed(camera: CameraModel, frames: int) -> dict[str, float]:
     r = render_frame(camera, R_BASE_OPTICAL0, t, tags, rng)  # builds the caches
     first_ms = (time.perf_counter() - first) * 1e3
     times = []
+    cpu = []
     for i in range(frames):
         # move the camera a little each frame, as the simulator does
         ti = t + np.array([0.002 * (i % 50), 0.001 * (i % 30), 0.0])
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         r = render_frame(camera, R_BASE_OPTICAL0, ti, tags, rng)
         times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
     return {
         "ms_per_frame": round(statistics.median(times) * 1e3, 3),
+        "cpu_ms_per_frame": round(statistics.median(cpu) * 1e3, 3),
         "ms_p90": round(float(np.percentile(times, 90)) * 1e3, 3),
         "first_frame_ms": round(first_ms, 1),
         "visible_codes": len(r.visible),
@@ -115,10 +120,14 @@ def main() -> int:
         print(json.dumps(out))
         return 0
     print(f"render, 640x480, 5 tags, OpenCV threads {args.cv_threads}, {args.frames} frames")
-    print(f"{'camera':<10} {'median ms':>10} {'p90 ms':>8} {'first ms':>9} {'visible':>8}")
+    print(
+        f"{'camera':<10} {'median ms':>10} {'cpu ms':>8} {'p90 ms':>8} {'first ms':>9} "
+        f"{'visible':>8}"
+    )
     for name, r in out["render"].items():
         print(
-            f"{name:<10} {r['ms_per_frame']:>10.2f} {r['ms_p90']:>8.2f} "
+            f"{name:<10} {r['ms_per_frame']:>10.2f} {r['cpu_ms_per_frame']:>8.2f} "
+            f"{r['ms_p90']:>8.2f} "
             f"{r['first_frame_ms']:>9.1f} {r['visible_codes']:>8}"
         )
     print(f"\ncalibration through the wide lens, {args.views} rendered boards per seed")

@@ -45,8 +45,8 @@ def test_calibration_recovers_the_wide_lens(views: list[tuple[str, np.ndarray]])
 def test_too_few_boards_is_refused_with_a_clear_message(
     views: list[tuple[str, np.ndarray]],
 ) -> None:
-    blank = [(f"blank{k}", np.full((480, 640, 3), 128, np.uint8)) for k in range(5)]
-    msg = r"11x8 board was found in only 3 of 8 images; at least 8"
+    blank = [(f"blank{k}", np.full((480, 640, 3), 128, np.uint8)) for k in range(2)]
+    msg = r"11x8 board was found in only 3 of 5 images; at least 8"
     with pytest.raises(CalibrationError, match=msg):
         calibrate(views[:3] + blank, PATTERN, SQUARE_M)
     with pytest.raises(CalibrationError, match="differs"):
