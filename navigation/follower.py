@@ -66,8 +66,10 @@ class FollowerConfig:
     no_progress_time: float = 10.0
     max_recoveries: int = 3
     time_limit: float | None = None  # None: 40 s + path length / (cruise_speed / 2)
-    control_period: float = 0.1  # nominal dt for the first step
-    prediction_period: float = 0.2  # time step of the simulations that choose a manoeuvre
+    control_period: float = 0.1  # expected time between steps (the first step uses it)
+    # time step of the simulations that choose a manoeuvre: at least the control period seen
+    # (the car holds each command for a whole period, and the simulation must do the same)
+    prediction_period: float = 0.2
     prediction_horizon: float = 30.0  # simulated seconds a manoeuvre may take
     gains: PolarGains = field(default_factory=PolarGains)
     tracking_gains: PolarGains = field(default_factory=PolarGains)
@@ -182,6 +184,7 @@ class PathFollower:
         self._recoveries = 0
         self._corner_turns = 0
         self._guard_ok_until: float | None = None
+        self._period = c.control_period
         self._t0: float | None = None
         self._last_t: float | None = None
         self._best_cost = math.inf
@@ -232,6 +235,8 @@ class PathFollower:
             if self.config.time_limit is None:  # a direct goal has no path length: use distance
                 self._time_limit += self._distance(p) / (0.5 * c.cruise_speed)
         dt = c.control_period if self._last_t is None else min(max(t - self._last_t, 0.0), 1.0)
+        if dt > 1e-3:
+            self._period = dt
         self._last_t = t
 
         if within(p, self._goal, c.position_tolerance, c.heading_tolerance):
@@ -351,7 +356,7 @@ class PathFollower:
             p,
             sim.step,
             self.limits,
-            dt=self.config.prediction_period,
+            dt=self._prediction_dt(),
             horizon_s=self.config.guard_horizon,
             last_speed=last_speed,
             model=self._model,
@@ -410,6 +415,7 @@ class PathFollower:
                         max_arc=arc,
                         tolerance=self.config.align_tolerance,
                         first=first,
+                        period=self._prediction_dt(),
                     )
 
                 trial = make()
@@ -417,7 +423,7 @@ class PathFollower:
                     p,
                     trial.step,
                     self.limits,
-                    dt=self.config.prediction_period,
+                    dt=self._prediction_dt(),
                     horizon_s=self.config.prediction_horizon,
                     last_speed=self.last_speed,
                     model=self._model,
@@ -445,7 +451,7 @@ class PathFollower:
             position_tol=c.position_tolerance,
             heading_tol=c.heading_tolerance,
             last_speed=self.last_speed,
-            dt=c.prediction_period,
+            dt=self._prediction_dt(),
             horizon_s=c.prediction_horizon,
             clearance=self.clearance,
             allowance=c.clearance_allowance,
@@ -534,6 +540,9 @@ class PathFollower:
         return None
 
     # ------------------------------------------------------------------ helpers
+    def _prediction_dt(self) -> float:
+        return max(self.config.prediction_period, self._period)
+
     def _distance(self, p: NDArray[np.float64]) -> float:
         return float(math.hypot(p[0] - self._goal[0], p[1] - self._goal[1]))
 

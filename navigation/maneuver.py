@@ -57,7 +57,9 @@ class KPointTurn:
     To turn counter-clockwise the car drives forward at full left lock and backward at full
     right lock (both turn it the same way), each arc at most ``max_arc`` rad of heading, stopping
     before every change of direction. ``first`` picks the first arc's direction (+1 forward,
-    -1 reverse). Done when the heading is within ``tolerance``.
+    -1 reverse). Done when the heading is within ``tolerance``. ``period`` is the control period
+    (s): the speed is cut so that one period's turn never overshoots the arc or the target
+    (with a 0.5 s loop, full lock at 0.15 m/s turns the car 21 deg a period).
     """
 
     def __init__(
@@ -69,9 +71,11 @@ class KPointTurn:
         max_arc: float = math.radians(50.0),
         tolerance: float = math.radians(8.0),
         first: int = 1,
+        period: float = 0.1,
     ) -> None:
         self.target = float(target_heading)
         self.limits = limits
+        self.period = max(float(period), 1e-3)
         self.speed = min(speed, limits.max_speed)
         self.max_arc = max_arc
         self.tolerance = tolerance
@@ -102,11 +106,16 @@ class KPointTurn:
             steering = sense * self.direction * self.limits.max_steering
         turned = abs(float(wrap_angle(theta - self.arc_start)))
         # heading still turned while braking from last_speed at max_accel
-        brake_turn = last_speed**2 / (2.0 * self.limits.max_accel) * self.limits.max_curvature
-        if turned + brake_turn >= self.max_arc:
+        kappa = self.limits.max_curvature
+        brake_turn = last_speed**2 / (2.0 * self.limits.max_accel) * kappa
+        left = self.max_arc - turned - brake_turn
+        if left <= 0.25 * self.tolerance:
             self.braking = True
             return DriveCommand(0.0, steering)
-        return DriveCommand(self.direction * self.speed, steering)
+        # no more turn in one period than is left of the arc or of the heading error
+        cap = min(left, abs(error)) / (self.period * kappa)
+        v = min(self.speed, max(self.limits.min_speed, cap))
+        return DriveCommand(self.direction * v, steering)
 
 
 class StraightMove:
@@ -122,7 +131,9 @@ class StraightMove:
         *,
         speed: float = 0.2,
         tolerance: float = 0.02,
+        period: float = 0.1,
     ) -> None:
+        self.period = max(float(period), 1e-3)
         self.origin = np.asarray(origin, dtype=float)[:2].copy()
         self.axis = np.array([math.cos(axis_heading), math.sin(axis_heading)])
         self.target_s = float(target_s)
@@ -148,6 +159,7 @@ class StraightMove:
         if abs(remaining) <= max(self.tolerance, brake) or self.flips >= 2:
             return None if abs(last_speed) <= _STOPPED else DriveCommand(0.0, 0.0)
         v = min(self.speed, math.sqrt(2.0 * self.limits.max_accel * abs(remaining)))
+        v = min(v, max(self.limits.min_speed, abs(remaining) / self.period))  # land, not pass
         return DriveCommand(direction * v, 0.0)
 
 
@@ -271,7 +283,9 @@ class PolarApproach:
         heading_tol: float,
         *,
         max_flips: int = 4,
+        period: float = 0.1,
     ) -> None:
+        self.period = max(float(period), 1e-3)
         self.goal = np.asarray(goal, dtype=float)[:3].copy()
         self.controller = controller
         self.position_tol = position_tol
@@ -288,7 +302,11 @@ class PolarApproach:
         if math.hypot(p[0] - self.goal[0], p[1] - self.goal[1]) <= self.position_tol:
             self.gave_up = True  # at the spot, heading off: only a manoeuvre can fix that
             return None
-        out = self.controller.desired(p, self.goal)
+        # With a long control period, drive at most a quarter of the way per period (the same
+        # path, slower): the held command then still follows the law closely.
+        rho = math.hypot(p[0] - self.goal[0], p[1] - self.goal[1])
+        cap = max(self.controller.limits.min_speed, 0.25 * rho / self.period)
+        out = self.controller.desired(p, self.goal, speed_cap=cap)
         if self._direction is not None and out.direction != self._direction:
             self.flips += 1
             if self.flips > self.max_flips:
@@ -480,6 +498,7 @@ def candidate_maneuvers(
     position_tol: float,
     heading_tol: float,
     arrive: Callable[[], PathTracker] | None = None,
+    period: float = 0.1,
 ) -> list[Callable[[], Maneuver]]:
     """Factories of the manoeuvres worth trying from ``pose``, simplest first.
 
@@ -497,7 +516,7 @@ def candidate_maneuvers(
     short_arc = 0.5 * settings.max_arc
 
     def approach() -> PolarApproach:
-        return PolarApproach(g, controller, position_tol, heading_tol)
+        return PolarApproach(g, controller, position_tol, heading_tol, period=period)
 
     def turn(first: int, arc: float) -> KPointTurn:
         return KPointTurn(
@@ -507,10 +526,13 @@ def candidate_maneuvers(
             max_arc=arc,
             tolerance=settings.turn_tolerance,
             first=first,
+            period=period,
         )
 
     def stage(side: float) -> StraightMove:
-        return StraightMove(g[:2], float(g[2]), side * D, limits, speed=settings.speed)
+        return StraightMove(
+            g[:2], float(g[2]), side * D, limits, speed=settings.speed, period=period
+        )
 
     def middles(at: NDArray[np.float64]) -> list[tuple[str, Callable[[], list]]]:  # type: ignore[type-arg]
         along, _across, heading_error = goal_frame(at, g)
@@ -582,11 +604,13 @@ def choose_maneuver(
     return the quickest that reaches the goal without leaving free space."""
     model = model or BicycleModel(controller.limits.wheelbase)
     # tighter in simulation than live, so that a small model mismatch still ends within tolerance
-    p_tol, h_tol = 0.7 * position_tol, 0.7 * heading_tol
+    p_tol, h_tol = 0.85 * position_tol, 0.85 * heading_tol
     g = np.asarray(goal, dtype=float)
     best: tuple[float, Callable[[], Maneuver]] | None = None
     tried: list[tuple[str, str]] = []
-    candidates = candidate_maneuvers(pose, goal, controller, settings, p_tol, h_tol, arrive=arrive)
+    candidates = candidate_maneuvers(
+        pose, goal, controller, settings, p_tol, h_tol, arrive=arrive, period=dt
+    )
     for factory in candidates:
         m = factory()
         # The simulated polar phases need their own direction state.

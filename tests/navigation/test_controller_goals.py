@@ -171,6 +171,23 @@ def test_hundred_starts_reach_the_goal_and_every_failure_has_a_reason():
     assert reached >= 95
 
 
+def test_hundred_starts_at_the_servers_half_second_period():
+    # the server's loop runs every 0.5 s: each command is held for half a second
+    config = FollowerConfig(control_period=0.5, time_limit=55.0)
+    reached = 0
+    for kind, start, goal in make_cases(seed=7):
+        status, pose, _ = simulate_goal(start, goal, 0.5, config=config)
+        assert status.state in ("reached", "failed"), f"{kind}: still driving"
+        if status.state == "reached":
+            assert math.hypot(*(pose[:2] - goal[:2])) <= config.position_tolerance + 1e-9
+            assert abs(wrap_angle(pose[2] - goal[2])) <= config.heading_tolerance + 1e-9
+            reached += 1
+        else:
+            assert status.reason
+    print(f"\n100 starts at a 0.5 s period: reached {reached}/100")
+    assert reached >= 95
+
+
 def test_goals_abeam_do_not_dither():
     # the PythonRobotics trap: with speed limits a goal mostly sideways makes v flip sign
     # every step. Here v changes sign only for the manoeuvre's few arcs.

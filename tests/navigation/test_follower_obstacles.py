@@ -13,6 +13,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 
 from navigation.controller import CarLimits
 from navigation.follower import FollowerConfig, PathFollower
@@ -26,7 +27,7 @@ LIMITS = CarLimits(wheelbase=0.14, max_steering=0.6, max_speed=0.3, max_accel=0.
 STAND, CAR = 0.10, 0.16
 OBSTACLES = ObstacleConfig(stand_radius=STAND, car_radius=CAR, margin=0.03, k_sigma=2.0)
 ARENA = (0.0, 0.0, 4.0, 4.0)
-DT, SUBSTEPS, SIM_TIME = 0.1, 4, 90.0
+SUBSTEPS, SIM_TIME = 5, 90.0
 
 
 def make_world(rng):
@@ -44,8 +45,9 @@ def free_endpoints(rng, world):
             return s, g
 
 
-def drive(world, path, start, goal_heading):
-    follower = PathFollower(LIMITS, FollowerConfig(), clearance=world.point_clearance)
+def drive(world, path, start, goal_heading, dt):
+    config = FollowerConfig(control_period=dt)
+    follower = PathFollower(LIMITS, config, clearance=world.point_clearance)
     follower.start(path, goal_heading)
     model = BicycleModel(LIMITS.wheelbase)
     pose = np.asarray(start, dtype=float).copy()
@@ -57,13 +59,15 @@ def drive(world, path, start, goal_heading):
             break
         u = (status.command.speed, status.command.steering)
         for _ in range(SUBSTEPS):  # the same exact arc, cut in pieces for a dense check
-            pose = model.step(pose, u, DT / SUBSTEPS)[0]
+            pose = model.step(pose, u, dt / SUBSTEPS)[0]
             trace.append(pose.copy())
-        t += DT
+        t += dt
     return status, pose, np.array(trace)
 
 
-def test_planned_paths_are_followed_without_entering_an_obstacle():
+@pytest.mark.parametrize(("dt", "min_rate"), [(0.1, 0.9), (0.5, 0.8)])
+def test_planned_paths_are_followed_without_entering_an_obstacle(dt, min_rate):
+    # 0.1 s control period, and the server's 0.5 s (each command held for half a second)
     rng = np.random.default_rng(42)
     cases = reached = 0
     reasons = []
@@ -79,7 +83,7 @@ def test_planned_paths_are_followed_without_entering_an_obstacle():
             except NoPathError:
                 continue
             cases += 1
-            status, pose, trace = drive(world, path, start, goal_heading)
+            status, pose, trace = drive(world, path, start, goal_heading, dt)
             d = np.hypot(
                 trace[:, None, 0] - centers[None, :, 0], trace[:, None, 1] - centers[None, :, 1]
             )
@@ -98,8 +102,8 @@ def test_planned_paths_are_followed_without_entering_an_obstacle():
                 assert status.reason
                 reasons.append(status.reason.split(":")[0])
     print(
-        f"\nobstacle worlds: reached {reached}/{cases}, failures {reasons}, "
+        f"\nobstacle worlds, period {dt} s: reached {reached}/{cases}, failures {reasons}, "
         f"smallest clearance to a stand + car disc {worst:.3f} m"
     )
     assert cases >= 20
-    assert reached >= 0.85 * cases
+    assert reached >= min_rate * cases
