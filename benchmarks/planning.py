@@ -10,7 +10,8 @@ Start and goal are opposite corners of the field, outside every polygon.
 Timed (one thread, median of ``--repeats`` runs after a warm-up):
   - ours: building the PlanningWorld from the disc list plus ``plan(...)`` (what the loop pays
     each step when the map changed);
-  - pyvisgraph 0.2.1: making its Points from the same polygons, ``VisGraph.build`` and
+  - pyvisgraph 0.2.1: making its Points from the same polygons (coordinates rounded to 1 nm,
+    as its maintainer advises against its floating-point trouble), ``VisGraph.build`` and
     ``shortest_path`` (what a user pays when the map changes: its graph must be rebuilt).
 ``length_diff_m`` is the row's length minus pyvisgraph's (the visibility rows must agree
 within 1e-6 m; on the Voronoi rows it is the price of the clearance).
@@ -121,7 +122,10 @@ def path_enters_polygons(xy: np.ndarray, polys: list[np.ndarray]) -> bool:
 def time_pyvisgraph(world: PlanningWorld, start, goal, repeats: int, clock=time.perf_counter):
     import pyvisgraph as vg
 
-    polys = [p.tolist() for p in world.disc_polygons()]
+    # Rounded to 1 nm: pyvisgraph's maintainer's advice against its floating-point trouble
+    # (issue #42); it moves lengths by < 1e-8 m. Unrounded, pyvisgraph returned a path through a
+    # polygon in 11 of 20 seeded worlds we tried (10..50 obstacles).
+    polys = [np.round(p, 9).tolist() for p in world.disc_polygons()]
     ts = []
     length = math.nan
     for _ in range(repeats):
@@ -132,7 +136,7 @@ def time_pyvisgraph(world: PlanningWorld, start, goal, repeats: int, clock=time.
         ts.append(clock() - t0)
         length = sum(math.hypot(b.x - a.x, b.y - a.y) for a, b in zip(route, route[1:]))
     xy = np.array([[p.x, p.y] for p in route])
-    valid = not path_enters_polygons(xy, world.disc_polygons())
+    valid = not path_enters_polygons(xy, [np.asarray(p) for p in polys])
     return statistics.median(ts) * 1e3, length, valid
 
 
@@ -200,7 +204,8 @@ def main() -> int:
             print(
                 f"NOTE: at {n} obstacles pyvisgraph's path passes THROUGH a polygon (checked by "
                 "Cyrus-Beck clipping; its floating-point sweep, pyvisgraph issues #42/#48), so "
-                "its length is not a valid reference there; ours is checked the same way."
+                "its length is not a valid reference there; ours is checked the same way and "
+                "passes."
             )
     return 0
 

@@ -95,7 +95,10 @@ def make_path(
         p = np.vstack([p[:1], p[1:][step > 1e-12]])
     length = float(np.hypot(*np.diff(p, axis=0).T).sum()) if p.shape[0] > 1 else 0.0
     wp = np.column_stack([p, waypoint_headings(p, goal_heading)])
-    return Path(waypoints=wp, length_m=length, clearance_m=world.path_clearance(p), planner=planner)
+    clearance = world.path_clearance(p)
+    if -TOL < clearance < 0.0:  # touching (rounding): report 0, not a tiny overlap
+        clearance = 0.0
+    return Path(waypoints=wp, length_m=length, clearance_m=clearance, planner=planner)
 
 
 @dataclass(frozen=True)

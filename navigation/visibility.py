@@ -171,11 +171,13 @@ def _mark_blocked(
     si, oi = si[ring], oi[ring]
     if si.size == 0:
         return
-    reg = obs.is_disc[oi]
-    if reg.any():
-        hit = _ring_hits_regular(A[si[reg]], B[si[reg]], oi[reg], obs)
-        blocked[si[reg][hit]] = True
-    si, oi = si[~reg], oi[~reg]
+    generic = ~obs.is_disc[oi]
+    reg = np.flatnonzero(~generic)
+    if reg.size:
+        hit, exact = _ring_hits_regular(A[si[reg]], B[si[reg]], oi[reg], obs)
+        blocked[si[reg][hit & exact]] = True
+        generic[reg[~exact]] = True
+    si, oi = si[generic], oi[generic]
     if si.size == 0:
         return
     a, b, valid = _edges_of(oi, obs)
@@ -187,13 +189,18 @@ def _mark_blocked(
     blocked[si[cross | mid_in]] = True
 
 
-def _ring_hits_regular(A: FloatArray, B: FloatArray, oi: IntArray, obs: _Obstacles) -> BoolArray:
-    """Exact test for segments passing a regular polygon at a centre distance in [r, R).
+def _ring_hits_regular(
+    A: FloatArray, B: FloatArray, oi: IntArray, obs: _Obstacles
+) -> tuple[BoolArray, BoolArray]:
+    """O(1) test for segments passing a regular polygon at a centre distance in [r, R).
 
-    The segment's line is then outside the inscribed disc, so at most one vertex v (the one
-    nearest in angle to the closest point Q of the line) lies beyond it, and the line's chord
-    through the polygon runs between the two edges at v. The segment is blocked when its
-    extent along the line overlaps that chord by more than TOL.
+    When the point of the segment closest to the centre lies strictly inside the segment,
+    the segment's LINE passes at that same distance, outside the inscribed disc: at most one
+    vertex v (the one nearest in angle to the closest point Q) lies beyond the line, and the
+    line's chord through the polygon runs between the two edges at v. The segment is blocked
+    when its extent along the line overlaps that chord by more than TOL. Returns (hit, exact):
+    where the closest point is an end point the answer is not exact and the caller tests the
+    polygon's edges instead.
     """
     c = obs.center[oi]
     r = obs.inner[oi]
@@ -226,7 +233,8 @@ def _ring_hits_regular(A: FloatArray, B: FloatArray, oi: IntArray, obs: _Obstacl
     sa = -tq
     sb = L - tq
     overlap = np.minimum(sb, hi) - np.maximum(sa, lo)
-    return beyond & (overlap > TOL)
+    exact = (tq > 0.0) & (tq < L) & (dq >= r - TOL)
+    return beyond & (overlap > TOL), exact
 
 
 def _tangent_at(p: FloatArray, prev: FloatArray, nxt: FloatArray, other: FloatArray) -> BoolArray:

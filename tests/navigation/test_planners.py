@@ -237,7 +237,7 @@ def brute_force_shortest(world: PlanningWorld, start, goal) -> float:
 @pytest.mark.parametrize("seed", range(12))
 def test_visibility_matches_brute_force(seed: int) -> None:
     rng = np.random.default_rng(500 + seed)
-    sides = (6, 8, 12)[seed % 3]
+    sides = (6, 7, 8, 12)[seed % 4]
     world = random_world(rng, int(rng.integers(3, 9)), 3.0, sides=sides)
     polys = world.disc_polygons()
 
