@@ -350,7 +350,23 @@ def build_router() -> APIRouter:
         "/map/load",
         response_model=Ack,
         dependencies=act,
-        responses={422: {"description": "not a picar-slam map file"}},
+        responses={
+            413: {"description": "the file is too large"},
+            422: {"description": "not a picar-slam map file"},
+        },
+        openapi_extra={
+            "requestBody": {
+                "required": True,
+                "content": {
+                    "application/json": {
+                        "schema": {
+                            "type": "object",
+                            "description": "a map file as GET /api/map saves it",
+                        }
+                    }
+                },
+            }
+        },
     )
     async def load_map(request: Request) -> Ack:
         svc = _service(request)
