@@ -101,7 +101,8 @@ class ZxingDecoder:
       frontal square, which undoes the perspective of a strongly turned code. Corners found in
       the region are mapped back to the frame.
 
-    ``try_downscale`` / ``try_rotate`` / ``try_invert`` are zxing's own options.
+    ``max_retries`` caps the region retries per frame. ``try_downscale`` / ``try_rotate`` /
+    ``try_invert`` are zxing's own options.
     """
 
     name = "zxing"
@@ -117,6 +118,7 @@ class ZxingDecoder:
         try_invert: bool = False,
         all_passes: bool = False,
         rectify: bool = True,
+        max_retries: int = 8,
     ) -> None:
         import zxingcpp  # noqa: PLC0415 - optional back end
 
@@ -145,6 +147,7 @@ class ZxingDecoder:
         self._try_invert = try_invert
         self._all_passes = all_passes
         self._rectify = rectify
+        self._max_retries = int(max_retries)
 
     def _read(self, img: NDArray[np.uint8], binarizer: Any, errors: bool) -> list[Any]:
         return self._zx.read_barcodes(
@@ -245,9 +248,15 @@ class ZxingDecoder:
                     _add_unique(out, RawDetection(r.text, corners, self.name, _modules(r)))
                 else:
                     failed.append(corners)
+        tried: list[NDArray[np.float64]] = []
         for corners in failed:
+            if len(tried) >= self._max_retries:
+                break  # a cluttered frame must not cost many region decodes
             if any(_same_place(corners, d.corners) for d in out):
                 continue  # read by another pass
+            if any(float(np.abs(corners - c).max()) < 0.5 for c in tried):
+                continue  # located identically by both passes: one retry is enough
+            tried.append(corners)
             for det in self._retry_roi(gray, corners):
                 _add_unique(out, det)
         return out
