@@ -5,10 +5,14 @@ the polygon contains the disc); extra polygons are used as they are. Nodes are t
 obstacle vertices that lie in the arena and outside every other obstacle, plus start and goal.
 Only bitangent edges are kept: at an obstacle vertex an edge must leave both polygon neighbours
 of that vertex on the same side (a shortest path only ever bends around a vertex on such a
-supporting line). The surviving candidate edges are tested against every obstacle at once with
-array operations: a cheap disc test (centre distance vs the disc's and the circumcircle's
-radius) settles most pairs, and only segments passing the thin ring between disc and
-circumcircle are tested edge by edge. Dijkstra (scipy.sparse.csgraph) gives the path.
+supporting line); since all disc polygons share one orientation, such pairs are only formed
+between vertices with the same supporting-line cone (a sixth of all pairs for 12 sides). The
+candidate edges are tested against the obstacles with array operations: first against the
+three obstacles nearest each end (they block most edges), then the survivors against all of
+them. A disc test (centre-to-segment distance vs the disc and the circumcircle) settles most
+(segment, obstacle) pairs; a segment passing the thin ring between them gets an O(1) exact
+test (the chord of its line through the one polygon corner it can cut), or the edge-by-edge
+test where its closest point is an end point. Dijkstra (scipy.sparse.csgraph) gives the path.
 
 The arena is convex and every node lies inside it, so every edge between nodes does too.
 """

@@ -63,7 +63,9 @@ class ObstacleConfig:
     """How map landmarks and extra obstacles become planning obstacles.
 
     A landmark's disc radius is ``stand_radius + car_radius + margin + k_sigma * s`` where ``s``
-    is the 1-sigma major semi-axis of its position covariance (sqrt of the largest eigenvalue).
+    is the 1-sigma major semi-axis of its position covariance (sqrt of the largest eigenvalue;
+    ``slam.ellipse.covariance_ellipse`` at 95 % is ``s * 2.448``, so ``k_sigma=2.448`` gives
+    the 95 % ellipse's major semi-axis).
     Walls move in by ``car_radius``; extra polygons grow by ``car_radius``. ``polygon_sides`` is
     the number of sides of the regular polygons the visibility planner circumscribes around
     each disc (and the resolution of the rounded corners of grown polygons).

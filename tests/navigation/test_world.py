@@ -52,6 +52,18 @@ def test_major_semi_axes_against_sampling() -> None:
         assert si**2 == pytest.approx(np.max(np.einsum("ni,ij,nj->n", u, c, u)), rel=1e-6)
 
 
+def test_semi_axes_agree_with_slam_ellipse() -> None:
+    from slam.ellipse import chi2_scale, covariance_ellipse
+
+    rng = np.random.default_rng(8)
+    A = rng.normal(size=(6, 2, 2)) * 0.05
+    covs = A @ np.transpose(A, (0, 2, 1))
+    s = major_semi_axes(covs)
+    for c, si in zip(covs, s, strict=True):
+        e = covariance_ellipse(np.zeros(2), c, confidence=0.95)
+        assert si * chi2_scale(0.95) == pytest.approx(e.semi_major, rel=1e-9)
+
+
 def test_world_from_map_rejects_bad_input() -> None:
     cfg = ObstacleConfig()
     with pytest.raises(ValueError, match="not finite"):
