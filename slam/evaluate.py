@@ -603,7 +603,7 @@ def run_robot(
         nees_mean=float(np.mean(nees)) if nees.size else math.nan,
         readings_used=used,
         readings_gated=gated,
-        readings_skipped=rd.skipped,
+        readings_skipped=int(np.count_nonzero((rd.skipped_t > t_start) & (rd.skipped_t <= t_end))),
         seconds=time.perf_counter() - started,
         trajectory_t=times,
         trajectory=poses,

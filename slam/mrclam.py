@@ -81,7 +81,8 @@ class LandmarkReadings:
 
     ``t`` (M,), ``subject`` (M,) landmark subject numbers, ``range_m`` (M,), ``bearing_rad``
     (M,). ``skipped_robot`` readings were of other robots, ``skipped_unknown`` of barcodes not
-    in ``Barcodes.dat`` (``unknown_barcodes`` lists them).
+    in ``Barcodes.dat`` (``unknown_barcodes`` lists them); ``skipped_t`` holds the times of
+    all skipped readings.
     """
 
     t: FloatArray
@@ -91,6 +92,7 @@ class LandmarkReadings:
     skipped_robot: int
     skipped_unknown: int
     unknown_barcodes: tuple[int, ...]
+    skipped_t: FloatArray
 
     @property
     def skipped(self) -> int:
@@ -202,6 +204,7 @@ def load_robot(
         skipped_robot=int(is_robot.sum()),
         skipped_unknown=int(unknown.sum()),
         unknown_barcodes=tuple(sorted({int(b) for b in barcodes[unknown]})),
+        skipped_t=meas[~is_landmark, 0].copy(),
     )
     return RobotRecording(
         robot=robot,

@@ -196,7 +196,12 @@ def test_eval_command_json_and_tum(tmp_path: Path, capsys: pytest.CaptureFixture
     (row,) = out["robots"]
     assert list(row) == ["robot", *RESULT_KEYS] and row["robot"] == 3
     assert set(out["mean"]) == set(RESULT_KEYS)
-    assert row["readings_skipped"] == 1279 and row["readings_used"] > 300
+    # only the skipped readings inside the window are counted (1279 in the whole recording)
+    rec = load_dataset(DATASET6, robots=[3]).robots[3]
+    rd, t0 = rec.readings, rec.odometry.t[0]
+    in_window = int(np.count_nonzero((rd.skipped_t > t0) & (rd.skipped_t <= t0 + 120.0)))
+    assert 0 < row["readings_skipped"] == in_window < 1279
+    assert row["readings_used"] > 300
     # the TUM files: same stamps, and the ATE recomputed from them is the reported one
     est = np.loadtxt(tmp_path / "robot3_estimate.tum")
     gt = np.loadtxt(tmp_path / "robot3_groundtruth.tum")

@@ -42,6 +42,7 @@ def test_skipped_readings_are_counted(dataset6) -> None:
         assert (len(rd), rd.skipped_robot, rd.skipped_unknown) == (n, of_robots, unknown)
         assert rd.unknown_barcodes == barcodes
         assert rd.skipped == of_robots + unknown
+        assert rd.skipped_t.size == rd.skipped
         assert set(rd.subject.tolist()) <= set(range(6, 21))
         assert np.all(np.diff(rd.t) >= 0)
     # the other robots' readings really are a fifth of them
