@@ -241,20 +241,47 @@ class CameraModel:
             y = (p[:, 1] - self.cy) / self.fy
             x = (p[:, 0] - self.cx - self.K[0, 1] * y) / self.fx
             return np.c_[x, y]
-        start_a = cv2.undistortPoints(
+        start = cv2.undistortPoints(
             p.reshape(-1, 1, 2), self.K, self.dist, criteria=UNDISTORT_CRITERIA
         ).reshape(-1, 2)
-        Kinv = np.linalg.inv(self.K)
-        start_b = (np.c_[p, np.ones(len(p))] @ Kinv.T)[:, :2]
-        best = np.full_like(p, np.nan)
-        best_err = np.full(len(p), np.inf)
-        for start in (start_a, start_b):
-            xy, err = self._newton(start, p)
-            better = err < best_err
-            best[better] = xy[better]
-            best_err[better] = err[better]
-        best[~(best_err < NEWTON_TOL_PX)] = np.nan
+        # Most pixels: OpenCV's answer already reprojects exactly (and lies where the lens is
+        # locally invertible); only the others need Newton steps.
+        err = self._residual(start, p)
+        done = err < NEWTON_TOL_PX
+        if np.all(done):
+            return start
+        best = np.where(done[:, None], start, np.nan)
+        todo = np.nonzero(~done)[0]
+        q = p[todo]
+        start_b = (q - [self.cx, self.cy]) / [self.fx, self.fy]
+        best_err = np.full(len(todo), np.inf)
+        sub = np.full((len(todo), 2), np.nan)
+        for s0 in (start[todo], start_b):
+            xy, e = self._newton(s0, q)
+            better = e < best_err
+            sub[better] = xy[better]
+            best_err[better] = e[better]
+        sub[~(best_err < NEWTON_TOL_PX)] = np.nan
+        best[todo] = sub
         return best
+
+    def _residual(
+        self, xy: NDArray[np.float64], target: NDArray[np.float64]
+    ) -> NDArray[np.float64]:
+        """Reprojection error (px) of normalized points, inf where the lens folds (det <= 0)."""
+        if not np.all(np.isfinite(xy)):
+            xy = np.where(np.isfinite(xy), xy, 0.0)
+        P = np.empty((len(xy), 1, 3))
+        P[:, 0, :2] = xy
+        P[:, 0, 2] = 1.0
+        uv, J = cv2.projectPoints(P, np.zeros(3), np.zeros(3), self.K, self.dist)
+        r = uv.reshape(-1, 2) - target
+        err = np.hypot(r[:, 0], r[:, 1])
+        Jt = J[:, 3:5].reshape(-1, 2, 2)
+        det = Jt[:, 0, 0] * Jt[:, 1, 1] - Jt[:, 0, 1] * Jt[:, 1, 0]
+        err[~(det > 0)] = np.inf
+        err[~np.isfinite(err)] = np.inf
+        return err
 
     def _newton(
         self, xy: NDArray[np.float64], target: NDArray[np.float64]
