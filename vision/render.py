@@ -282,7 +282,7 @@ def _choose_level(quad: NDArray[np.float64], side_modules: int) -> int:
     camera's pixel area does; finer texels would be point-sampled (aliased, edges snapped to the
     pixel grid).
     """
-    edges = np.linalg.norm(np.roll(quad, -1, axis=0) - quad, axis=1)
+    edges = np.linalg.norm(quad[[1, 2, 3, 0]] - quad, axis=1)
     px_per_module = float(edges.max()) / side_modules
     level = 0
     for i, ppm in enumerate(MIP_LEVELS):
@@ -377,7 +377,7 @@ def render_plane(
     P_o = (P - t) @ R
     if np.all(P_o[:, 2] > NEAR_M):
         quad = _project(canvas.K, P_o)
-        edges = np.linalg.norm(np.roll(quad, -1, axis=0) - quad, axis=1)
+        edges = np.linalg.norm(quad[[1, 2, 3, 0]] - quad, axis=1)
         h, w = tex.shape[:2]
         scale = max(edges[0], edges[2]) / w, max(edges[1], edges[3]) / h
         if max(scale) < 1.0:
