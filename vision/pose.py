@@ -189,10 +189,17 @@ class RangeBearing:
 
 
 def range_bearing(
-    pose: TagPose, mounting: CameraMounting, pan: float = 0.0, tilt: float = 0.0
+    pose: TagPose,
+    mounting: CameraMounting,
+    pan: float = 0.0,
+    tilt: float = 0.0,
+    transform: tuple[FloatArray, FloatArray] | None = None,
 ) -> RangeBearing:
-    """Planar range, bearing and facing of the tag in base_link (formulas in the module doc)."""
-    R_bo, t_bo = mounting.transform(pan, tilt)
+    """Planar range, bearing and facing of the tag in base_link (formulas in the module doc).
+
+    ``transform`` is ``mounting.transform(pan, tilt)`` when the caller already has it.
+    """
+    R_bo, t_bo = transform if transform is not None else mounting.transform(pan, tilt)
     p = R_bo @ pose.t + t_bo
     dx, dy = p[0] - t_bo[0], p[1] - t_bo[1]
     n = R_bo @ pose.R[:, 2]

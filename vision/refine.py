@@ -159,7 +159,6 @@ def refine_corners(
     modules: int = QR_MODULES,
     samples_per_module: int = 2,
     step_px: float = 0.5,
-    _second_pass: bool = True,
 ) -> RefinedCorners:
     """Refine a QR code's outer corners (TL, TR, BR, BL, distorted pixels) to sub-pixel accuracy.
 
@@ -294,13 +293,6 @@ def refine_corners(
     if not np.isfinite(out_u).all() or float(move.max()) > 1.5 * module_px + 1.0:
         return fallback
     out = lens.distort(out_u)
-    if _second_pass and float(move.max()) > max(0.5 * module_px, 2.0):
-        # the rough quad was far off (zxing's BR corner can be): sample again from this one
-        again = refine_corners(
-            gray, out, camera, modules, samples_per_module, step_px, _second_pass=False
-        )
-        if again.refined:
-            return again
     return RefinedCorners(
         corners=out,
         corners_undistorted=out_u,

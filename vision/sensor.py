@@ -229,6 +229,7 @@ class LandmarkSensor:
             ours.setdefault(payload.tag_id, []).append((det, payload))
         detections: list[Detection] = []
         max_inc = math.radians(self.config.max_incidence_deg)
+        transform = self.mounting.transform(pan, tilt)
         for tag_id, items in ours.items():
             if len(items) > 1:
                 rejected.append(
@@ -261,7 +262,7 @@ class LandmarkSensor:
                     )
                 )
                 continue
-            rb = range_bearing(pose, self.mounting, pan, tilt)
+            rb = range_bearing(pose, self.mounting, pan, tilt, transform)
             readings.setdefault(tag_id, []).append(
                 _Reading(
                     stamp=stamp,
