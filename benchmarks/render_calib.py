@@ -34,23 +34,32 @@ from vision.render import TagPlacement, render_frame  # noqa: E402
 from vision.scenes import chessboard_views, wide_lens  # noqa: E402
 
 
-def _five_tags(k: float) -> list[TagPlacement]:
-    """Five 0.10 m tags spread over the view; ``k`` scales distances (for a wider lens)."""
+def _five_tags(camera: CameraModel) -> list[TagPlacement]:
+    """Five 0.10 m tags spread over the view, none hiding another: the same pixel sizes in both
+    cameras (ranges scaled by fx / 600), bearings spread wider for the wider lens."""
+    k = camera.fx / 600.0
+    spread = 1.0 if not camera.has_distortion else 1.9
     spots = [
         (0.8, 0.0, 0.0),
-        (1.2, 0.35, 0.4),
-        (1.0, -0.3, -0.3),
-        (2.0, -0.5, 0.1),
-        (0.6, 0.22, 0.2),
+        (1.2, 18.4, 0.4),
+        (1.0, -19.3, -0.3),
+        (2.0, -7.1, 0.1),
+        (1.6, 9.9, 0.2),
     ]
-    return [
-        TagPlacement(i + 1, x * k, y * k, 0.12 + 0.02 * i, math.pi + yaw + math.atan2(y, x), 0.1)
-        for i, (x, y, yaw) in enumerate(spots)
-    ]
+    tags = []
+    for i, (r, bearing_deg, yaw) in enumerate(spots):
+        b = math.radians(bearing_deg * spread)
+        rr = r * k / math.cos(math.radians(bearing_deg))
+        tags.append(
+            TagPlacement(
+                i + 1, rr * math.cos(b), rr * math.sin(b), 0.12 + 0.02 * i, math.pi + b + yaw, 0.1
+            )
+        )
+    return tags
 
 
 def render_speed(camera: CameraModel, frames: int) -> dict[str, float]:
-    tags = _five_tags(camera.fx / 600.0)
+    tags = _five_tags(camera)
     t = np.array([0.0, 0.0, 0.12])
     rng = np.random.default_rng(0)
     first = time.perf_counter()
@@ -60,7 +69,7 @@ def render_speed(camera: CameraModel, frames: int) -> dict[str, float]:
     cpu = []
     for i in range(frames):
         # move the camera a little each frame, as the simulator does
-        ti = t + np.array([0.002 * (i % 50), 0.001 * (i % 30), 0.0])
+        ti = t + np.array([0.0004 * (i % 25), 0.0003 * (i % 30), 0.0])
         t0, c0 = time.perf_counter(), time.process_time()
         r = render_frame(camera, R_BASE_OPTICAL0, ti, tags, rng)
         times.append(time.perf_counter() - t0)
