@@ -1,19 +1,30 @@
 """Following a planned path to a goal pose with an Ackermann car.
 
-:class:`PathFollower` drives along the waypoints of a :class:`navigation.path.Path`: it steers for
-a point ``lookahead`` metres further along the path (with the path's heading there) using the
-polar law, so it passes intermediate waypoints without stopping at each; over the last
-``final_approach`` metres it runs the polar law to the goal pose itself (the last waypoint with
-the goal heading). If the simulated polar law (:func:`navigation.maneuver.choose_maneuver`) would
-not get there - a pure rotation, a goal abeam, a heading the turning radius cannot reach - it
-manoeuvres first (a k-point turn, backing away to a staging pose). The goal is reached when the
-pose is within ``position_tolerance`` and ``heading_tolerance`` of it. Every other end is
-``"failed"`` with a reason: ``stalled`` (commanded to move, the car did not), ``no_progress``
-(recoveries used up), ``no_maneuver`` (nothing simulated reaches the goal), ``timeout``,
-``bad_pose``; each of them commands a stop.
+:class:`PathFollower` drives along the waypoints of a :class:`navigation.path.Path`:
+
+- ``track``: it steers with the polar law for the point ``lookahead`` metres further along the
+  path (with the path's direction there), so it passes intermediate waypoints without stopping
+  at each. With a ``clearance`` function (the planning world) it simulates ``guard_horizon``
+  seconds of tracking ahead; if that would enter an obstacle (a corner sharper than the turning
+  radius, the car off the path) it stops and turns onto the path instead (``align``: a k-point
+  turn in place, or after driving to the corner), each option simulated and checked.
+- ``align``: also at the start, when the car faces away from the path.
+- ``final`` / ``maneuver``: over the last ``final_approach`` metres it runs the polar law to the
+  goal pose itself (the last waypoint with the goal heading) - or, when the simulated law would
+  not get there (a pure rotation, a goal abeam, a heading the turning radius cannot reach, an
+  obstacle in the way), the quickest simulated manoeuvre that does
+  (:func:`navigation.maneuver.choose_maneuver`: drive the path to its end, k-point turns,
+  staging poses on the goal's axis).
+
+The goal is reached when the pose is within ``position_tolerance`` and ``heading_tolerance``.
+Every other end is ``"failed"`` with a reason, and commands a stop: ``stalled`` (commanded to
+move, the car did not), ``no_progress`` (recoveries used up), ``no_maneuver`` (nothing simulated
+reaches the goal), ``blocked`` (no way to follow the path that keeps clear), ``timeout``,
+``bad_pose``, ``not_started``, or the reason given to :meth:`PathFollower.cancel`.
 
 ``start`` is cheap (no search; the first ``step`` decides); the server calls ``plan`` and
-``start`` for each leg of a route.
+``start`` for each leg of a route. Simulations run at the control period seen (at least
+``prediction_period``), so with the server's 0.5 s loop they hold each command as the car does.
 """
 
 from __future__ import annotations
@@ -183,6 +194,7 @@ class PathFollower:
         self._maneuver: Maneuver | None = None
         self._recoveries = 0
         self._corner_turns = 0
+        self._resume: tuple[float, int] | None = None
         self._guard_ok_until: float | None = None
         self._period = c.control_period
         self._t0: float | None = None
@@ -280,10 +292,14 @@ class PathFollower:
         if self._mode == "begin":
             self._begin(p)
         if self._mode == "align":
-            assert self._maneuver is not None
+            assert self._maneuver is not None and self._tracker is not None
             cmd = self._maneuver.step(p, self.last_speed)
             if cmd is not None:
                 return cmd
+            if self._resume is not None:  # turned at a corner: carry on from there
+                self._tracker.s, self._tracker.segment = self._resume
+                self._resume = None
+            self._guard_ok_until = None
             self._mode = "track"
         if self._mode == "track":
             assert self._tracker is not None
@@ -349,9 +365,18 @@ class PathFollower:
         self._guard_ok_until = t + 0.25 * self.config.guard_horizon if ok else None
         return ok
 
-    def _tracking_keeps_clear(self, p: NDArray[np.float64], last_speed: float) -> bool:
+    def _tracking_keeps_clear(
+        self,
+        p: NDArray[np.float64],
+        last_speed: float,
+        at: tuple[float, int] | None = None,
+    ) -> bool:
+        """Would tracking from ``p`` (on the path at ``at`` = (s, segment), default where the
+        tracker is) keep clear for ``guard_horizon`` s?"""
         assert self._tracker is not None
         sim = self._tracker.clone()
+        if at is not None:
+            sim.s, sim.segment = at
         _, _, _, traj, _ = simulate(
             p,
             sim.step,
@@ -364,8 +389,8 @@ class PathFollower:
         return keeps_clear(traj, self.clearance, self.config.clearance_allowance)
 
     def _turn_onto_path(self, p: NDArray[np.float64], why: str, *, start: bool = False) -> None:
-        """Stop and k-point-turn onto the path's direction (checked); else fail (or, at the
-        start with the path behind, follow it in reverse)."""
+        """Stop and turn onto the path (in place, or at the corner ahead), checked by
+        simulation; else fail (or, at the start with the path behind, follow it in reverse)."""
         assert self._tracker is not None
         self._corner_turns += 1
         if self._corner_turns > self.config.max_corner_turns:
@@ -374,12 +399,12 @@ class PathFollower:
                 f"blocked: {why} (after {self.config.max_corner_turns} turns onto the path)",
             )
             return
-        direction = self._path_direction_ahead()
-        turn = self._choose_align(p, direction)
-        if turn is not None:
-            self._maneuver = Maneuver("align", [turn])
+        choice = self._choose_turn(p)
+        if choice is not None:
+            self._maneuver, self._resume = choice
             self._mode = "align"
             return
+        direction = self._path_direction_ahead()
         error = abs(float(wrap_angle(direction - p[2])))
         if start and error > math.pi / 2:
             # no room to turn round here: drive the path in reverse instead
@@ -399,43 +424,109 @@ class PathFollower:
             "obstacles (replan, or smooth the path for the turning radius)",
         )
 
-    def _choose_align(self, p: NDArray[np.float64], direction: float) -> KPointTurn | None:
-        """The quickest k-point turn onto ``direction`` that keeps to free space and after which
-        tracking the path keeps clear too."""
+    def _turn_candidates(
+        self,
+    ) -> list[tuple[str, Callable[[], list], tuple[float, int] | None]]:  # type: ignore[type-arg]
+        """(name, phases factory, where to resume on the path) of the turns onto the path worth
+        simulating: in place onto the direction of the path a little ahead, or after driving on
+        to one of the next corners, onto the direction after it."""
+        assert self._tracker is not None
+        line, s0 = self._line, self._tracker.s
         m = self.config.maneuver
-        best: tuple[float, KPointTurn] | None = None
-        for first in (1, -1):
-            for arc in (m.max_arc, 0.5 * m.max_arc, 0.25 * m.max_arc):
+        period = self._prediction_dt()
 
-                def make(first: int = first, arc: float = arc) -> KPointTurn:
-                    return KPointTurn(
-                        direction,
-                        self.limits,
-                        speed=m.speed,
-                        max_arc=arc,
-                        tolerance=self.config.align_tolerance,
-                        first=first,
-                        period=self._prediction_dt(),
-                    )
+        def turn(h: float, first: int, arc: float) -> KPointTurn:
+            return KPointTurn(
+                h,
+                self.limits,
+                speed=m.speed,
+                max_arc=arc,
+                tolerance=self.config.align_tolerance,
+                first=first,
+                period=period,
+            )
 
-                trial = make()
-                end, speed, finished, traj, t = simulate(
-                    p,
-                    trial.step,
-                    self.limits,
-                    dt=self._prediction_dt(),
-                    horizon_s=self.config.prediction_horizon,
-                    last_speed=self.last_speed,
-                    model=self._model,
+        def direction(a_s: float, b_s: float) -> float:
+            a, _, _ = line.point_at(a_s)
+            b, h, _ = line.point_at(b_s)
+            d = b - a
+            return h if float(np.hypot(*d)) < 1e-9 else math.atan2(float(d[1]), float(d[0]))
+
+        out: list[tuple[str, Callable[[], list], tuple[float, int] | None]] = []  # type: ignore[type-arg]
+        headings: list[float] = []
+        for span in (0.15, 0.3, 0.5):
+            h = direction(s0, s0 + span)
+            if all(abs(float(wrap_angle(h - k))) > math.radians(5.0) for k in headings):
+                headings.append(h)
+        variants = [(f, arc) for f in (1, -1) for arc in (m.max_arc, 0.5 * m.max_arc)]
+        for h in headings:
+            for f, arc in variants:
+                out.append(("turn", lambda h=h, f=f, arc=arc: [turn(h, f, arc)], None))
+        # corners ahead within reach of the guard: drive to the corner, then turn there
+        reach = self.config.cruise_speed * self.config.guard_horizon + self.config.lookahead
+        corners = 0
+        for j in range(self._tracker.segment + 1, len(line.xy) - 1):
+            sj = float(line.cum[j])
+            if sj <= s0 + 0.05:
+                continue
+            if sj > s0 + reach or corners >= 2:
+                break
+            h_in, h_out = direction(sj - 0.15, sj), direction(sj, sj + 0.15)
+            if abs(float(wrap_angle(h_out - h_in))) < math.radians(20.0):
+                continue
+            corners += 1
+            here, _, _ = line.point_at(s0)
+            to_corner = Polyline(np.vstack([here, line.xy[self._tracker.segment + 1 : j + 1]]))
+            tracker = self._tracker
+
+            def drive_to(
+                to_corner: Polyline = to_corner, tracker: PathTracker = tracker
+            ) -> PathTracker:
+                t = PathTracker(
+                    to_corner,
+                    PolarController(tracker.controller.gains, self.limits, allow_reverse=False),
+                    lookahead=tracker.lookahead,
+                    cruise_speed=min(tracker.cruise_speed, m.speed),
+                    end_tolerance=0.03,
                 )
-                if not finished or (best is not None and t >= best[0]):
-                    continue
-                if not keeps_clear(traj, self.clearance, self.config.clearance_allowance):
-                    continue
-                if self.clearance is not None and not self._tracking_keeps_clear(end, speed):
-                    continue
-                best = (t, make())
-        return None if best is None else best[1]
+                return t
+
+            for f, arc in variants:
+                out.append(
+                    (
+                        "corner",
+                        lambda d=drive_to, h=h_out, f=f, arc=arc: [d(), turn(h, f, arc)],
+                        (sj, j),
+                    )
+                )
+        return out
+
+    def _choose_turn(
+        self, p: NDArray[np.float64]
+    ) -> tuple[Maneuver, tuple[float, int] | None] | None:
+        """The quickest turn onto the path that keeps clear, and after which tracking the path
+        keeps clear too (both simulated)."""
+        best: tuple[float, Maneuver, tuple[float, int] | None] | None = None
+        dt = self._prediction_dt()
+        for name, make, resume in self._turn_candidates():
+            m = Maneuver(name, make())
+            end, speed, finished, traj, t = simulate(
+                p,
+                m.step,
+                self.limits,
+                dt=dt,
+                horizon_s=self.config.prediction_horizon,
+                last_speed=self.last_speed,
+                model=self._model,
+            )
+            if not finished or (best is not None and t >= best[0]):
+                continue
+            if not keeps_clear(traj, self.clearance, self.config.clearance_allowance):
+                continue
+            if self.clearance is not None and not self._tracking_keeps_clear(end, speed, resume):
+                continue
+            best = (t, Maneuver(name, make()), resume)
+        return None if best is None else (best[1], best[2])
 
     def _enter_final(self, p: NDArray[np.float64]) -> None:
         self._mode = "final"

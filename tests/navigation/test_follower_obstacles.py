@@ -107,3 +107,40 @@ def test_planned_paths_are_followed_without_entering_an_obstacle(dt, min_rate):
     )
     assert cases >= 20
     assert reached >= min_rate * cases
+
+
+def follow_corner(clearance_on: bool):
+    from navigation.path import Path
+    from navigation.world import Disc, PlanningWorld
+
+    # a right-angle corner with an (already inflated) obstacle just outside it: the path
+    # clears it by 2 cm, but a car turning at its minimum radius swings out into it
+    world = PlanningWorld((-1.0, -1.0, 3.0, 3.0), [Disc(np.array([1.22, 0.0]), 0.2)])
+    xy = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0]])
+    assert world.path_clearance(xy) > 0.0
+    path = Path(np.column_stack([xy, [0.0, math.pi / 2, math.pi / 2]]), 2.0, 0.02, "test")
+    follower = PathFollower(
+        LIMITS, FollowerConfig(), clearance=world.point_clearance if clearance_on else None
+    )
+    follower.start(path)
+    model = BicycleModel(LIMITS.wheelbase)
+    pose, t, worst, modes = np.zeros(3), 0.0, math.inf, set()
+    while t < 60.0:
+        st = follower.step(pose, t)
+        modes.add(st.mode)
+        if st.state != "driving":
+            break
+        for _ in range(SUBSTEPS):
+            pose = model.step(pose, (st.command.speed, st.command.steering), 0.1 / SUBSTEPS)[0]
+            worst = min(worst, float(world.point_clearance(pose[None, :2])[0]))
+        t += 0.1
+    return st, worst, modes
+
+
+def test_a_corner_too_sharp_for_the_car_is_taken_by_stopping_and_turning():
+    st, worst, _ = follow_corner(clearance_on=False)
+    assert worst < -0.05  # tracking alone swings into the obstacle
+    st, worst, modes = follow_corner(clearance_on=True)
+    assert st.state == "reached", st.reason
+    assert "align" in modes  # it stopped and turned
+    assert worst >= -FollowerConfig().clearance_allowance
