@@ -13,9 +13,10 @@ from __future__ import annotations
 import logging
 import math
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -29,6 +30,7 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".p
 DEFAULT_MIN_BOARDS = 8
 OUTLIER_FACTOR = 5.0  # a view whose RMS is this many times the median is dropped ...
 OUTLIER_MIN_PX = 1.0  # ... if it is also above this
+COVERAGE_GRID = (8, 6)
 
 
 class CalibrationError(RuntimeError):
@@ -58,6 +60,8 @@ class CalibrationResult:
     rvecs: tuple[NDArray[np.float64], ...] = ()
     tvecs: tuple[NDArray[np.float64], ...] = ()
     corners: dict[str, NDArray[np.float64]] = field(default_factory=dict)
+    coverage: float = 0.0  # share of an 8x6 grid of image cells that holds a board corner
+    corners_covered: int = 0  # how many of the four image-corner cells do (0..4)
 
     @property
     def n_used(self) -> int:
@@ -111,8 +115,12 @@ def calibrate(
     *,
     min_boards: int = DEFAULT_MIN_BOARDS,
     fix_aspect: bool = False,
+    rational: bool = False,
 ) -> CalibrationResult:
     """Find the board in each ``(name, image)`` and fit the camera.
+
+    ``rational=True`` fits OpenCV's rational model (8 coefficients, k4..k6 too) for lenses the
+    standard five do not follow; it needs more, well spread views.
 
     Raises :class:`CalibrationError` if fewer than ``min_boards`` boards were found, or when the
     images do not all have the same size.
@@ -152,7 +160,7 @@ def calibrate(
             "e.g. 9x6 for 10x7 squares), light and focus, and show the board at several angles "
             "and across the whole image, corners included."
         )
-    result = _fit(views, pattern, square_m, size, tuple(rejected), fix_aspect)
+    result = fit_boards(views, pattern, square_m, size, tuple(rejected), fix_aspect, rational)
     # A view far worse than the rest (a misdetected or bent board) is dropped and the fit redone.
     errs = np.array(list(result.per_image_px.values()))
     limit = max(OUTLIER_MIN_PX, OUTLIER_FACTOR * float(np.median(errs)))
@@ -162,18 +170,22 @@ def calibrate(
             "dropping %d outlier view(s) above %.2f px: %s", len(bad), limit, ", ".join(bad)
         )
         kept = [v for v in views if v.name not in bad]
-        result = _fit(kept, pattern, square_m, size, tuple(rejected) + tuple(bad), fix_aspect)
+        result = fit_boards(
+            kept, pattern, square_m, size, tuple(rejected) + tuple(bad), fix_aspect, rational
+        )
     return result
 
 
-def _fit(
+def fit_boards(
     views: list[BoardView],
     pattern: tuple[int, int],
     square_m: float,
     size: tuple[int, int],
     rejected: tuple[str, ...],
     fix_aspect: bool,
+    rational: bool = False,
 ) -> CalibrationResult:
+    """Fit the camera to boards already found (``calibrate`` finds them first)."""
     obj = board_points(pattern, square_m)
     object_points = [obj] * len(views)
     image_points = [v.corners.astype(np.float32).reshape(-1, 1, 2) for v in views]
@@ -183,16 +195,29 @@ def _fit(
     flags = cv2.CALIB_USE_INTRINSIC_GUESS
     if fix_aspect:
         flags |= cv2.CALIB_FIX_ASPECT_RATIO
+    if rational:
+        flags |= cv2.CALIB_RATIONAL_MODEL
     criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-12)
     rms, K, dist, rvecs, tvecs = cv2.calibrateCamera(
-        object_points, image_points, size, K0, np.zeros(5), flags=flags, criteria=criteria
+        object_points,
+        image_points,
+        size,
+        K0,
+        np.zeros(8 if rational else 5),
+        flags=flags,
+        criteria=criteria,
     )
     per_image: dict[str, float] = {}
     for view, rvec, tvec in zip(views, rvecs, tvecs, strict=True):
         proj, _ = cv2.projectPoints(obj, rvec, tvec, K, dist)
         err = proj.reshape(-1, 2) - view.corners
         per_image[view.name] = float(np.sqrt(np.mean(np.sum(err**2, axis=1))))
-    camera = CameraModel(K=K, dist=dist.ravel()[:5], width=w, height=h)
+    camera = CameraModel(K=K, dist=dist.ravel()[: 8 if rational else 5], width=w, height=h)
+    all_px = np.vstack([v.corners for v in views])
+    cells = np.zeros((COVERAGE_GRID[1], COVERAGE_GRID[0]), bool)
+    cx = np.clip((all_px[:, 0] / w * COVERAGE_GRID[0]).astype(int), 0, COVERAGE_GRID[0] - 1)
+    cy = np.clip((all_px[:, 1] / h * COVERAGE_GRID[1]).astype(int), 0, COVERAGE_GRID[1] - 1)
+    cells[cy, cx] = True
     log.info(
         "calibrated from %d boards: RMS %.3f px, fx %.1f fy %.1f",
         len(views),
@@ -210,6 +235,11 @@ def _fit(
         rvecs=tuple(np.asarray(r).ravel() for r in rvecs),
         tvecs=tuple(np.asarray(t).ravel() for t in tvecs),
         corners={v.name: v.corners for v in views},
+        coverage=float(cells.mean()),
+        corners_covered=int(cells[0, 0])
+        + int(cells[0, -1])
+        + int(cells[-1, 0])
+        + int(cells[-1, -1]),
     )
 
 
@@ -240,11 +270,14 @@ def grab_frames(
     width: int | None = None,
     height: int | None = None,
     save_dir: str | Path | None = None,
+    capture: Callable[[int], Any] = cv2.VideoCapture,
+    max_failed_reads: int = 50,
 ) -> Iterator[tuple[str, NDArray[np.uint8]]]:
     """Frames with the board in view from camera ``index`` (``cv2.VideoCapture``), at least
     ``interval_s`` apart, until ``count`` were taken or ``timeout_s`` passed. Move the board
-    between shots. Optionally saves each kept frame as PNG in ``save_dir``."""
-    cap = cv2.VideoCapture(index)
+    between shots. Optionally saves each kept frame as PNG in ``save_dir``. ``capture`` makes
+    the capture object (anything with isOpened/read/set/release; a fake in tests)."""
+    cap = capture(index)
     if not cap.isOpened():
         raise CalibrationError(
             f"camera {index} cannot be opened (is it plugged in, is /dev/video{index} there, "
@@ -266,7 +299,7 @@ def grab_frames(
             ok, frame = cap.read()
             if not ok or frame is None:
                 failures += 1
-                if failures > 50:
+                if failures > max_failed_reads:
                     raise CalibrationError(f"camera {index} stopped delivering frames")
                 time.sleep(0.05)
                 continue

@@ -37,6 +37,11 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     cal.add_argument("--width", type=int, default=640, help="live: frame width (default 640)")
     cal.add_argument("--height", type=int, default=480, help="live: frame height (default 480)")
     cal.add_argument("--save-frames", type=Path, help="live: keep the captured frames here")
+    cal.add_argument(
+        "--rational",
+        action="store_true",
+        help="fit the 8-coefficient rational lens model (very wide lenses)",
+    )
     cal.set_defaults(func=_calibrate)
 
     tags = sub.add_parser(
@@ -90,7 +95,13 @@ def _calibrate(args: argparse.Namespace) -> int:
                 f"hold the {args.board} board in front of camera {args.camera}; "
                 f"{args.count} shots, {args.interval:g} s apart - move it between shots"
             )
-        result = calibrate(source, pattern, args.square_mm / 1000.0, min_boards=args.min_boards)
+        result = calibrate(
+            source,
+            pattern,
+            args.square_mm / 1000.0,
+            min_boards=args.min_boards,
+            rational=args.rational,
+        )
     except CalibrationError as exc:
         print(f"calibration refused: {exc}")
         return 1
@@ -107,7 +118,17 @@ def _calibrate(args: argparse.Namespace) -> int:
         f"fx {cam.fx:.2f}  fy {cam.fy:.2f}  cx {cam.cx:.2f}  cy {cam.cy:.2f}  "
         f"({cam.width}x{cam.height})"
     )
-    print("distortion k1 k2 p1 p2 k3: " + " ".join(f"{d:.5f}" for d in cam.dist[:5]))
+    names = ["k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6"][: len(cam.dist)]
+    print(f"distortion {' '.join(names)}: " + " ".join(f"{d:.5f}" for d in cam.dist))
+    print(
+        f"image coverage: {100 * result.coverage:.0f} % of an 8x6 grid, "
+        f"{result.corners_covered} of 4 image corners"
+    )
+    if result.coverage < 0.6 or result.corners_covered < 4:
+        print(
+            "warning: the boards did not reach all of the image; the wide lens distorts most "
+            "near the edges and corners - add shots with the board there"
+        )
     if result.rms_px > 1.0:
         print("warning: RMS above 1 px - blurred or bent board, or a wrong --board size?")
     cam.save(

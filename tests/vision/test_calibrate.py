@@ -9,7 +9,16 @@ import cv2
 import numpy as np
 import pytest
 
-from vision.calibrate import CalibrationError, calibrate, find_board, images_in, parse_pattern
+from vision.calibrate import (
+    BoardView,
+    CalibrationError,
+    calibrate,
+    find_board,
+    fit_boards,
+    grab_frames,
+    images_in,
+    parse_pattern,
+)
 from vision.camera import CameraModel
 from vision.scenes import chessboard_views, wide_lens
 
@@ -40,6 +49,12 @@ def test_calibration_recovers_the_wide_lens(views: list[tuple[str, np.ndarray]])
     # Where the wide lens bends least (within 200 px of the centre) every corner is within 0.3 px.
     inner = np.linalg.norm(px - [TRUE.cx, TRUE.cy], axis=1) < 200
     assert inner.sum() > 500 and err[inner].max() < 0.3
+    assert res.coverage > 0.7
+    # The rational model (8 coefficients) fits the same boards as well.
+    views_found = [BoardView(n, c) for n, c in res.corners.items()]
+    rat = fit_boards(views_found, PATTERN, SQUARE_M, (640, 480), (), False, rational=True)
+    assert rat.camera.dist.shape == (8,) and rat.rms_px < res.rms_px + 0.01
+    assert abs(rat.camera.fx / TRUE.fx - 1) < 0.01
 
 
 def test_too_few_boards_is_refused_with_a_clear_message(
@@ -136,3 +151,59 @@ def test_tags_command(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> Non
     assert "PSLAM1:3:60" in capsys.readouterr().out
     assert main(["tags", "--ids", "1", "--size-mm", "400", "--out", str(tmp_path)]) == 2
     assert "more than fits" in capsys.readouterr().out
+
+
+class _FakeCapture:
+    """A camera that shows the given frames in turn (None = a failed read)."""
+
+    def __init__(self, frames: list[np.ndarray | None], opened: bool = True) -> None:
+        self.frames = list(frames)
+        self.opened = opened
+        self.released = False
+        self.props: dict[int, float] = {}
+
+    def isOpened(self) -> bool:  # noqa: N802 - OpenCV's name
+        return self.opened
+
+    def read(self) -> tuple[bool, np.ndarray | None]:
+        if not self.frames:
+            return False, None
+        f = self.frames.pop(0)
+        return f is not None, f
+
+    def set(self, prop: int, value: float) -> bool:
+        self.props[prop] = value
+        return True
+
+    def release(self) -> None:
+        self.released = True
+
+
+def test_live_capture_keeps_board_frames_and_releases_the_camera(
+    tmp_path: Path, views: list[tuple[str, np.ndarray]]
+) -> None:
+    blank = np.full((480, 640, 3), 100, np.uint8)
+    fake = _FakeCapture([blank, views[0][1], None, views[1][1], blank, views[2][1], views[3][1]])
+    got = list(
+        grab_frames(
+            0,
+            3,
+            PATTERN,
+            interval_s=0.0,
+            capture=lambda i: fake,
+            width=640,
+            height=480,
+            save_dir=tmp_path,
+        )
+    )
+    assert [n for n, _ in got] == ["live_001.png", "live_002.png", "live_003.png"]
+    assert np.array_equal(got[1][1], views[1][1])
+    assert sorted(p.name for p in tmp_path.iterdir()) == [n for n, _ in got]
+    assert fake.released and fake.props[cv2.CAP_PROP_FRAME_WIDTH] == 640
+    closed = _FakeCapture([], opened=False)
+    with pytest.raises(CalibrationError, match="cannot be opened"):
+        list(grab_frames(3, 2, PATTERN, capture=lambda i: closed))
+    dead = _FakeCapture([None] * 10)
+    with pytest.raises(CalibrationError, match="stopped delivering"):
+        list(grab_frames(0, 2, PATTERN, capture=lambda i: dead, max_failed_reads=3))
+    assert dead.released
