@@ -10,6 +10,7 @@ gradient-orthogonality refinement on a small window locks onto the wrong structu
    along the outward normal (bilinear, at ``step_px`` spacing, in undistorted geometry mapped
    back through the lens model) and find the outermost crossing of the mid level between the
    code's dark (finder-pattern centres) and light (quiet zone) levels: a sub-pixel edge point.
+   The levels are scaled by the quiet zone just outside each sample, for uneven lighting.
 3. Fit a line to each edge's points, robustly: first on the stretches where the outer module row
    is dark for certain (the finder patterns: 7 modules at each end of the top and left edges,
    the first 7 of the right and bottom edges; a module in from their ends), then using the
@@ -230,15 +231,27 @@ def refine_corners(
         **remap,
     ).ravel()
     dark_v = ev[:3]
-    light_v = ev[3:]
-    light_v = np.sort(light_v[light_v >= 0])
+    quiet_v = ev[3:]
+    light_v = np.sort(quiet_v[quiet_v >= 0])
     if (dark_v < 0).any() or light_v.size < 4:
         return fallback
     dark = float(sorted(dark_v.tolist())[1])
     light = float(light_v[light_v.size // 2])
     if light - dark < 20.0:
         return fallback
-    thr = 0.5 * (dark + light)
+    # The mid level per profile, for uneven light: the quiet zone just outside this sample
+    # gives the local gain, and the dark level is taken to scale with it (light * reflectance).
+    # (averaged over a module along each edge, so that pixel noise does not enter)
+    S = lay.s.size
+    h = samples_per_module
+    ok_q = (quiet_v >= 0).reshape(4, S)
+    qv = np.where(ok_q, quiet_v.reshape(4, S), 0.0)
+    cs = np.cumsum(np.pad(qv, ((0, 0), (h + 1, h))), axis=1)
+    cn = np.cumsum(np.pad(ok_q.astype(np.float64), ((0, 0), (h + 1, h))), axis=1)
+    qsum = cs[:, 2 * h + 1 :] - cs[:, :S]
+    qcnt = cn[:, 2 * h + 1 :] - cn[:, :S]
+    q = np.where(qcnt > 0, qsum / np.maximum(qcnt, 1.0), light).reshape(-1)
+    thr = (0.5 * (1.0 + dark / light) * q).astype(np.float32)[:, None]
 
     # Outermost dark sample along each profile; the crossing lies between it and the next one.
     T = prof.shape[1]
@@ -248,9 +261,8 @@ def refine_corners(
     rows = np.arange(prof.shape[0])
     j = np.clip(last, 0, T - 2)
     i0, i1 = prof[rows, j], prof[rows, j + 1]
-    frac = np.clip((thr - i0) / np.maximum(i1 - i0, 1e-6), 0.0, 1.0)
+    frac = np.clip((thr[:, 0] - i0) / np.maximum(i1 - i0, 1e-6), 0.0, 1.0)
     t_edge = t[j] + frac * step_px
-    S = lay.s.size
     ex = (base_all[:, 0] + t_edge * normal_all[:, 0]).reshape(4, S)
     ey = (base_all[:, 1] + t_edge * normal_all[:, 1]).reshape(4, S)
     ok = has.reshape(4, S)

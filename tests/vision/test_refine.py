@@ -75,3 +75,26 @@ def test_nothing_to_refine_returns_the_rough_corners() -> None:
     off_image = quad + [600, 0]
     assert not refine_corners(flat, off_image).refined
     assert not refine_corners(flat, np.full((4, 2), np.nan)).refined
+
+
+def test_uneven_light_across_the_code() -> None:
+    """Light falling from 0.5x to 1.5x across the code: corners stay within 0.3 px."""
+    rng = np.random.default_rng(6)
+    dec = make_decoder("zxing")
+    errs = []
+    for r in np.linspace(0.4, 1.2, 8):
+        sc = tag_scene(r, float(rng.uniform(-0.8, 0.8)), rng, blur_sigma=0.7, noise_sigma=3.0)
+        out = sc.render(rng)
+        truth = out.corners[sc.tags[0].tag_id]
+        gray = cv2.cvtColor(out.image, cv2.COLOR_BGR2GRAY).astype(np.float64)
+        c, side = truth.mean(axis=0), np.linalg.norm(truth[1] - truth[0])
+        ramp = 1.0 + 0.5 * np.clip((np.arange(gray.shape[1]) - c[0]) / side, -1.0, 1.0)
+        gray = np.clip(gray * ramp[None, :], 0, 255).astype(np.uint8)
+        dets = dec.decode(gray)
+        if not dets:
+            continue
+        res = refine_corners(gray, dets[0].corners)
+        assert res.refined
+        errs.append(np.linalg.norm(res.corners - truth, axis=1).mean())
+    assert len(errs) >= 6
+    assert np.median(errs) < 0.15 and np.max(errs) < 0.3
