@@ -49,27 +49,34 @@ class _Obstacles:
 
 
 def _obstacles(world: PlanningWorld) -> _Obstacles:
-    polys = world.disc_polygons() + list(world.polygons)
     n_disc = len(world.discs)
-    k_max = max((p.shape[0] for p in polys), default=3)
-    O = len(polys)
+    sides = world.disc_sides
+    extra = list(world.polygons)
+    k_max = max([sides] + [p.shape[0] for p in extra])
+    O = n_disc + len(extra)
     verts = np.zeros((O, k_max, 2))
     count = np.zeros(O, dtype=np.intp)
     center = np.zeros((O, 2))
     outer = np.zeros(O)
     inner = np.zeros(O)
-    for i, p in enumerate(polys):
+    if n_disc:
+        # The discs' regular polygons all at once (as geometry2d.regular_polygon makes them).
+        ang = 2.0 * np.pi * np.arange(sides) / sides
+        unit = np.stack([np.cos(ang), np.sin(ang)], axis=1)
+        rr = world.radii / math.cos(math.pi / sides)
+        verts[:n_disc, :sides] = world.centers[:, None, :] + rr[:, None, None] * unit[None]
+        verts[:n_disc, sides:] = verts[:n_disc, sides - 1 : sides]
+        count[:n_disc] = sides
+        center[:n_disc] = world.centers
+        inner[:n_disc] = world.radii
+        outer[:n_disc] = rr
+    for i, p in enumerate(extra, start=n_disc):
         k = p.shape[0]
         verts[i, :k] = p
         verts[i, k:] = p[-1]
         count[i] = k
-        if i < n_disc:
-            center[i] = world.discs[i].center
-            inner[i] = world.discs[i].radius
-            outer[i] = world.discs[i].radius / math.cos(math.pi / world.disc_sides)
-        else:
-            center[i] = p.mean(axis=0)
-            outer[i] = float(np.hypot(*(p - center[i]).T).max())
+        center[i] = p.mean(axis=0)
+        outer[i] = float(np.hypot(*(p - center[i]).T).max())
     is_disc = np.arange(O) < n_disc
     return _Obstacles(verts, count, center, outer, inner, is_disc)
 
