@@ -29,6 +29,7 @@ reaches the goal), ``blocked`` (no way to follow the path that keeps clear), ``t
 
 from __future__ import annotations
 
+import copy
 import logging
 import math
 from collections.abc import Callable
@@ -195,6 +196,7 @@ class PathFollower:
         self._recoveries = 0
         self._corner_turns = 0
         self._resume: tuple[float, int] | None = None
+        self._maneuver_ok_until: float | None = None
         self._guard_ok_until: float | None = None
         self._period = c.control_period
         self._t0: float | None = None
@@ -291,6 +293,14 @@ class PathFollower:
     def _desired(self, p: NDArray[np.float64]) -> DriveCommand:
         if self._mode == "begin":
             self._begin(p)
+        if self._mode == "align" and not self._maneuver_keeps_clear(p):
+            # the car has drifted from the simulated turn (model error): choose again from here
+            self._turn_onto_path(p, "the turn onto the path would now enter an obstacle")
+            if self._state != "driving":
+                return DriveCommand(0.0, self.last_steering)
+            if self._mode == "track" and not self._track_is_safe(p):
+                self._finish("failed", "blocked: no way onto the path keeps clear")
+                return DriveCommand(0.0, self.last_steering)
         if self._mode == "align":
             assert self._maneuver is not None and self._tracker is not None
             cmd = self._maneuver.step(p, self.last_speed)
@@ -318,6 +328,13 @@ class PathFollower:
                     cmd = self._maneuver.step(p, self.last_speed)
                     if cmd is not None:
                         return cmd
+        if (
+            self._mode == "final"
+            and self._state == "driving"
+            and self._maneuver is not None
+            and not self._maneuver_keeps_clear(p)
+        ):
+            self._recover(p, "the manoeuvre would now enter an obstacle")
         if self._mode == "final" and self._state == "driving" and self._maneuver is not None:
             cmd = self._maneuver.step(p, self.last_speed)
             if cmd is not None:
@@ -365,6 +382,34 @@ class PathFollower:
         self._guard_ok_until = t + 0.25 * self.config.guard_horizon if ok else None
         return ok
 
+    def _maneuver_checked(self) -> None:
+        """A manoeuvre was just chosen by simulation from here: no need to check it again yet."""
+        t = self._last_t if self._last_t is not None else 0.0
+        self._maneuver_ok_until = t + 0.25 * self.config.guard_horizon
+
+    def _maneuver_keeps_clear(self, p: NDArray[np.float64]) -> bool:
+        """Does the rest of the running manoeuvre, simulated from the pose now, keep clear?
+        (Checked every quarter of ``guard_horizon``: the car may drift from the simulation it
+        was chosen by.)"""
+        if self.clearance is None or self._maneuver is None:
+            return True
+        t = self._last_t if self._last_t is not None else 0.0
+        if self._maneuver_ok_until is not None and t < self._maneuver_ok_until:
+            return True
+        sim = copy.deepcopy(self._maneuver)
+        _, _, _, traj, _ = simulate(
+            p,
+            sim.step,
+            self.limits,
+            dt=self._prediction_dt(),
+            horizon_s=self.config.prediction_horizon,
+            last_speed=self.last_speed,
+            model=self._model,
+        )
+        ok = keeps_clear(traj, self.clearance, self.config.clearance_allowance)
+        self._maneuver_ok_until = t + 0.25 * self.config.guard_horizon if ok else None
+        return ok
+
     def _tracking_keeps_clear(
         self,
         p: NDArray[np.float64],
@@ -402,6 +447,7 @@ class PathFollower:
         choice = self._choose_turn(p)
         if choice is not None:
             self._maneuver, self._resume = choice
+            self._maneuver_checked()
             self._mode = "align"
             return
         direction = self._path_direction_ahead()
@@ -558,6 +604,7 @@ class PathFollower:
             return
         log.debug("final approach by %s (%.1f s simulated)", choice.maneuver.name, choice.time_s)
         self._maneuver = choice.maneuver
+        self._maneuver_checked()
         self._polar.reset()
         self._best_cost = math.inf
 

@@ -45,19 +45,24 @@ def free_endpoints(rng, world):
             return s, g
 
 
-def drive(world, path, start, goal_heading, dt):
+def drive(world, path, start, goal_heading, dt, rng=None):
+    """Follow ``path``; with ``rng`` the car is not the model the follower believes (wheelbase
+    10 % longer, steering reaching 90 % of the command) and it sees its pose with 1 cm / 0.6 deg
+    of noise."""
     config = FollowerConfig(control_period=dt)
     follower = PathFollower(LIMITS, config, clearance=world.point_clearance)
     follower.start(path, goal_heading)
-    model = BicycleModel(LIMITS.wheelbase)
+    model = BicycleModel(LIMITS.wheelbase if rng is None else 1.1 * LIMITS.wheelbase)
+    steer_scale = 1.0 if rng is None else 0.9
     pose = np.asarray(start, dtype=float).copy()
     trace = [pose.copy()]
     t, status = 0.0, None
     while t <= SIM_TIME:
-        status = follower.step(pose, t)
+        seen = pose if rng is None else pose + rng.normal(0.0, [0.01, 0.01, 0.01])
+        status = follower.step(seen, t)
         if status.state != "driving":
             break
-        u = (status.command.speed, status.command.steering)
+        u = (status.command.speed, status.command.steering * steer_scale)
         for _ in range(SUBSTEPS):  # the same exact arc, cut in pieces for a dense check
             pose = model.step(pose, u, dt / SUBSTEPS)[0]
             trace.append(pose.copy())
@@ -65,10 +70,14 @@ def drive(world, path, start, goal_heading, dt):
     return status, pose, np.array(trace)
 
 
-@pytest.mark.parametrize(("dt", "min_rate"), [(0.1, 0.9), (0.5, 0.8)])
-def test_planned_paths_are_followed_without_entering_an_obstacle(dt, min_rate):
-    # 0.1 s control period, and the server's 0.5 s (each command held for half a second)
+@pytest.mark.parametrize(
+    ("dt", "mismatch", "min_rate"), [(0.1, False, 0.9), (0.5, False, 0.8), (0.5, True, 0.75)]
+)
+def test_planned_paths_are_followed_without_entering_an_obstacle(dt, mismatch, min_rate):
+    # 0.1 s control period, and the server's 0.5 s (each command held for half a second);
+    # and a car unlike its model with a noisy pose (its manoeuvres re-checked as it drifts)
     rng = np.random.default_rng(42)
+    noise = np.random.default_rng(7) if mismatch else None
     cases = reached = 0
     reasons = []
     worst = math.inf
@@ -83,7 +92,7 @@ def test_planned_paths_are_followed_without_entering_an_obstacle(dt, min_rate):
             except NoPathError:
                 continue
             cases += 1
-            status, pose, trace = drive(world, path, start, goal_heading, dt)
+            status, pose, trace = drive(world, path, start, goal_heading, dt, noise)
             d = np.hypot(
                 trace[:, None, 0] - centers[None, :, 0], trace[:, None, 1] - centers[None, :, 1]
             )
@@ -96,13 +105,16 @@ def test_planned_paths_are_followed_without_entering_an_obstacle(dt, min_rate):
             assert status.command.speed == 0.0
             if status.state == "reached":
                 reached += 1
-                assert math.hypot(*(pose[:2] - g)) <= 0.05
-                assert abs(wrap_angle(pose[2] - goal_heading)) <= math.radians(10)
+                # judged on the pose it saw: with noise, the true pose is within 3 sigma more
+                extra = (0.03, 0.03) if mismatch else (0.0, 0.0)
+                assert math.hypot(*(pose[:2] - g)) <= 0.05 + extra[0]
+                assert abs(wrap_angle(pose[2] - goal_heading)) <= math.radians(10) + extra[1]
             else:
                 assert status.reason
                 reasons.append(status.reason.split(":")[0])
     print(
-        f"\nobstacle worlds, period {dt} s: reached {reached}/{cases}, failures {reasons}, "
+        f"\nobstacle worlds, period {dt} s, mismatch {mismatch}: reached {reached}/{cases}, "
+        f"failures {reasons}, "
         f"smallest clearance to a stand + car disc {worst:.3f} m"
     )
     assert cases >= 20
