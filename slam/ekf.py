@@ -5,7 +5,11 @@ The state is ``(x, y, theta, l1x, l1y, l2x, l2y, ...)``; landmarks are points kn
 
 - ``predict``: O(N) - only the robot's rows and columns of P change;
 - ``correct`` / ``update`` of one reading: O(N^2) - the gain is formed from the robot and the
-  landmark columns, then P gets one rank-2 update; no full-size Jacobian is ever built;
+  landmark columns, then P gets one rank-2 update; no full-size Jacobian is ever built. The
+  rank-2 terms of successive corrections are kept pending (``P = P0 - W W^T``, W at most
+  ``PENDING_COLUMNS`` wide; the gain of the next correction reads P's columns through them)
+  and applied together in one symmetric rank-k product when P is read or W is full - the
+  same numbers as applying each at once, at a fraction of the memory traffic;
 - ``correct_many`` / ``update_many`` of K readings: one stacked innovation and one rank-2K
   update (``update_many`` falls back to K sequential corrections on small maps, where that is
   faster);
@@ -65,6 +69,10 @@ DEFAULT_GATE_CHI2 = 13.815510557964274
 
 #: A variance in a touched block below this (after an update) is repaired by diagonal loading.
 VARIANCE_FLOOR = 1e-12
+
+#: Sequential corrections keep their rank-2 terms pending (``P = P0 - W W^T``) up to this many
+#: columns, then apply them to P in one symmetric rank-k product.
+PENDING_COLUMNS = 128
 
 
 class UnknownLandmarkError(KeyError):
@@ -179,6 +187,8 @@ class EkfSlam:
         size = 3 + 2 * max(int(initial_capacity), 1)
         self._x = np.zeros(size)
         self._P = np.zeros((size, size))
+        self._Wp = np.zeros((size, PENDING_COLUMNS))  # pending low-rank terms of P
+        self._r = 0
         self._n = 3
         self._x[:3] = p
         self._x[2] = wrap_angle(p[2])
@@ -233,10 +243,13 @@ class EkfSlam:
 
     def copy(self) -> EkfSlam:
         """An independent deep copy (same capacity, same counters)."""
+        self._flush()
         other = object.__new__(EkfSlam)
         other.gate_chi2 = self.gate_chi2
         other._x = self._x.copy()
         other._P = self._P.copy()
+        other._Wp = np.zeros_like(self._Wp)
+        other._r = 0
         other._n = self._n
         other._ids = list(self._ids)
         other._slots = dict(self._slots)
@@ -267,6 +280,7 @@ class EkfSlam:
     @property
     def pose_cov(self) -> FloatArray:
         """3x3 covariance of the pose, a copy."""
+        self._flush()
         return self._P[:3, :3].copy()
 
     @property
@@ -277,6 +291,7 @@ class EkfSlam:
     @property
     def cov(self) -> FloatArray:
         """The whole covariance (n, n), a copy."""
+        self._flush()
         return self._P[: self._n, : self._n].copy()
 
     @property
@@ -303,6 +318,7 @@ class EkfSlam:
     def landmark(self, landmark_id: int) -> tuple[FloatArray, FloatArray]:
         """``(xy (2,), cov (2, 2))`` of one landmark (copies)."""
         s = self.landmark_slot(landmark_id)
+        self._flush()
         return self._x[s : s + 2].copy(), self._P[s : s + 2, s : s + 2].copy()
 
     def landmark_means(self) -> FloatArray:
@@ -311,6 +327,7 @@ class EkfSlam:
 
     def landmark_covs(self) -> FloatArray:
         """All marginal landmark covariances (N, 2, 2) in the order added."""
+        self._flush()
         i = 3 + 2 * np.arange(len(self._ids))
         P = self._P
         out = np.empty((len(i), 2, 2))
@@ -322,6 +339,7 @@ class EkfSlam:
 
     def snapshot(self, stamp: float = 0.0) -> MapSnapshot:
         """An immutable copy of pose, landmarks and their covariances."""
+        self._flush()
         return MapSnapshot(
             stamp=stamp,
             pose=self._x[:3],
@@ -333,6 +351,7 @@ class EkfSlam:
 
     def is_psd(self, tol: float = 1e-9) -> bool:
         """Full check that P is symmetric positive semi-definite (O(N^3): for tests)."""
+        self._flush()
         P = self._P[: self._n, : self._n]
         if not np.array_equal(P, P.T) and not np.allclose(P, P.T, rtol=0, atol=tol):
             return False
@@ -373,6 +392,8 @@ class EkfSlam:
             raise
         n = self._n
         P = self._P
+        # P = P0 - W W^T with pending W: F P F^T = F P0 F^T - (F W)(F W)^T on the robot rows,
+        # so the same F is applied to P0 and to the robot rows of W.
         Prr = F_x @ P[:3, :3] @ F_x.T + F_u @ UU @ F_u.T
         if Q is not None:
             Prr += Q
@@ -381,6 +402,8 @@ class EkfSlam:
             Prm = F_x @ P[:3, 3:n]
             P[:3, 3:n] = Prm
             P[3:n, :3] = Prm.T
+        if self._r:
+            self._Wp[:3, : self._r] = F_x @ self._Wp[:3, : self._r]
         self._x[:3] = new
         self._stats.predictions += 1
 
@@ -393,9 +416,11 @@ class EkfSlam:
         n = self._n
         x = np.zeros(new_size)
         x[:n] = self._x[:n]
+        self._flush()
         P = np.zeros((new_size, new_size))
         P[:n, :n] = self._P[:n, :n]
         self._x, self._P = x, P
+        self._Wp = np.zeros((new_size, PENDING_COLUMNS))
         log.debug("state buffers grown to %d landmarks", (new_size - 3) // 2)
 
     def _check_reading(
@@ -427,6 +452,7 @@ class EkfSlam:
         zz, RR, off = self._check_reading(z, R, sensor_offset)
         n = self._n
         lm, G_p, G_z = inverse_observe(self._x[:3], zz, off)
+        self._flush()
         self._reserve(n + 2)
         P = self._P
         Plx = G_p @ P[:3, :n]  # (2, n)
@@ -465,8 +491,12 @@ class EkfSlam:
             raise
         y = zz - z_hat
         y[1] = wrap_angle(y[1])
+        r = self._r
         PHt = P[:, :3] @ H_r.T
-        PHt += P[:, s : s + 2] @ H_l.T  # (n, 2) = P H^T
+        PHt += P[:, s : s + 2] @ H_l.T  # (n, 2) = P H^T, P = P0 - W W^T with W pending:
+        if r:
+            Wp = self._Wp[:n, :r]
+            PHt -= Wp @ (Wp[:3].T @ H_r.T + Wp[s : s + 2].T @ H_l.T)
         S = H_r @ PHt[:3] + H_l @ PHt[s : s + 2] + RR
         # 2x2 Cholesky in closed form: S = L L^T
         a = S[0, 0]
@@ -491,8 +521,13 @@ class EkfSlam:
         W[:, 1] = (PHt[:, 1] - l21 * W[:, 0]) / l22
         x[:n] += W @ np.array([nu0, nu1])
         x[2] = wrap_angle(x[2])
-        P -= W @ W.T
-        self._guard((0, 1, 2, s, s + 1))
+        # P -= W W^T, kept pending and applied with others in one rank-k product
+        if r + 2 > self._Wp.shape[1]:
+            self._flush()
+            r = 0
+        self._Wp[:n, r : r + 2] = W
+        self._r = r + 2
+        self._guard_pending((0, 1, 2, s, s + 1))
         self._stats.accepted += 1
         return Correction(True, d2, y, lid)
 
@@ -558,6 +593,7 @@ class EkfSlam:
             return []
         slots = np.array([self.landmark_slot(i) for i in ids])
         Z, RR, off = self._check_batch(k, zs, Rs, sensor_offsets)
+        self._flush()
         n = self._n
         x = self._x
         P = self._P[:n, :n]
@@ -667,7 +703,34 @@ class EkfSlam:
                 result[i] = self.correct(ids[i], Z[i], RR[i], off[i])
         return [c for c in result if c is not None]
 
-    # ------------------------------------------------------------------ guard
+    # ------------------------------------------------------------------ pending updates, guard
+    def _flush(self) -> None:
+        """Apply the pending rank-2 terms of sequential corrections: ``P -= W W^T``."""
+        r = self._r
+        if r:
+            n = self._n
+            Wp = self._Wp[:n, :r]
+            self._P[:n, :n] -= Wp @ Wp.T  # numpy forms W W^T with syrk: bit-symmetric
+            self._r = 0
+
+    def _guard_pending(self, touched: tuple[int, ...]) -> None:
+        """The guard of :meth:`_guard` on ``P0 - W W^T`` without applying W (cheap)."""
+        r = self._r
+        P = self._P
+        idx = np.asarray(touched)
+        Wt = self._Wp[idx, :r]
+        d = P[idx, idx] - np.einsum("ij,ij->i", Wt, Wt)
+        Wr = self._Wp[:3, :r]
+        C = P[:3, :3] - Wr @ Wr.T
+        a, b, c = C[0, 0], C[0, 1], C[0, 2]
+        e, f, g = C[1, 1], C[1, 2], C[2, 2]
+        m2 = a * e - b * b
+        m3 = a * (e * g - f * f) - b * (b * g - f * c) + c * (b * f - e * c)
+        if np.all(d >= VARIANCE_FLOOR) and a > 0.0 and m2 > 0.0 and m3 > 0.0:
+            return
+        self._flush()
+        self._guard(touched)
+
     def _guard(self, touched: tuple[int, ...]) -> None:
         """Diagonal loading where an update left a touched variance non-positive."""
         P = self._P

@@ -357,3 +357,28 @@ def test_pose_noise_is_added_to_the_pose_block_only() -> None:
     b.predict(UnicycleModel(), (0.2, 0.1), U, 0.5, pose_noise=Q)
     np.testing.assert_allclose(b.pose_cov - a.pose_cov, Q, atol=1e-15)
     np.testing.assert_array_equal(b.cov[3:, :], a.cov[3:, :])
+
+
+def test_pending_sequential_updates_match_dense_over_many_steps() -> None:
+    # many corrections and predictions with no read in between: the corrections' rank-2 terms
+    # stay pending (and are flushed when the pending block is full) - the result must still be
+    # the textbook filter's
+    sparse, dense, lms, rng = _pair(n_lm=40, seed=5)
+    model = BicycleModel(0.14)
+    true_pose = sparse.pose
+    for step in range(6):
+        sparse.predict(model, (0.3, 0.2), U, 0.5)
+        dense.predict(model, (0.3, 0.2), U, 0.5)
+        true_pose, _, _ = model.step(true_pose, (0.3, 0.2), 0.5)
+        for i in rng.choice(len(lms), 25, replace=False):  # 50 columns a step: flushes too
+            z = _reading(rng, true_pose, lms[i])
+            c = sparse.correct(100 + i, z, R, OFFSET)
+            d2 = dense.correct(100 + i, z, R, OFFSET)
+            assert c.mahalanobis2 == pytest.approx(d2, rel=1e-8)
+        assert sparse._r > 0  # the pending path is what is being tested
+        if step == 2:
+            sparse.add_landmark(7, (1.0, 0.2), R, OFFSET)
+            dense.add_landmark(7, (1.0, 0.2), R, OFFSET)
+    _assert_same(sparse, dense)
+    assert np.array_equal(sparse.cov, sparse.cov.T)
+    assert sparse.stats.accepted == 150
