@@ -1,15 +1,18 @@
-"""Manoeuvres for goals the polar law cannot reach with an Ackermann car.
+"""Manoeuvres for goals the polar law cannot reach with an Ackermann car, and the phases they
+are made of.
 
 A car cannot turn on the spot or slide sideways. When the goal needs that - a pure rotation, a
 goal abeam and close, a goal heading far from the line of approach - a driver parks: turns the car
 round with a few full-lock arcs, forward and back (:class:`KPointTurn`), then backs away along the
-goal's axis (:class:`StraightMove`) and drives in again with the polar law from a pose it can
-handle. :func:`predict_polar` simulates the polar law with the shared bicycle model
-(``slam.motion.BicycleModel``) to tell beforehand whether it would reach a goal, so the follower
-only manoeuvres when it has to.
+goal's axis (:class:`StraightMove`) and drives in again with the polar law (:class:`PolarApproach`)
+from a pose it can handle. :class:`PathTracker` follows a polyline (:class:`Polyline`).
 
-Every manoeuvre is a small stateful object with ``step(pose, last_speed) -> DriveCommand | None``
-returning the *desired* command (the follower ramps the speed) or ``None`` when it is done.
+Every phase is a small stateful object with ``step(pose, last_speed) -> DriveCommand | None``
+returning the *desired* command (the caller ramps the speed) or ``None`` when it is done; a
+:class:`Maneuver` runs phases in turn. :func:`simulate` runs any of them on the shared bicycle
+model (``slam.motion.BicycleModel``) with the speed ramp, and :func:`choose_maneuver` simulates
+the candidates (:func:`candidate_maneuvers`) and picks the quickest that reaches the goal and keeps
+clear of obstacles (:func:`keeps_clear`), so the follower only manoeuvres when it has to.
 """
 
 from __future__ import annotations

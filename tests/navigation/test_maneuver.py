@@ -171,3 +171,36 @@ def test_choice_respects_free_space_and_says_why_when_nothing_fits():
     assert choice.maneuver is not None
     _, _, traj, _ = run(choice.maneuver.step, start)
     assert np.all(traj[:, 0] > -0.25)
+
+
+@pytest.mark.parametrize("period", [0.1, 0.5])
+def test_k_point_turn_lands_within_tolerance_at_the_control_period(period):
+    # with a 0.5 s period a full-lock arc at 0.15 m/s turns 21 deg a step: the turn slows down
+    # so that it neither overshoots its arcs nor the target
+    start = np.array([0.0, 0.0, 0.0])
+    k = KPointTurn(2.5, LIMITS, speed=0.15, tolerance=math.radians(6), period=period)
+    final, finished, traj, cmds = run(k.step, start, dt=period)
+    assert finished
+    assert abs(wrap_angle(final[2] - 2.5)) <= math.radians(6)
+    assert np.max(np.hypot(*(traj[:, :2] - start[:2]).T)) < 2.0 * R_MIN
+
+
+def test_path_tracker_drives_to_the_end_of_a_polyline_and_stops_there():
+    from navigation.maneuver import PathTracker, Polyline
+
+    line = Polyline([[0.0, 0.0], [1.0, 0.0], [1.5, 0.6]])
+    tracker = PathTracker(
+        line,
+        PolarController(limits=LIMITS),
+        lookahead=0.15,
+        cruise_speed=0.25,
+        end_tolerance=0.03,
+    )
+    start = np.array([0.0, -0.05, 0.1])
+    final, finished, traj, cmds = run(tracker.step, start)
+    assert finished
+    assert math.hypot(final[0] - 1.5, final[1] - 0.6) <= 0.05
+    assert all(c.speed > 0.0 for c in cmds)  # forward all the way
+    # the car kept near the polyline
+    assert line.project(final, 0.0, 0)[0] == pytest.approx(line.length, abs=0.05)
+    assert line.end_direction() == pytest.approx(math.atan2(0.6, 0.5))
