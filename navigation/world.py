@@ -308,3 +308,19 @@ def world_from_map(
         polygons=grown,
         disc_sides=config.polygon_sides,
     )
+
+
+def world_from_snapshot(
+    snapshot: object,
+    config: ObstacleConfig,
+    bounds: ArrayLike,
+    polygons: Sequence[ArrayLike] = (),
+) -> PlanningWorld:
+    """``world_from_map`` on a ``slam.snapshot.MapSnapshot`` (its landmark means and covs)."""
+    return world_from_map(
+        snapshot.landmark_means,  # type: ignore[attr-defined]
+        snapshot.landmark_covs,  # type: ignore[attr-defined]
+        config,
+        bounds,
+        polygons,
+    )

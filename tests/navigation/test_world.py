@@ -22,6 +22,7 @@ from navigation.world import (
     major_semi_axes,
     path_is_clear,
     world_from_map,
+    world_from_snapshot,
 )
 from slam.geometry import rot2
 
@@ -183,3 +184,18 @@ def test_segments_cross_ignores_touching() -> None:
     assert not segments_cross(a, b, np.array([1.0, 0.0]), np.array([2.0, 1.0]))  # shared end
     assert not segments_cross(a, b, np.array([0.5, 0.0]), np.array([0.5, 1.0]))  # T touch
     assert not segments_cross(a, b, np.array([0.2, 0.0]), np.array([0.8, 0.0]))  # collinear
+
+
+def test_world_from_snapshot_and_empty_map() -> None:
+    from slam.snapshot import MapSnapshot
+
+    means = np.array([[1.0, 2.0], [3.0, 1.0]])
+    covs = np.stack([np.diag([0.01, 0.0004]), np.eye(2) * 1e-4])
+    snap = MapSnapshot(0.0, np.zeros(3), np.eye(3), (7, 9), means, covs)
+    cfg = ObstacleConfig()
+    a = world_from_snapshot(snap, cfg, (0, 0, 4, 3))
+    b = world_from_map(means, covs, cfg, (0, 0, 4, 3))
+    assert np.array_equal(a.centers, b.centers) and np.array_equal(a.radii, b.radii)
+    assert a.radii[0] == pytest.approx(0.29 + 2.0 * 0.1)
+    empty = world_from_map(np.zeros((0, 2)), np.zeros((0, 2, 2)), cfg, (0, 0, 3, 3))
+    assert empty.discs == () and empty.polygon_margin == 0.0
