@@ -2,11 +2,13 @@
 
 For N = 10, 50, 100, 200, 500, 1000 landmarks and N/5 readings a step (one thread), it prints
 the median ms per step of ``EkfSlam`` (``--mode batched``: all readings of a step in one stacked
-update, ``update_many``; ``--mode sequential``: one ``correct`` per reading) and, up to N = 200,
+update, ``correct_many``; ``--mode sequential``: one ``correct`` per reading) and, up to N = 200,
 of the dense textbook filter (``slam.dense``: full-size Jacobians, full matrix products) doing
 the same update on the same inputs, with the ratio and the largest difference between the two
-estimates. It fits the growth exponent of ms per step against N (log-log least squares over
-N >= 100, where the O(.) terms dominate Python overhead). With ``--json`` it prints one object:
+estimates. A timed step ends with a read of the pose covariance (as the server reads the map
+each step), so corrections still pending in ``EkfSlam`` are applied inside the timed step. It
+fits the growth exponent of ms per step against N (log-log least squares over N >= 100, where
+the O(.) terms dominate Python overhead). With ``--json`` it prints one object:
 ``{"rows": [{"n", "observations", "ms_per_step", "dense_ms_per_step"}, ...], "exponent"}``.
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/ekf_scaling.py [--json] [--mode ...]
@@ -93,6 +95,7 @@ def time_sparse(first: list[tuple], plan: list[tuple], mode: str) -> tuple[float
         else:
             for i, zi in zip(ids, z, strict=True):
                 ekf.correct(int(i), zi, R)
+        _ = ekf.pose_cov  # a read, as the server does each step: applies pending updates to P
         times.append(time.perf_counter() - t0)
     return float(np.median(times[1:] if len(times) > 2 else times)), ekf
 
