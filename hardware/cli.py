@@ -509,15 +509,14 @@ def _lock_deg(cfg: CarConfig, left: bool) -> float:
 def _drive_straight(
     hw: PiCarHardware, units: float, seconds: float, sleep: Callable[[float], None]
 ) -> None:
-    def run() -> None:
-        try:
-            hw.steering.centre()
-            hw.motors.set(units)
-            sleep(seconds)
-        finally:
-            hw.motors.stop()
-
-    hw.guard.run(run)
+    """One timed run. Each write goes through the guard on its own: a retried write must not
+    drive the whole run again (the measured distance would be wrong, the car twice as far)."""
+    try:
+        hw.guard.run(hw.steering.centre)
+        hw.guard.run(lambda: hw.motors.set(units))
+        sleep(seconds)
+    finally:
+        hw.guard.run(hw.motors.stop)
 
 
 def _drive_circle(hw: PiCarHardware, servo_deg: float, cfg: CarConfig, ask: Ask) -> None:

@@ -7,7 +7,7 @@ import math
 import pytest
 
 from hardware import pca9685 as reg
-from hardware.cli import run_calibration, run_hw_check
+from hardware.cli import _drive_straight, run_calibration, run_hw_check
 from hardware.config import CarConfig, load_config
 from hardware.fakes import FakeCaptureSource, FakeClock, FakePCA9685Bus
 from hardware.picar import open_hardware
@@ -249,3 +249,23 @@ def test_battery_dying_during_the_check_is_reported_and_stops(bus, pins, clock) 
     fail = [line for line in lines if line.startswith("FAIL")]
     assert len(fail) == 1 and "I2C error 121" in fail[0] and "flat battery" in fail[0]
     assert not any("motor" in line for line in lines)  # it stopped at the failure
+
+
+def test_an_i2c_glitch_at_the_end_of_a_straight_run_does_not_drive_it_again(clock) -> None:
+    bus = FakePCA9685Bus(clock=clock)
+    hw = open_hardware(CarConfig(), bus=bus, pins=FakePins([17, 27]), sleep=clock.sleep)
+    runs = []
+
+    def sleep(dt: float) -> None:
+        clock.sleep(dt)
+        if dt == 2.0:  # the timed run
+            runs.append(dt)
+            if len(runs) == 1:
+                bus.fail_next(1)  # the stop that ends it hits one Errno 121 (then retried)
+
+    try:
+        _drive_straight(hw, 40.0, 2.0, sleep)
+        assert bus.duty(4) == bus.duty(5) == 0.0
+    finally:
+        hw.close()
+    assert runs == [2.0]  # the retry repeated the stop, not the whole timed run
