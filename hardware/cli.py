@@ -203,8 +203,8 @@ def run_hw_check(
     say(f"ok    GPIO: direction lines BCM {m.left_pin} and {m.right_pin} on {chip}")
     failures = 0
     try:
-        prescale = bus.read_byte_data(address, PRE_SCALE)
-        mode1 = bus.read_byte_data(address, MODE1)
+        prescale = hw.guard.run(lambda: bus.read_byte_data(address, PRE_SCALE))
+        mode1 = hw.guard.run(lambda: bus.read_byte_data(address, MODE1))
         if prescale != hw.pwm.prescale:
             say(
                 f"FAIL  PCA9685 holds prescale {prescale}, not {hw.pwm.prescale}: the chip did "

@@ -269,3 +269,24 @@ def test_an_i2c_glitch_at_the_end_of_a_straight_run_does_not_drive_it_again(cloc
     finally:
         hw.close()
     assert runs == [2.0]  # the retry repeated the stop, not the whole timed run
+
+
+def test_battery_dying_right_after_init_is_reported_not_raised(bus, clock) -> None:
+    class DyingAfterInit(FakePins):
+        def set(self, line: int, value: bool) -> None:
+            super().set(line, value)
+            if len(self.history) == 2:  # open_hardware's last step: the direction lines
+                bus.power_off()
+
+    lines: list[str] = []
+    code = run_hw_check(
+        CarConfig(),
+        bus=bus,
+        pins=DyingAfterInit([17, 27]),
+        say=lines.append,
+        sleep=clock.sleep,
+        move=False,
+    )
+    assert code == 1
+    fail = [line for line in lines if line.startswith("FAIL")]
+    assert len(fail) == 1 and "I2C error 121" in fail[0] and "flat battery" in fail[0]
