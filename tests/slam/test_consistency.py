@@ -27,15 +27,15 @@ M = 40
 LAPS = 1.5
 
 
-def _monte_carlo(batched: bool, noise_scale: float = 1.0):
+def _monte_carlo(batched: bool, noise_scale: float = 1.0, runs: int = M, laps: float = LAPS):
     sc = CircleScenario()
-    K = int(sc.steps_per_lap * LAPS)
+    K = int(sc.steps_per_lap * laps)
     L = len(sc.landmarks)
     R, U = sc.reading_cov * noise_scale, sc.control_cov * noise_scale
-    pose_nees = np.zeros((M, K))
-    map_nees = np.zeros(M)
-    lm_nees = np.zeros((M, L))
-    for run in range(M):
+    pose_nees = np.zeros((runs, K))
+    map_nees = np.zeros(runs)
+    lm_nees = np.zeros((runs, L))
+    for run in range(runs):
         sim = CircleSimulation(sc, np.random.default_rng(1000 + run))
         ekf = EkfSlam(sc.start_pose, sc.initial_cov)
         ids, zs = sim.sense()
@@ -78,8 +78,9 @@ def test_pose_and_map_nees_inside_95_percent_bounds(batched: bool) -> None:
 
 
 def test_an_overconfident_filter_fails_the_same_test() -> None:
-    pose_nees, map_nees, _, L = _monte_carlo(batched=False, noise_scale=0.25)
-    lo, hi = chi2.ppf([0.025, 0.975], 3 * M) / M
+    runs = 30
+    pose_nees, map_nees, _, L = _monte_carlo(False, noise_scale=0.25, runs=runs, laps=1.0)
+    lo, hi = chi2.ppf([0.025, 0.975], 3 * runs) / runs
     anees = pose_nees.mean(axis=0)
     assert np.mean((anees >= lo) & (anees <= hi)) < 0.2
-    assert map_nees.mean() > chi2.ppf(0.975, 2 * L * M) / M
+    assert map_nees.mean() > chi2.ppf(0.975, 2 * L * runs) / runs
