@@ -289,19 +289,16 @@ def _pulse_motors(hw: PiCarHardware, say: Say, sleep: Callable[[float], None], d
         ("left", hw.motors.left, m.left_channel, m.left_pin, "left_forward_high"),
         ("right", hw.motors.right, m.right_channel, m.right_pin, "right_forward_high"),
     ):
-
-        def pulse(motor=motor) -> None:
-            try:
-                motor.set(units)
-                sleep(dwell)
-                motor.stop()
-                sleep(dwell / 2)
-                motor.set(-units)
-                sleep(dwell)
-            finally:
-                motor.stop()
-
-        hw.guard.run(pulse)
+        # each write guarded on its own: a retried write must not run the pulse again
+        try:
+            hw.guard.run(lambda motor=motor: motor.set(units))
+            sleep(dwell)
+            hw.guard.run(motor.stop)
+            sleep(dwell / 2)
+            hw.guard.run(lambda motor=motor: motor.set(-units))
+            sleep(dwell)
+        finally:
+            hw.guard.run(motor.stop)
         say(
             f"ok    {name} motor (channel {channel}, BCM {pin}): forward, then backward at "
             f"{units:.0f} units - if it turned backward first, flip motors.{key}"
