@@ -293,18 +293,18 @@ def test_battery_dying_right_after_init_is_reported_not_raised(bus, clock) -> No
 
 
 def test_an_i2c_glitch_mid_pulse_does_not_run_the_motor_pulse_again(bus, pins, clock) -> None:
-    sleeps = []
+    glitches = []
 
     def sleep(dt: float) -> None:
         clock.sleep(dt)
-        sleeps.append(dt)
-        if len(sleeps) == 13:  # 12 during the servo wiggles; then the left motor's first dwell
-            bus.fail_next(1)  # the left motor's stop hits one Errno 121 (then retried)
+        if bus.duty(4) > 0 and not glitches:  # the left motor's first pulse is running
+            glitches.append(dt)
+            bus.fail_next(1)  # the stop that ends it hits one Errno 121 (then retried)
 
     code = run_hw_check(
         CarConfig(), bus=bus, pins=pins, say=lambda s: None, sleep=sleep, confirm=lambda q: True
     )
-    assert code == 0
+    assert code == 0 and glitches
     pulse = round(40 * 4095 / 100)
     assert written_ticks(bus, 4).count(pulse) == 2  # forward, backward: no second pulse
     assert bus.duty(4) == bus.duty(5) == 0.0
