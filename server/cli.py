@@ -10,8 +10,14 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import sys
 from collections.abc import Sequence
+
+# One BLAS thread: the filter's small products gain nothing from threads, and on a busy
+# Raspberry Pi (or a shared machine) threaded OpenBLAS made one solve 40x slower. Set before
+# any subcommand imports numpy; an explicit setting in the environment wins.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 COMMAND_MODULES = ("slam.cli", "vision.cli", "hardware.cli", "navigation.cli", "server.commands")
 

@@ -20,6 +20,8 @@ def wrap_angle(angle: ArrayLike) -> FloatArray | float:
 
     ``wrap_angle(pi)`` is ``pi`` and ``wrap_angle(-pi)`` is ``pi`` too.
     """
+    if isinstance(angle, float | int):  # the common scalar case, without numpy's overhead
+        return math.pi - (math.pi - float(angle)) % (2.0 * math.pi)
     a = np.asarray(angle, dtype=float)
     w = np.pi - np.mod(np.pi - a, 2.0 * np.pi)
     if w.ndim == 0:
