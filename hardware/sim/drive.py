@@ -25,7 +25,12 @@ log = logging.getLogger(__name__)
 
 
 class SimDrive:
-    """Implements :class:`hardware.interfaces.Drive` for the simulated car."""
+    """Implements :class:`hardware.interfaces.Drive` for the simulated car.
+
+    Every call holds the physics lock (as :class:`hardware.picar.PiCarDrive` holds its own), so
+    a ``stop`` from the API thread cannot land inside an ``apply`` of the loop's worker: one of
+    the two wins whole, and ``state`` always matches the command the physics has.
+    """
 
     def __init__(self, physics: SimPhysics) -> None:
         self.physics = physics
@@ -37,6 +42,10 @@ class SimDrive:
 
     # ------------------------------------------------------------------ Drive
     def apply(self, speed: float, steering: float) -> DriveState:
+        with self.physics.lock:  # the loop applies from its worker, the API stops from another
+            return self._apply(speed, steering)
+
+    def _apply(self, speed: float, steering: float) -> DriveState:
         ph = self.physics
         ph.advance()
         now = ph.clock.now()
@@ -66,27 +75,30 @@ class SimDrive:
     def stop(self) -> None:
         try:
             ph = self.physics
-            ph.advance()
-            ph.set_command(0.0, 0.0)
-            self._state = DriveState(0.0, 0.0, ph.clock.now(), ph.fault)
+            with ph.lock:
+                ph.advance()
+                ph.set_command(0.0, 0.0)
+                self._state = DriveState(0.0, 0.0, ph.clock.now(), ph.fault)
         except Exception:  # never raises
             log.exception("simulated drive: stop failed")
 
     @property
     def state(self) -> DriveState:
         ph = self.physics
-        ph.advance()
-        if ph.fault != self._state.fault:
-            if ph.fault is not None:
-                self._state = DriveState(0.0, 0.0, ph.clock.now(), ph.fault)
-            else:
-                s = self._state
-                self._state = DriveState(s.speed, s.steering, s.stamp, None)
-        return self._state
+        with ph.lock:
+            ph.advance()
+            if ph.fault != self._state.fault:
+                if ph.fault is not None:
+                    self._state = DriveState(0.0, 0.0, ph.clock.now(), ph.fault)
+                else:
+                    s = self._state
+                    self._state = DriveState(s.speed, s.steering, s.stamp, None)
+            return self._state
 
     def close(self) -> None:
-        self.stop()
-        self._closed = True
+        with self.physics.lock:
+            self.stop()
+            self._closed = True
 
     # ------------------------------------------------------------------ fault injection
     def inject_fault(
@@ -98,17 +110,19 @@ class SimDrive:
     ) -> None:
         """Make the drive fail at clock time ``at`` (default: now)."""
         ph = self.physics
-        ph.advance()
-        self._persistent = persistent
-        when = ph.clock.now() if at is None else float(at)
-        if when <= ph.time:
-            ph.fail(message)
-        else:
-            ph.schedule_fault(message, when)
+        with ph.lock:
+            ph.advance()
+            self._persistent = persistent
+            when = ph.clock.now() if at is None else float(at)
+            if when <= ph.time:
+                ph.fail(message)
+            else:
+                ph.schedule_fault(message, when)
 
     def clear_fault(self) -> None:
         """Clear an injected fault or a collision (the car stays where it stopped)."""
-        self.physics.clear_fault()
-        self._persistent = True
-        s = self._state
-        self._state = DriveState(s.speed, s.steering, s.stamp, None)
+        with self.physics.lock:
+            self.physics.clear_fault()
+            self._persistent = True
+            s = self._state
+            self._state = DriveState(s.speed, s.steering, s.stamp, None)
