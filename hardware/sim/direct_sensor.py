@@ -37,7 +37,7 @@ from numpy.typing import ArrayLike, NDArray
 from hardware.interfaces import Car
 from hardware.sim.car import SimTruth
 from hardware.sim.world import World
-from slam.geometry import wrap_angle
+from slam.geometry import to_world, wrap_angle
 from slam.observe import observe
 from vision.camera import CameraModel
 from vision.mounting import CameraMounting
@@ -137,9 +137,9 @@ class DirectSensor:
         """``(id, z_true)`` of the landmarks seen from ``pose`` (no noise), in world order."""
         cfg = self.config
         p = np.asarray(pose, dtype=float)
-        off = self.sensor_offset(pan, tilt)
-        c, s = math.cos(p[2]), math.sin(p[2])
-        sensor = np.array([p[0] + c * off[0] - s * off[1], p[1] + s * off[0] + c * off[1]])
+        _, t_cam = self.mounting.transform(pan, tilt)
+        off = (float(t_cam[0]), float(t_cam[1]))
+        sensor = to_world(p, off)
         out = []
         for lm in self.world.landmarks:
             xy = lm.xy
@@ -153,7 +153,6 @@ class DirectSensor:
             if abs(wrap_angle(z[1] - pan)) > self.half_fov - half_w:
                 continue
             if cfg.check_vertical:
-                _, t_cam = self.mounting.transform(pan, tilt)
                 top = math.atan2(lm.height + 0.5 * lm.size_m - t_cam[2], r) - tilt
                 bottom = math.atan2(lm.height - 0.5 * lm.size_m - t_cam[2], r) - tilt
                 if top > self.half_vfov or bottom < -self.half_vfov:
