@@ -155,12 +155,11 @@ class SimCamera:
         stamp = self.stamp_of(k)
         pose = self.physics.pose_at(stamp)
         pan, tilt = self.mount.at(stamp)
-        R_bo, t_bo = self.config.mounting.transform(pan, tilt)
-        R, t = camera_pose_in_map(pose, R_bo, t_bo)
         if not self.config.render_frames:
             info = SimFrameInfo(k, stamp, pose, pan, tilt, self._blank())
             self._cache[k] = info
             return info
+        R, t = camera_pose_in_map(pose, *self.config.mounting.transform(pan, tilt))
         rng = np.random.default_rng([self._seed, k])
         render = render_frame(
             self.model,
