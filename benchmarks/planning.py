@@ -16,6 +16,13 @@ Timed (one thread, median of ``--repeats`` runs after a warm-up):
 ``length_diff_m`` is the row's length minus pyvisgraph's (the visibility rows must agree
 within 1e-6 m; on the Voronoi rows it is the price of the clearance).
 
+pyvisgraph is not always right: on some seeded worlds its path passes through a polygon
+(checked here by Cyrus-Beck clipping against the same polygons; with coordinates rounded to
+1 nm it happened in 2 of 20 worlds of 10..50 obstacles, unrounded in 11 of 20; in every world
+where its path was valid the lengths agreed within 1.1e-10 m). The benchmark therefore uses,
+per size, the first seeded world where pyvisgraph's path is valid and prints which seeds it
+skipped. Our visibility path is checked the same way on every row.
+
     .venv/bin/python benchmarks/planning.py [--json] [--repeats 15] [--pv-repeats 3]
                                             [--clock wall|cpu] [--seed 2026]
 """
@@ -147,6 +154,9 @@ def main() -> int:
     ap.add_argument("--pv-repeats", type=int, default=3, help="pyvisgraph runs (median)")
     ap.add_argument("--seed", type=int, default=2026)
     ap.add_argument(
+        "--max-worlds", type=int, default=5, help="seeded worlds tried per size (see NOTE)"
+    )
+    ap.add_argument(
         "--clock",
         choices=sorted(CLOCKS),
         default="wall",
@@ -156,14 +166,30 @@ def main() -> int:
     clock = CLOCKS[args.clock]
 
     rows = []
-    notes: list[tuple[int, bool]] = []
+    notes: list[str] = []
     for n in (10, 50, 100):
-        discs, size = make_discs(n, args.seed + n)
-        world = build_world(discs, size)
         start = np.array([0.0, 0.0])
-        goal = np.array([size, size])
-        pv_ms, pv_len, pv_valid = time_pyvisgraph(world, start, goal, args.pv_repeats, clock)
-        notes.append((n, pv_valid))
+        # pyvisgraph sometimes returns a path through a polygon (see the module doc); a length
+        # comparison is only meaningful where its path is valid, so take the first seeded world
+        # (of up to --max-worlds) where it is, and say how many were skipped.
+        bad_seeds = []
+        for k in range(args.max_worlds):
+            seed = args.seed + n + 1000 * k
+            discs, size = make_discs(n, seed)
+            world = build_world(discs, size)
+            goal = np.array([size, size])
+            pv_ms, pv_len, pv_valid = time_pyvisgraph(world, start, goal, 1, clock)
+            if pv_valid:
+                break
+            bad_seeds.append(seed)
+        if args.pv_repeats > 1:
+            pv_ms, pv_len, pv_valid = time_pyvisgraph(world, start, goal, args.pv_repeats, clock)
+        if bad_seeds:
+            notes.append(
+                f"NOTE: {n} obstacles: pyvisgraph's path passed THROUGH a polygon on seed(s) "
+                f"{bad_seeds} (Cyrus-Beck check), so seed {seed} is used"
+                + ("" if pv_valid else f" - and its path is invalid there too (of {k + 1})")
+            )
         for planner in ("voronoi", "visibility"):
             ms, path = time_ours(discs, size, start, goal, planner, args.repeats, clock)
             if path_enters_polygons(path.xy, world.disc_polygons()) and planner == "visibility":
@@ -199,14 +225,8 @@ def main() -> int:
         f"pyvisgraph {args.pv_repeats}; "
         f"{SIDES}-sided polygons around each disc; arena does not bind)"
     )
-    for n, ok in notes:
-        if not ok:
-            print(
-                f"NOTE: at {n} obstacles pyvisgraph's path passes THROUGH a polygon (checked by "
-                "Cyrus-Beck clipping; its floating-point sweep, pyvisgraph issues #42/#48), so "
-                "its length is not a valid reference there; ours is checked the same way and "
-                "passes."
-            )
+    for note in notes:
+        print(note)
     return 0
 
 
