@@ -5,27 +5,33 @@ const $ = (id) => document.getElementById(id);
 const params = new URLSearchParams(location.search);
 if (params.get("token")) {
   localStorage.setItem("picar-token", params.get("token"));
-  history.replaceState(null, "", location.pathname);
+  history.replaceState(null, "", location.pathname);  // keep the token out of the address bar
 }
 $("token").value = localStorage.getItem("picar-token") || "";
-$("token").addEventListener("change", () => localStorage.setItem("picar-token", $("token").value.trim()));
 
 let config = null;
 let route = [];
-const history_ = [];
+let lastStatus = null;
+
+function token() { return $("token").value.trim(); }
 
 function authHeaders() {
-  const t = $("token").value.trim();
+  const t = token();
   return t ? { Authorization: "Bearer " + t } : {};
+}
+
+function withToken(path) {
+  const t = token();
+  return config && config.auth_read && t ? path + "?token=" + encodeURIComponent(t) : path;
 }
 
 function notice(text, bad = false) {
   const n = $("notice");
   n.textContent = text;
-  n.style.background = bad ? "#fde7e7" : "#e8f0fe";
+  n.className = "notice" + (bad ? " bad" : "");
   n.hidden = false;
   clearTimeout(notice.timer);
-  notice.timer = setTimeout(() => { n.hidden = true; }, 6000);
+  notice.timer = setTimeout(() => { n.hidden = true; }, bad ? 10000 : 5000);
 }
 
 async function api(method, path, body) {
@@ -38,7 +44,8 @@ async function api(method, path, body) {
   let data = null;
   try { data = await res.json(); } catch (e) { data = null; }
   if (!res.ok) {
-    const msg = data && data.detail ? data.detail : res.status + " " + res.statusText;
+    let msg = data && data.detail ? data.detail : res.status + " " + res.statusText;
+    if (res.status === 401) msg = "Needs the API token: type it in the Access box (it is printed at start-up).";
     throw new Error(msg);
   }
   return data;
@@ -48,6 +55,7 @@ async function act(method, path, body, ok) {
   try {
     const data = await api(method, path, body);
     notice(ok ? ok(data) : (data && data.message) || "done");
+    poll();
     return data;
   } catch (e) {
     notice(e.message, true);
@@ -55,14 +63,27 @@ async function act(method, path, body, ok) {
   }
 }
 
-const fmt = (v, d = 2) => (v === null || v === undefined ? "–" : Number(v).toFixed(d));
+const fmt = (v, d = 2) => (v === null || v === undefined || Number.isNaN(v) ? "–" : Number(v).toFixed(d));
+const deg = (r) => (r * 180) / Math.PI;
 
 function goalFromForm() {
-  const x = parseFloat($("goal-x").value), y = parseFloat($("goal-y").value);
-  const h = $("goal-h").value === "" ? null : (parseFloat($("goal-h").value) * Math.PI) / 180;
+  const x = $("goal-x").valueAsNumber, y = $("goal-y").valueAsNumber;
+  const h = $("goal-h").value === "" ? null : ($("goal-h").valueAsNumber * Math.PI) / 180;
   return { x, y, heading: h };
 }
 
+function formGoalOrComplain() {
+  const g = goalFromForm();
+  if (!Number.isFinite(g.x) || !Number.isFinite(g.y)) { notice("Give the goal's x and y in metres.", true); return null; }
+  if (g.heading !== null && !Number.isFinite(g.heading)) { notice("The heading is in degrees (or leave it empty).", true); return null; }
+  return g;
+}
+
+$("token").addEventListener("change", () => {
+  localStorage.setItem("picar-token", token());
+  renderTokenState();
+});
+$("token-form").onsubmit = (ev) => { ev.preventDefault(); $("token").blur(); };
 $("stop").onclick = () => act("POST", "/api/stop");
 $("clear-fault").onclick = () => act("POST", "/api/fault/clear");
 $("start-circle").onclick = () => act("POST", "/api/start", { mode: "circle" });
@@ -70,20 +91,28 @@ $("cancel-route").onclick = () => act("DELETE", "/api/route");
 $("map-reset").onclick = () => { if (confirm("Forget all landmarks?")) act("POST", "/api/map/reset"); };
 $("goal-form").onsubmit = (ev) => {
   ev.preventDefault();
-  act("POST", "/api/goal", { ...goalFromForm(), planner: $("planner").value },
-      (d) => `planned ${fmt(d.length_m)} m with ${d.legs[0].planner}; driving`);
+  const g = formGoalOrComplain();
+  if (!g) return;
+  act("POST", "/api/goal", { ...g, planner: $("planner").value },
+      (d) => `Planned ${fmt(d.length_m)} m (${d.legs[0].planner}); driving to (${fmt(g.x)}, ${fmt(g.y)}) m.`);
 };
-$("add-waypoint").onclick = () => {
-  const g = goalFromForm();
-  if (Number.isNaN(g.x) || Number.isNaN(g.y)) { notice("give x and y first", true); return; }
-  route.push(g);
+function renderRouteDraft() {
   $("route-n").textContent = route.length;
-  $("go-route").hidden = false;
+  $("go-route").hidden = route.length === 0;
+  $("clear-route").hidden = route.length === 0;
+}
+$("add-waypoint").onclick = () => {
+  const g = formGoalOrComplain();
+  if (!g) return;
+  route.push(g);
+  renderRouteDraft();
+  notice(`Waypoint ${route.length} at (${fmt(g.x)}, ${fmt(g.y)}) m added.`);
 };
+$("clear-route").onclick = () => { route = []; renderRouteDraft(); };
 $("go-route").onclick = async () => {
   const r = await act("POST", "/api/route", { goals: route, planner: $("planner").value },
-                      (d) => `route of ${d.legs.length} legs, ${fmt(d.length_m)} m`);
-  if (r) { route = []; $("go-route").hidden = true; }
+                      (d) => `Route of ${d.legs.length} legs, ${fmt(d.length_m)} m; driving.`);
+  if (r) { route = []; renderRouteDraft(); }
 };
 $("map-load").onchange = async (ev) => {
   const f = ev.target.files[0];
@@ -95,53 +124,70 @@ $("map-save").onclick = async (ev) => {
   if (!config || !config.auth_read) return;  // open reading: the plain link works
   ev.preventDefault();
   const res = await fetch("/api/map", { headers: authHeaders() });
+  if (!res.ok) { notice("Saving the map needs the API token.", true); return; }
   const url = URL.createObjectURL(await res.blob());
   const a = document.createElement("a");
   a.href = url; a.download = "picar-map.json"; a.click();
+  setTimeout(() => URL.revokeObjectURL(url), 1000);
 };
 
+function renderTokenState() {
+  $("token-state").textContent = token()
+    ? "Token set: acting is allowed from this browser. STOP never needs it."
+    : "No token: you can watch and STOP; starting, goals and the map need the token.";
+  $("map-figure").href = withToken("/api/map/figure.svg");
+  $("map-png").href = withToken("/api/map/figure.png");
+}
+
 function renderStatus(s) {
-  $("mode").textContent = s.fault ? "fault" : s.mode;
-  $("mode").className = "badge" + (s.fault ? " fault" : "");
+  lastStatus = s;
+  const mode = s.fault ? "fault" : s.mode;
+  $("mode").textContent = { idle: "idle", circle: "driving circle", goal: "driving to goal", fault: "FAULT" }[mode] || mode;
+  $("mode").className = "badge mode-" + mode;
   $("sim").hidden = !s.simulated;
   $("fault").hidden = !s.fault;
   $("fault-text").textContent = s.fault || "";
+  $("message").textContent = s.message || "";
+  for (const b of document.querySelectorAll("button.act")) b.disabled = Boolean(s.fault);
   const h = s.health;
-  history_.push({ late: h.jitter_p50_ms, step: h.step_ms_mean });
+  const stale = h.camera_staleness_s === null ? "–" : fmt(h.camera_staleness_s, 2) + " s";
   $("health").textContent =
-    `period ${fmt(h.period_s)} s · steps ${h.steps} · jitter p50/p99 ${fmt(h.jitter_p50_ms, 1)}/${fmt(h.jitter_p99_ms, 1)} ms\n` +
-    `step ${fmt(h.step_ms_mean, 1)} ms (max ${fmt(h.step_ms_max, 1)}) · overruns ${h.overruns}\n` +
-    `frames ${h.frames_used} · obs ok ${h.observations_accepted} / gated ${h.observations_gated} / new ${h.observations_new}\n` +
-    `camera stale ${h.camera_staleness_s === null ? "–" : fmt(h.camera_staleness_s, 2) + " s"} · drive faults ${h.drive_faults}`;
-  $("health").style.whiteSpace = "pre-line";
+    `period ${fmt(h.period_s)} s · steps ${h.steps} · overruns ${h.overruns}\n` +
+    `start lateness p50 ${fmt(h.jitter_p50_ms, 1)} ms · p99 ${fmt(h.jitter_p99_ms, 1)} ms\n` +
+    `step ${fmt(h.step_ms_mean, 0)} ms mean · ${fmt(h.step_ms_max, 0)} ms max\n` +
+    `frames ${h.frames_used} · observations ${h.observations_accepted} ok, ${h.observations_gated} gated, ${h.observations_new} new\n` +
+    `camera staleness ${stale} · drive faults ${h.drive_faults}`;
   drawChart(h.chart || []);
 }
 
 function drawChart(points) {
   const c = $("chart"), g = c.getContext("2d");
-  g.clearRect(0, 0, c.width, c.height);
-  if (!points.length) return;
+  const W = c.width, H = c.height, top = 22;
+  g.clearRect(0, 0, W, H);
   const period = (config ? config.period_s : 0.5) * 1000;
-  const max = Math.max(period * 0.25, ...points.map((p) => p.step_ms + p.late_ms));
-  const bw = c.width / 60;
+  const max = Math.max(period, ...points.map((p) => p.step_ms + p.late_ms));
+  const y = (ms) => H - (ms / max) * (H - top);
+  g.strokeStyle = "#c62828"; g.setLineDash([6, 4]); g.lineWidth = 2;
+  g.beginPath(); g.moveTo(0, y(period)); g.lineTo(W, y(period)); g.stroke(); g.setLineDash([]);
+  const bw = W / 60;
   points.forEach((p, i) => {
-    const hs = (p.step_ms / max) * (c.height - 10), hl = (p.late_ms / max) * (c.height - 10);
-    g.fillStyle = "#1e64e6"; g.fillRect(i * bw, c.height - hs, bw - 1, hs);
-    g.fillStyle = "#f08c1e"; g.fillRect(i * bw, c.height - hs - hl, bw - 1, hl);
+    const hs = H - y(p.step_ms), hl = H - y(p.late_ms);
+    g.fillStyle = "#1e64e6"; g.fillRect(i * bw, H - hs, bw - 2, hs);
+    g.fillStyle = "#f08c1e"; g.fillRect(i * bw, H - hs - hl, bw - 2, hl);
   });
-  g.fillStyle = "#667"; g.font = "10px sans-serif";
-  g.fillText(`step ms (blue), start lateness (orange); top = ${max.toFixed(0)} ms`, 4, 10);
+  g.fillStyle = "#445"; g.font = "20px system-ui, sans-serif";
+  g.fillText(`top ${max.toFixed(0)} ms · red: the ${period.toFixed(0)} ms period`, 4, 18);
 }
 
 function renderState(s) {
   const p = s.pose;
   const sx = Math.sqrt(p.cov[0][0]), sy = Math.sqrt(p.cov[1][1]), st = Math.sqrt(p.cov[2][2]);
   $("pose").textContent =
-    `x ${fmt(p.x)} ± ${fmt(sx, 3)} m   y ${fmt(p.y)} ± ${fmt(sy, 3)} m\n` +
-    `θ ${fmt((p.theta * 180) / Math.PI, 1)} ± ${fmt((st * 180) / Math.PI, 1)}°   cmd v ${fmt(s.command[0])} m/s, γ ${fmt((s.command[1] * 180) / Math.PI, 1)}°`;
-  $("pose").style.whiteSpace = "pre-line";
+    `x ${fmt(p.x)} ± ${fmt(sx, 3)} m    y ${fmt(p.y)} ± ${fmt(sy, 3)} m\n` +
+    `θ ${fmt(deg(p.theta), 1)}° ± ${fmt(deg(st), 1)}°\n` +
+    `command: speed ${fmt(s.command[0])} m/s, steering ${fmt(deg(s.command[1]), 1)}°`;
   const body = $("landmarks").querySelector("tbody");
-  body.innerHTML = "";
+  body.replaceChildren();
   for (const lm of s.landmarks) {
     const tr = document.createElement("tr");
     for (const v of [lm.id, fmt(lm.x), fmt(lm.y), fmt(lm.ellipse.semi_major, 3), lm.error_m === null ? "–" : fmt(lm.error_m, 3)]) {
@@ -150,31 +196,56 @@ function renderState(s) {
     body.appendChild(tr);
   }
   $("lm-count").textContent = `(${s.landmarks.length})`;
+  $("lm-empty").hidden = s.landmarks.length > 0;
+  $("landmarks").hidden = s.landmarks.length === 0;
   const r = s.route;
   $("route").textContent = r
-    ? `route: goal ${r.leg + 1} of ${r.goals.length} · ${r.state}` +
+    ? `Route: goal ${r.leg + 1} of ${r.goals.length} · ${r.state}` +
       (r.distance_remaining_m !== null ? ` · ${fmt(r.distance_remaining_m)} m to go` : "") +
       (r.reason ? ` · ${r.reason}` : "")
-    : "no route";
+    : "No route.";
+}
+
+async function getJson(path) {
+  const res = await fetch(path, { headers: authHeaders() });
+  if (res.status === 401) throw Object.assign(new Error("token"), { auth: true });
+  return res.json();
 }
 
 async function poll() {
   try {
-    const [status, state] = await Promise.all([
-      fetch("/api/status", { headers: authHeaders() }).then((r) => r.json()),
-      fetch("/api/state", { headers: authHeaders() }).then((r) => r.json()),
-    ]);
+    const [status, state] = await Promise.all([getJson("/api/status"), getJson("/api/state")]);
     $("conn").hidden = true;
-    if (status.mode !== undefined) renderStatus(status);
-    if (state.pose !== undefined) renderState(state);
+    renderStatus(status);
+    renderState(state);
   } catch (e) {
-    $("conn").hidden = false;
+    if (e.auth) {
+      $("conn").hidden = true;
+      notice("Reading this car needs the API token: type it in the Access box.", true);
+    } else {
+      $("conn").hidden = false;
+    }
   }
+}
+
+function setupArena() {
+  const [xmin, ymin, xmax, ymax] = config.arena;
+  for (const [id, lo, hi] of [["goal-x", xmin, xmax], ["goal-y", ymin, ymax]]) {
+    $(id).min = lo; $(id).max = hi;
+  }
+  $("arena").textContent = `Arena: x ${fmt(xmin, 1)} … ${fmt(xmax, 1)} m, y ${fmt(ymin, 1)} … ${fmt(ymax, 1)} m. ` +
+    "Or click the ground in the 3D view (with the token in its box).";
 }
 
 async function init() {
   try {
-    config = await fetch("/api/config", { headers: authHeaders() }).then((r) => r.json());
+    const res = await fetch("/api/config", { headers: authHeaders() });
+    if (res.status === 401) {
+      notice("Reading this car needs the API token: type it in the Access box, then reload.", true);
+      $("token").addEventListener("change", () => location.reload(), { once: true });
+      return;
+    }
+    config = await res.json();
   } catch (e) {
     $("conn").hidden = false;
     setTimeout(init, 2000);
@@ -183,9 +254,10 @@ async function init() {
   const host = location.hostname || "127.0.0.1";
   $("viser").src = `${location.protocol}//${host}:${config.viser_port}/`;
   $("planner").value = config.default_planner;
+  setupArena();
+  renderTokenState();
   if (config.camera) {
-    const t = $("token").value.trim();
-    $("camera").src = "/api/camera.mjpeg" + (config.auth_read && t ? "?token=" + encodeURIComponent(t) : "");
+    $("camera").src = withToken("/api/camera.mjpeg");
   } else {
     $("camera-card").hidden = true;
   }

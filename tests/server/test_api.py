@@ -331,6 +331,26 @@ def test_map_reset_forgets_landmarks_and_keeps_the_pose(h: Harness) -> None:
     )
 
 
+@pytest.mark.xfail(
+    strict=True,
+    reason="server/loop.py: stop() zeroes the applied control at once, so the next step "
+    "predicts standstill over the whole period and the motion before the stop is lost from "
+    "the estimate (fix: predict piecewise over control changes; see the report)",
+)
+def test_a_stop_between_steps_keeps_the_motion_before_it_in_the_estimate(h: Harness) -> None:
+    assert h.post("/api/start", json={"mode": "circle"}).status_code == 200
+    h.step(20)
+    p0 = h.true_pose()
+    h.svc.car.clock.advance(0.45)
+    assert h.post("/api/stop", auth=False).status_code == 200
+    h.step(1, dt=0.05)
+    moved = np.hypot(*(h.true_pose()[:2] - p0[:2]))
+    s = h.get("/api/state").json()
+    err = np.hypot(s["pose"]["x"] - s["truth"]["pose"][0], s["pose"]["y"] - s["truth"]["pose"][1])
+    assert moved > 0.05  # the car drove 0.45 s at 0.15 m/s before the stop
+    assert err < 0.02, f"estimate {err:.3f} m off after a stop (the car moved {moved:.3f} m)"
+
+
 # -- stop during a fault ------------------------------------------------------------------------
 def test_stop_during_a_drive_fault_and_start_refused_until_cleared(h: Harness) -> None:
     assert h.post("/api/start", json={"mode": "circle"}).status_code == 200
