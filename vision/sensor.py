@@ -32,12 +32,18 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, fields
 from typing import Any, Protocol
 
-import cv2
 import numpy as np
 from numpy.typing import NDArray
 
 from vision.camera import CameraModel
-from vision.decoders import DECODER_NAMES, DEFAULT_DECODER, Decoder, DecoderError, make_decoder
+from vision.decoders import (
+    DECODER_NAMES,
+    DEFAULT_DECODER,
+    Decoder,
+    DecoderError,
+    as_gray,
+    make_decoder,
+)
 from vision.fusion import FusionConfig, fuse_readings
 from vision.mounting import CameraMounting
 from vision.observation import Observation
@@ -159,7 +165,6 @@ class _Reading:
     range_3d_m: float
     incidence_rad: float
     reprojection_px: float
-    sensor_offset: tuple[float, float]
     size_m: float
 
 
@@ -208,14 +213,13 @@ class LandmarkSensor:
         self,
         stamp: float,
         image: NDArray[np.uint8],
-        pan: float,
-        tilt: float,
+        transform: tuple[NDArray[np.float64], NDArray[np.float64]],
         readings: dict[int, list[_Reading]],
         foreign: set[str],
         rejected: list[Rejection],
     ) -> list[Detection]:
-        gray = _gray(image)
         try:
+            gray = as_gray(image)
             raw = self.decoder.decode(gray)
         except DecoderError as exc:
             rejected.append(Rejection(stamp, None, f"frame not decodable: {exc}"))
@@ -229,7 +233,6 @@ class LandmarkSensor:
             ours.setdefault(payload.tag_id, []).append((det, payload))
         detections: list[Detection] = []
         max_inc = math.radians(self.config.max_incidence_deg)
-        transform = self.mounting.transform(pan, tilt)
         for tag_id, items in ours.items():
             if len(items) > 1:
                 rejected.append(
@@ -262,7 +265,7 @@ class LandmarkSensor:
                     )
                 )
                 continue
-            rb = range_bearing(pose, self.mounting, pan, tilt, transform)
+            rb = range_bearing(pose, self.mounting, transform=transform)
             readings.setdefault(tag_id, []).append(
                 _Reading(
                     stamp=stamp,
@@ -272,7 +275,6 @@ class LandmarkSensor:
                     range_3d_m=rb.range_3d_m,
                     incidence_rad=pose.incidence_rad,
                     reprojection_px=pose.reprojection_px,
-                    sensor_offset=rb.sensor_offset,
                     size_m=size,
                 )
             )
@@ -305,8 +307,10 @@ class LandmarkSensor:
         readings: dict[int, list[_Reading]] = {}
         foreign: set[str] = set()
         newest: list[Detection] = []
+        transform = self.mounting.transform(pan, tilt)  # one pan/tilt for the whole step
+        sensor_offset = (float(transform[1][0]), float(transform[1][1]))
         for stamp, image in usable:
-            newest = self._frame(stamp, image, pan, tilt, readings, foreign, rejected)
+            newest = self._frame(stamp, image, transform, readings, foreign, rejected)
 
         need = min(self.config.fusion.min_frames, max(len(usable), 1))
         focal = float(self.camera.K[0, 0])
@@ -340,7 +344,7 @@ class LandmarkSensor:
                     bearing_rad=fused.bearing_rad,
                     covariance=fused.covariance,
                     stamp=fused.stamp,
-                    sensor_offset=used[-1].sensor_offset,
+                    sensor_offset=sensor_offset,
                     n_frames=fused.n_used,
                     facing_rad=fused.facing_rad,
                     tag_size_m=rs[0].size_m,
@@ -392,11 +396,3 @@ def pose_fixes(
             info.facing_rad,
         )
     return out
-
-
-def _gray(image: NDArray[np.uint8]) -> NDArray[np.uint8]:
-    if image.ndim == 3 and image.shape[2] == 3:
-        return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
-    if image.ndim == 3:
-        return np.ascontiguousarray(image[:, :, 0])
-    return image
