@@ -43,6 +43,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from hardware.interfaces import Frame  # noqa: E402
+from slam.geometry import wrap_angle  # noqa: E402
 from vision.camera import CameraModel  # noqa: E402
 from vision.decoders import DECODER_NAMES, DEFAULT_DECODER, make_decoder  # noqa: E402
 from vision.mounting import CameraMounting  # noqa: E402
@@ -128,9 +129,7 @@ def accuracy(name: str, frames, camera: CameraModel) -> tuple[list[Bucket], int]
             continue
         rb = range_bearing(pose, mount)
         b.range_pct.append(abs(rb.range_m - sc.range_m) / sc.range_m * 100.0)
-        b.bearing_deg.append(
-            abs(math.degrees(math.remainder(rb.bearing_rad - sc.bearing_rad, 2 * math.pi)))
-        )
+        b.bearing_deg.append(abs(math.degrees(wrap_angle(rb.bearing_rad - sc.bearing_rad))))
         fix = car_pose_from_tag(rb, (tag.x, tag.y, tag.z), tag.facing)  # truth: car at origin
         b.fix_cm.append(float(math.hypot(fix[0], fix[1]) * 100.0))
         b.fix_deg.append(abs(math.degrees(fix[2])))
