@@ -76,17 +76,15 @@ class _Lens:
         return self.camera.undistort_pixels(px)
 
     def distort(self, px: FloatArray) -> FloatArray:
+        """The inverse of ``undistort``: undistorted pixels -> rays (skew included) -> the
+        camera's own ``project``."""
         if self.camera is None:
             return np.asarray(px, dtype=float)
         cam = self.camera
-        K = cam.K
-        shape = px.shape
         p = px.reshape(-1, 2)
-        xn = (p[:, 0] - K[0, 2]) / K[0, 0]
-        yn = (p[:, 1] - K[1, 2]) / K[1, 1]
-        pts = np.stack([xn, yn, np.ones_like(xn)], axis=1)
-        uv, _ = cv2.projectPoints(pts.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), K, cam.dist)
-        return uv.reshape(shape)
+        yn = (p[:, 1] - cam.cy) / cam.fy
+        xn = (p[:, 0] - cam.cx - cam.K[0, 1] * yn) / cam.fx
+        return cam.project(np.stack([xn, yn, np.ones_like(xn)], axis=1)).reshape(px.shape)
 
 
 def _homography(quad: FloatArray, n: int) -> FloatArray:

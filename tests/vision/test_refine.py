@@ -67,6 +67,20 @@ def test_undistorted_corners_are_consistent_with_the_lens() -> None:
     assert np.linalg.norm(res.corners_undistorted - truth_u, axis=1).max() < 0.5
 
 
+def test_undistorted_corners_are_consistent_with_a_skewed_lens() -> None:
+    K = np.array([[560.0, 4.0, 322.0], [0.0, 560.0, 236.0], [0.0, 0.0, 1.0]])  # skew 4 px
+    cam = CameraModel(K=K, dist=np.array([-0.32, 0.11, 0, 0, -0.015]), width=640, height=480)
+    rng = np.random.default_rng(2)
+    sc = tag_scene(0.6, 0.3, rng, camera=cam, bearing_rad=math.radians(20))
+    out = sc.render(rng)
+    gray = cv2.cvtColor(out.image, cv2.COLOR_BGR2GRAY)
+    res = refine_corners(gray, make_decoder("zxing").decode(gray)[0].corners, cam)
+    assert res.refined
+    assert np.allclose(cam.undistort_pixels(res.corners), res.corners_undistorted, atol=1e-3)
+    truth_u = cam.undistort_pixels(out.corners[sc.tags[0].tag_id])
+    assert np.linalg.norm(res.corners_undistorted - truth_u, axis=1).max() < 0.5
+
+
 def test_nothing_to_refine_returns_the_rough_corners() -> None:
     flat = np.full((480, 640), 128, np.uint8)
     quad = np.array([[300.0, 200], [360, 200], [360, 260], [300, 260]])
