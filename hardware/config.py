@@ -402,21 +402,16 @@ def config_from_dict(data: dict[str, Any], source: str = "car config") -> CarCon
         cls = SECTIONS[name]
         hints = typing.get_type_hints(cls)
         known = {f.name for f in dataclasses.fields(cls)}
-        for key, value in table.items():
+        for key in table:
             if key not in known:
                 raise ConfigError(
                     f"{name}.{key}",
                     f"unknown key; [{name}] knows: {', '.join(sorted(known))} (check the spelling)",
                     source,
                 )
-            allowed = _allowed(hints[key])
-            if not _type_ok(value, allowed):
-                names = " or ".join(_TYPE_NAMES[t] for t in allowed)
-                raise ConfigError(
-                    f"{name}.{key}", f"{value!r} is not {names}; fix the value", source
-                )
+        # TOML's 1 for a float key is 1.0; every type is checked by validate (_check_types)
         values = {
-            k: (float(v) if float in _allowed(hints[k]) and int not in _allowed(hints[k]) else v)
+            k: (float(v) if type(v) is int and _allowed(hints[k]) == (float,) else v)
             for k, v in table.items()
         }
         try:
