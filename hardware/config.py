@@ -124,14 +124,6 @@ class GeometryConfig:
 
 
 @dataclass(frozen=True)
-class MountConfig:
-    x: float = 0.10
-    y: float = 0.0
-    z: float = 0.12
-    lens_offset: float = 0.02
-
-
-@dataclass(frozen=True)
 class CameraConfig:
     device: int | str = 0
     width: int = 640
@@ -154,15 +146,14 @@ class CarConfig:
     motors: MotorsConfig = field(default_factory=MotorsConfig)
     speed: SpeedConfig = field(default_factory=SpeedConfig)
     geometry: GeometryConfig = field(default_factory=GeometryConfig)
-    camera_mount: MountConfig = field(default_factory=MountConfig)
+    camera_mount: CameraMounting = field(default_factory=CameraMounting)
     camera: CameraConfig = field(default_factory=CameraConfig)
 
     def __post_init__(self) -> None:
         validate(self)
 
     def mounting(self) -> CameraMounting:
-        m = self.camera_mount
-        return CameraMounting(x=m.x, y=m.y, z=m.z, lens_offset=m.lens_offset)
+        return self.camera_mount
 
     def geometry_for_estimator(self) -> CarGeometry:
         return CarGeometry(
