@@ -152,16 +152,13 @@ class CarConfig:
     def __post_init__(self) -> None:
         validate(self)
 
-    def mounting(self) -> CameraMounting:
-        return self.camera_mount
-
     def geometry_for_estimator(self) -> CarGeometry:
         return CarGeometry(
             wheelbase=self.geometry.wheelbase_m,
             max_steering=self.steering.max_angle_rad,
             max_speed=self.speed.max_mps,
             radius=self.geometry.radius_m,
-            camera=self.mounting(),
+            camera=self.camera_mount,
         )
 
     def replace(self, section: str, **values: Any) -> CarConfig:
