@@ -244,4 +244,5 @@ def test_robust_to_model_mismatch_and_pose_noise():
         assert status.state in ("reached", "failed")
         assert status.state == "reached" or status.reason
         reached += status.state == "reached"
+    print(f"\nmismatch and noise, 40 starts at 0.2 s: reached {reached}/40")
     assert reached >= 36
