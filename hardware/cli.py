@@ -31,6 +31,8 @@ from hardware.config import (
     default_config_path,
     load_car_config,
     save_config,
+    steering_reach_rad,
+    top_speed_mps,
 )
 from hardware.interfaces import DriveFault
 from hardware.pca9685 import MODE1, PRE_SCALE
@@ -478,10 +480,8 @@ def run_calibration(
     z = _ask_float(ask, say, "   z (m)", m.z)
     lens = _ask_float(ask, say, "   lens offset (m)", m.lens_offset, minimum="any")
 
-    top = speed.mps_per_unit * (100.0 - speed.dead_band_units)
-    reach = math.radians(
-        steer.wheel_per_servo * min(st.centre_deg - st.min_deg, st.max_deg - st.centre_deg)
-    )
+    top = top_speed_mps(speed.mps_per_unit, speed.dead_band_units)
+    reach = steering_reach_rad(st, steer.wheel_per_servo)
     new = cfg.replace(
         "speed",
         mps_per_unit=speed.mps_per_unit,

@@ -170,6 +170,18 @@ class CarConfig:
 SECTIONS: dict[str, Any] = {f.name: f.default_factory for f in dataclasses.fields(CarConfig)}
 
 
+def top_speed_mps(mps_per_unit: float, dead_band_units: float) -> float:
+    """The speed at full motor power (100 units) by the linear speed model."""
+    return mps_per_unit * (100.0 - dead_band_units)
+
+
+def steering_reach_rad(st: SteeringConfig, wheel_per_servo: float) -> float:
+    """The front-wheel angle at the nearer of the servo's travel limits."""
+    return math.radians(
+        wheel_per_servo * min(st.centre_deg - st.min_deg, st.max_deg - st.centre_deg)
+    )
+
+
 # -- validation --------------------------------------------------------------------------------
 def _require(ok: bool, key: str, message: str, source: str) -> None:
     if not ok:
@@ -243,9 +255,7 @@ def validate(cfg: CarConfig, source: str = "car config") -> None:
         f"{st.wheel_per_servo}: front-wheel degrees per servo degree, use 0.1..10",
         source,
     )
-    reach = math.radians(
-        st.wheel_per_servo * min(st.centre_deg - st.min_deg, st.max_deg - st.centre_deg)
-    )
+    reach = steering_reach_rad(st, st.wheel_per_servo)
     _require(
         0.0 < st.max_angle_rad <= reach + 1e-9,
         "steering.max_angle_rad",
@@ -281,7 +291,7 @@ def validate(cfg: CarConfig, source: str = "car config") -> None:
         f"{sp.dead_band_units}: use 0..100 units",
         source,
     )
-    top = sp.mps_per_unit * (100.0 - sp.dead_band_units)
+    top = top_speed_mps(sp.mps_per_unit, sp.dead_band_units)
     _require(
         0.0 < sp.max_mps <= top + 1e-9,
         "speed.max_mps",
