@@ -18,8 +18,8 @@ from numpy.typing import NDArray
 from navigation.command import DriveCommand
 from navigation.follower import PathFollower
 from navigation.path import NoPathError, Path
-from navigation.planner import plan
-from navigation.world import ObstacleConfig, PlanningWorld, path_is_clear, world_from_map
+from navigation.planner import make_path, plan
+from navigation.world import ObstacleConfig, PlanningWorld, world_from_map
 from server.state import GoalPose, Mode, RouteProgress
 
 log = logging.getLogger(__name__)
@@ -33,6 +33,47 @@ class MapView:
 
     centers: NDArray[np.float64]
     covs: NDArray[np.float64]
+
+
+def escape_point(world: PlanningWorld, xy: NDArray[np.float64], step: float = 0.02):
+    """The nearest free point straight out of the grown discs that contain ``xy``, or None.
+
+    A map update (a landmark's ellipse growing, a new landmark) can leave the car inside an
+    obstacle's safety margin; backing straight out of it is the driver's way out.
+    """
+    p = np.asarray(xy, dtype=float)[:2].copy()
+    for _ in range(len(world.discs) + 1):
+        inside = [d for d in world.discs if np.hypot(*(p - d.center)) < d.radius]
+        if not inside:
+            return p if world.point_clearance(p)[0] >= 0.0 else None
+        d = inside[0]
+        away = p - d.center
+        n = float(np.hypot(*away))
+        if n < 1e-9:
+            return None
+        p = d.center + away / n * (d.radius + step)
+    return None
+
+
+def plan_from(
+    world: PlanningWorld,
+    start: NDArray[np.float64],
+    goal: NDArray[np.float64],
+    planner: str,
+    heading: float | None,
+) -> Path:
+    """:func:`navigation.planner.plan`, but a start inside a grown obstacle first backs out."""
+    try:
+        return plan(world, start, goal, planner=planner, goal_heading=heading)
+    except NoPathError as exc:
+        if exc.reason != "start_in_obstacle":
+            raise
+        out = escape_point(world, start)
+        if out is None:
+            raise
+        rest = plan(world, out, goal, planner=planner, goal_heading=heading)
+        xy = np.vstack([np.asarray(start, dtype=float)[:2], rest.xy])
+        return make_path(world, xy, rest.planner, heading)
 
 
 class Navigator:
@@ -83,7 +124,7 @@ class Navigator:
             self.check_goal(g)
             goal_xy = np.array([g.x, g.y])
             try:
-                p = plan(world, start, goal_xy, planner=planner, goal_heading=g.heading)
+                p = plan_from(world, start, goal_xy, planner, g.heading)
             except NoPathError as exc:
                 where = f"goal {i + 1} of {len(goals)}: " if len(goals) > 1 else ""
                 raise NoPathError(exc.reason, where + str(exc)) from exc
@@ -108,13 +149,18 @@ class Navigator:
         self.mode = "goal"
         self._begin_leg(first_leg)
 
-    def _remaining_clear(self, world: PlanningWorld) -> bool:
-        """Is the part of the path still ahead (from the waypoint being driven to) clear?"""
+    def _remaining_clear(self, world: PlanningWorld, pose: NDArray[np.float64]) -> bool:
+        """Is the path still ahead - from the car through the waypoint it drives to - clear?
+
+        When the car itself is inside a grown margin (the map changed under it), only the
+        waypoints ahead are checked: it is driving out of it.
+        """
         assert self.path is not None
-        ahead = self.path.waypoints[max(0, self._waypoint) :, :2]
-        if len(ahead) < 2:
-            return bool(world.point_clearance(ahead[-1:])[0] >= 0.0)
-        return path_is_clear(Path(ahead, 0.0, 0.0, self.path.planner), world)
+        ahead = self.path.waypoints[max(1, self._waypoint) :, :2]
+        car = np.asarray(pose, dtype=float)[None, :2]
+        if world.point_clearance(car)[0] >= 0.0:
+            ahead = np.vstack([car, ahead])
+        return world.path_clearance(ahead) >= 0.0
 
     def _begin_leg(self, path: Path) -> None:
         assert self.route is not None
@@ -125,7 +171,7 @@ class Navigator:
     def _replan_leg(self, pose: NDArray[np.float64], m: MapView) -> None:
         assert self.route is not None
         g = self.route.goals[self.route.leg]
-        p = plan(self.world(m), pose, np.array([g.x, g.y]), self.route.planner, g.heading)
+        p = plan_from(self.world(m), pose, np.array([g.x, g.y]), self.route.planner, g.heading)
         self._begin_leg(p)
 
     def _fail(self, reason: str) -> None:
@@ -144,7 +190,7 @@ class Navigator:
             return STOP
         world = self.world(m)
         self.follower.clearance = world.point_clearance
-        if not self._remaining_clear(world):
+        if not self._remaining_clear(world, pose):
             try:
                 self._replan_leg(pose, m)
                 log.info("path blocked by the updated map: replanned leg %d", self.route.leg + 1)

@@ -1,0 +1,59 @@
+"""The navigator's own rules on top of the planners: a start inside a grown obstacle backs out;
+a path blocked by the updated map is replanned."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from navigation.command import DriveCommand
+from navigation.controller import CarLimits
+from navigation.follower import FollowerConfig, PathFollower
+from navigation.world import Disc, ObstacleConfig, PlanningWorld
+from server.navigator import MapView, Navigator, escape_point, plan_from
+from server.state import GoalPose
+
+
+def test_a_start_inside_a_grown_obstacle_backs_straight_out() -> None:
+    world = PlanningWorld((-3.0, -3.0, 3.0, 3.0), [Disc(np.array([0.0, 0.0]), 0.5)])
+    out = escape_point(world, np.array([0.1, 0.05]))
+    assert out is not None and np.hypot(*out) > 0.5
+    assert np.isclose(np.arctan2(out[1], out[0]), np.arctan2(0.05, 0.1))  # straight away
+    path = plan_from(world, np.array([0.1, 0.05, 0.0]), np.array([2.0, 0.0]), "visibility", None)
+    assert np.allclose(path.xy[0], [0.1, 0.05]) and np.allclose(path.xy[1], out)
+    assert np.allclose(path.xy[-1], [2.0, 0.0])
+    assert world.path_clearance(path.xy[1:]) >= 0.0
+
+
+def _navigator() -> Navigator:
+    limits = CarLimits()
+    return Navigator(
+        bounds=(-3.0, -3.0, 3.0, 3.0),
+        obstacles=ObstacleConfig(stand_radius=0.1, car_radius=0.15, margin=0.03, k_sigma=2.0),
+        follower=PathFollower(limits, FollowerConfig(control_period=0.5)),
+        circle=DriveCommand(0.1, 0.2),
+    )
+
+
+def test_a_path_blocked_by_a_new_landmark_is_replanned_around_it() -> None:
+    nav = _navigator()
+    empty = MapView(np.zeros((0, 2)), np.zeros((0, 2, 2)))
+    pose = np.array([-2.0, 0.0, 0.0])
+    legs = nav.plan_route(pose, [GoalPose(2.0, 0.0)], "visibility", empty)
+    assert len(legs[0].waypoints) == 2  # straight across an empty arena
+    nav.start_route([GoalPose(2.0, 0.0)], "visibility", legs[0])
+    found = MapView(np.array([[0.0, 0.0]]), np.array([np.eye(2) * 1e-4]))
+    cmd = nav.step(pose, 0.0, found)  # a landmark appears on the line
+    assert nav.mode == "goal" and nav.path is not None
+    assert len(nav.path.waypoints) > 2 and nav.world(found).path_clearance(nav.path.xy) >= 0.0
+    assert cmd.speed != 0.0
+
+
+def test_goal_outside_the_arena_is_refused_with_the_bounds() -> None:
+    nav = _navigator()
+    empty = MapView(np.zeros((0, 2)), np.zeros((0, 2, 2)))
+    try:
+        nav.plan_route(np.zeros(3), [GoalPose(5.0, 0.0)], "voronoi", empty)
+    except Exception as exc:  # NoPathError
+        assert getattr(exc, "reason", "") == "outside_arena" and "x -3.00..3.00" in str(exc)
+    else:
+        raise AssertionError("a goal outside the arena was accepted")
