@@ -143,7 +143,7 @@ class FakePCA9685Bus:
 
     @property
     def tick_us(self) -> float:
-        return (self.prescale + 1) / self.oscillator_hz * 1e6
+        return reg.tick_us(self.prescale, self.oscillator_hz)
 
     def oscillator_running(self) -> bool:
         return (

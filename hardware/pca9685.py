@@ -83,6 +83,11 @@ def actual_frequency(prescale: int, oscillator_hz: float = OSCILLATOR_HZ) -> flo
     return oscillator_hz / (4096.0 * (prescale + 1))
 
 
+def tick_us(prescale: int, oscillator_hz: float = OSCILLATOR_HZ) -> float:
+    """Length of one of the 4096 counter ticks in microseconds."""
+    return (prescale + 1) / oscillator_hz * 1e6
+
+
 class PCA9685:
     """One PCA9685 at ``address``. Raises ``OSError`` from the bus unchanged (the car layer
     turns them into faults with a diagnosis)."""
@@ -113,7 +118,7 @@ class PCA9685:
     @property
     def tick_us(self) -> float:
         """Length of one of the 4096 counter ticks in microseconds."""
-        return (self.prescale + 1) / self.oscillator_hz * 1e6
+        return tick_us(self.prescale, self.oscillator_hz)
 
     def us_to_ticks(self, pulse_us: float) -> int:
         return max(0, min(MAX_TICKS, round(pulse_us / self.tick_us)))

@@ -17,7 +17,7 @@ import logging
 import math
 from dataclasses import dataclass
 
-from hardware.pca9685 import OSCILLATOR_HZ, PCA9685, prescale_for
+from hardware.pca9685 import PCA9685, prescale_for, tick_us
 
 log = logging.getLogger(__name__)
 
@@ -35,7 +35,7 @@ def angle_to_us(angle_deg: float) -> float:
 
 def vendor_tick_us(frequency_hz: float = VENDOR_FREQUENCY_HZ) -> float:
     """Length of one PWM tick, in us, with the prescale the chip uses at ``frequency_hz``."""
-    return (prescale_for(frequency_hz) + 1) / OSCILLATOR_HZ * 1e6
+    return tick_us(prescale_for(frequency_hz))
 
 
 def vendor_ticks_to_degrees(ticks: float, frequency_hz: float = VENDOR_FREQUENCY_HZ) -> float:
