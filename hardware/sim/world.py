@@ -91,6 +91,7 @@ class WorldFileError(ValueError):
 
     def __init__(self, key: str, message: str, source: str | None = None) -> None:
         self.key = key
+        self.problem = message
         self.source = source
         where = f"world file {source}: " if source else "world: "
         super().__init__(f"{where}{key}: {message}")
@@ -137,7 +138,9 @@ class World:
             try:
                 obstacles.append(np.asarray(poly, dtype=float))
             except (TypeError, ValueError):
-                raise WorldFileError(f"obstacles[{k}]", "must be [x, y] vertices") from None
+                raise WorldFileError(
+                    f"obstacles[{k}]", "must be a list of [x, y] vertices"
+                ) from None
         object.__setattr__(self, "obstacles", obstacles)
         validate_world(self)
 
@@ -375,21 +378,11 @@ def world_from_dict(data: Any, source: str | None = None) -> World:
     raw_obs = data.get("obstacles", [])
     if not isinstance(raw_obs, Sequence) or isinstance(raw_obs, str):
         raise WorldFileError("obstacles", "must be a list of polygons", source)
-    obstacles = []
-    for k, poly in enumerate(raw_obs):
-        try:
-            p = np.asarray(poly, dtype=float)
-        except (TypeError, ValueError):
-            raise WorldFileError(
-                f"obstacles[{k}]", "must be a list of [x, y] vertices", source
-            ) from None
-        obstacles.append(p)
-
     try:
         return World(
             bounds=bounds,  # type: ignore[arg-type]
             landmarks=landmarks,
-            obstacles=obstacles,
+            obstacles=list(raw_obs),  # World makes them arrays and checks them
             stand_radius=stand_radius,
             start=start,
             name=name,
@@ -397,7 +390,7 @@ def world_from_dict(data: Any, source: str | None = None) -> World:
     except WorldFileError as e:
         if source is None or e.source is not None:
             raise
-        raise WorldFileError(e.key, str(e).split(": ", 2)[-1], source) from None
+        raise WorldFileError(e.key, e.problem, source) from None
 
 
 def load_world(path: str | Path) -> World:
