@@ -59,17 +59,16 @@ class LoopHealth:
 
     def summary(self) -> dict[str, object]:
         """A JSON-ready dict: jitter percentiles in ms, mean stage times, counters, the chart."""
-        late = np.array([t.lateness_s for t in self.recent]) * 1e3
-        totals = np.array([t.total_s for t in self.recent]) * 1e3
+        recent = list(self.recent)  # one atomic copy: the loop's thread appends meanwhile
+        late = np.array([t.lateness_s for t in recent]) * 1e3
+        totals = np.array([t.total_s for t in recent]) * 1e3
         stages = {
-            s: float(np.mean([t.stage_s.get(s, 0.0) for t in self.recent]) * 1e3)
-            if self.recent
-            else 0.0
+            s: float(np.mean([t.stage_s.get(s, 0.0) for t in recent]) * 1e3) if recent else 0.0
             for s in STAGES
         }
         chart = [
             {"i": t.index, "late_ms": t.lateness_s * 1e3, "step_ms": t.total_s * 1e3}
-            for t in list(self.recent)[-60:]
+            for t in recent[-60:]
         ]
         stale = self.camera_staleness_s
         return {

@@ -29,6 +29,7 @@ import numpy as np
 from hardware.interfaces import Car, DriveFault
 from navigation.path import Path
 from server.health import LoopHealth, StepTiming
+from server.mapfile import map_json
 from server.navigator import MapView, Navigator
 from server.perception import Perceived, Perception
 from server.state import GoalPose, LandmarkEstimate, LoopState, Truth
@@ -162,18 +163,16 @@ class ControlLoop:
 
     def reset_map(self) -> None:
         """Forget the landmarks; the map frame stays where it is (the car keeps its pose)."""
+        self.stop("map reset")
         with self._lock:
             self.ekf = self._new_filter(self.ekf.pose)
             self._pending_ops.append({"op": "reset", "pose": self.ekf.pose.tolist()})
-            self.navigator.set_idle("map reset")
             self.message = "map reset"
         self._republish()
 
     def replace_filter(self, ekf: EkfSlam, message: str) -> None:
         """Install a filter (e.g. from a saved map); the car goes idle first."""
         self.stop(message)
-        from server.mapfile import map_json
-
         with self._lock:
             self.ekf = ekf
             self._pending_ops.append({"op": "load", "map": map_json(ekf)})

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import logging
 import math
+import threading
 from collections.abc import Callable
 
 import numpy as np
@@ -79,6 +80,7 @@ class ViserMap:
         self._last: dict[str, np.ndarray] = {}
         self._handles: dict[str, object] = {}
         self._trail_frozen = 0
+        self._publish_lock = threading.Lock()
         scene = server.scene
         scene.set_up_direction("+z")
         xmin, ymin, xmax, ymax = bounds
@@ -198,7 +200,7 @@ class ViserMap:
 
     # -- the update ------------------------------------------------------------------------------
     def publish(self, state: LoopState) -> None:
-        with self.server.atomic():
+        with self._publish_lock, self.server.atomic():  # the loop and API threads both publish
             self._publish_car(state)
             for lm in state.landmarks:
                 self._publish_landmark(lm.landmark_id, lm.mean, lm.cov)
