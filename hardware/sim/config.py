@@ -70,22 +70,18 @@ class SimConfig:
 
     def __post_init__(self) -> None:
         positive = ("wheelbase", "max_speed", "car_radius", "physics_dt", "camera_fps", "history_s")
-        for name in positive:
-            v = getattr(self, name)
-            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0.0):
-                raise ValueError(f"SimConfig.{name} must be a positive number, got {v!r}")
-        nonneg = (
-            "speed_time_constant",
-            "speed_noise",
-            "steering_noise",
-            "blur_sigma",
-            "image_noise_sigma",
-            "pan_limit",
-        )
-        for name in nonneg:
-            v = getattr(self, name)
-            if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0.0):
-                raise ValueError(f"SimConfig.{name} must be a finite number >= 0, got {v!r}")
+        nonneg = ("speed_time_constant", "speed_noise", "steering_noise", "blur_sigma")
+        nonneg += ("image_noise_sigma", "pan_limit")
+        finite = ("speed_scale_error", "steering_offset", "tilt_min", "tilt_max")
+        for names, ok, what in (
+            (positive, lambda v: v > 0.0, "a positive number"),
+            (nonneg, lambda v: v >= 0.0, "a finite number >= 0"),
+            (finite, lambda v: True, "a finite number"),
+        ):
+            for name in names:
+                v = getattr(self, name)
+                if not (isinstance(v, int | float) and math.isfinite(v) and ok(v)):
+                    raise ValueError(f"SimConfig.{name} must be {what}, got {v!r}")
         if not (self.steering_rate > 0.0):
             raise ValueError(
                 f"SimConfig.steering_rate must be > 0 (inf = instant), got {self.steering_rate!r}"
@@ -94,10 +90,6 @@ class SimConfig:
             raise ValueError(
                 f"SimConfig.max_steering must be in (0, pi/2) rad, got {self.max_steering!r}"
             )
-        for name in ("speed_scale_error", "steering_offset", "tilt_min", "tilt_max"):
-            v = getattr(self, name)
-            if not (isinstance(v, int | float) and math.isfinite(v)):
-                raise ValueError(f"SimConfig.{name} must be a finite number, got {v!r}")
         if not self.speed_scale_error > -1.0:
             raise ValueError(
                 f"SimConfig.speed_scale_error must be > -1, got {self.speed_scale_error!r}"
