@@ -14,6 +14,7 @@ import contextlib
 import logging
 import math
 import re
+import threading
 from collections.abc import AsyncIterator, Callable
 from pathlib import Path
 from typing import Annotated, Any
@@ -24,6 +25,7 @@ from fastapi import APIRouter, Depends, FastAPI, Header, HTTPException, Query, R
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse, Response, StreamingResponse
 from fastapi.staticfiles import StaticFiles
+from pydantic import BaseModel
 
 from navigation.path import NoPathError
 from navigation.path import Path as NavPath
@@ -73,7 +75,7 @@ def _check(request: Request, authorization: str | None, token: str | None) -> No
         )
 
 
-def require_token(
+async def require_token(
     request: Request,
     authorization: Annotated[str | None, Header()] = None,
     token: Annotated[str | None, Query(description="the API token, for links")] = None,
@@ -81,7 +83,7 @@ def require_token(
     _check(request, authorization, token)
 
 
-def read_access(
+async def read_access(
     request: Request,
     authorization: Annotated[str | None, Header()] = None,
     token: Annotated[
@@ -90,6 +92,55 @@ def read_access(
 ) -> None:
     if _service(request).config.service.auth_read:
         _check(request, authorization, token)
+
+
+class PublishedCache:
+    """The JSON of a response built once per published loop state (the loop publishes at 2 Hz;
+    viewers poll much more often). Keyed by the identity of the state object the loop holds."""
+
+    def __init__(self, build: Callable[[Service, LoopState], BaseModel]) -> None:
+        self._build = build
+        self._lock = threading.Lock()
+        self._key: LoopState | None = None
+        self._body = b""
+
+    def peek(self, state: LoopState) -> bytes | None:
+        with self._lock:
+            return self._body if self._key is state else None
+
+    def render(self, svc: Service, state: LoopState) -> bytes:
+        cached = self.peek(state)
+        if cached is not None:
+            return cached
+        body = self._build(svc, state).model_dump_json().encode()
+        with self._lock:
+            self._key, self._body = state, body
+        return body
+
+
+def _status_model(svc: Service, s: LoopState) -> StatusOut:
+    return StatusOut(
+        mode=s.mode,
+        running=s.mode != "idle",
+        fault=s.fault,
+        simulated=s.simulated,
+        message=s.message,
+        step=s.step,
+        stamp=s.stamp,
+        health=s.health,
+    )
+
+
+async def _published(request: Request, name: str) -> Response:
+    """A cached response of the latest state: served on the event loop when cached (no thread
+    hop), built in a worker thread otherwise (never blocking the loop's scheduler)."""
+    svc = _service(request)
+    cache: PublishedCache = request.app.state.caches[name]
+    state = svc.loop.latest
+    body = cache.peek(state)
+    if body is None:
+        body = await asyncio.to_thread(cache.render, svc, state)
+    return Response(body, media_type="application/json")
 
 
 def _ellipse(mean: np.ndarray, cov: np.ndarray) -> Ellipse:
@@ -195,25 +246,18 @@ def build_router() -> APIRouter:
     act = [Depends(require_token)]
 
     @r.get("/status", response_model=StatusOut, dependencies=read)
-    def status(request: Request) -> StatusOut:
-        s = _service(request).loop.latest
-        return StatusOut(
-            mode=s.mode,
-            running=s.mode != "idle",
-            fault=s.fault,
-            simulated=s.simulated,
-            message=s.message,
-            step=s.step,
-            stamp=s.stamp,
-            health=s.health,
-        )
+    async def status(request: Request) -> Response:
+        """Mode, fault and loop health (jitter, stage times, overruns, counters, a chart)."""
+        return await _published(request, "status")
 
     @r.get("/state", response_model=StateOut, dependencies=read)
-    def state(request: Request) -> StateOut:
-        return state_out(_service(request).loop.latest)
+    async def state(request: Request) -> Response:
+        """Pose and covariance, landmarks with covariances and 95 % ellipses, path, route,
+        command, the trail, and the truth (simulation) or survey where known."""
+        return await _published(request, "state")
 
     @r.get("/config", response_model=ConfigOut, dependencies=read)
-    def config(request: Request) -> ConfigOut:
+    async def config(request: Request) -> ConfigOut:
         svc = _service(request)
         return ConfigOut(
             viser_port=svc.viser_port,
@@ -333,7 +377,7 @@ def build_router() -> APIRouter:
         return PlanOut(legs=[_path_out(p) for p in legs], length_m=sum(p.length_m for p in legs))
 
     @r.get("/route", response_model=RouteOut | None, dependencies=read)
-    def route_progress(request: Request) -> RouteOut | None:
+    async def route_progress(request: Request) -> RouteOut | None:
         return _route_out(_service(request).loop.latest.route)
 
     @r.delete("/route", response_model=Ack, dependencies=act)
@@ -514,6 +558,10 @@ def create_app(
         version="0.1.0",
         lifespan=lifespan,
     )
+    app.state.caches = {
+        "status": PublishedCache(_status_model),
+        "state": PublishedCache(lambda _svc, s: state_out(s)),
+    }
     install_error_handlers(app)
     app.include_router(build_router())
     mount_web(app)
