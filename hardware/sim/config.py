@@ -11,6 +11,10 @@ from typing import Any
 from vision.mounting import CameraMounting
 
 
+def _is_number(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool)
+
+
 @dataclass(frozen=True)
 class SimConfig:
     """The simulated car. SI units, radians. All noise is drawn from the car's seed.
@@ -69,7 +73,8 @@ class SimConfig:
     history_s: float = 30.0
 
     def __post_init__(self) -> None:
-        positive = ("wheelbase", "max_speed", "car_radius", "physics_dt", "camera_fps", "history_s")
+        positive = ("wheelbase", "max_speed", "max_steering", "car_radius", "physics_dt")
+        positive += ("camera_fps", "history_s")
         nonneg = ("speed_time_constant", "speed_noise", "steering_noise", "blur_sigma")
         nonneg += ("image_noise_sigma", "pan_limit")
         finite = ("speed_scale_error", "steering_offset", "tilt_min", "tilt_max")
@@ -80,9 +85,9 @@ class SimConfig:
         ):
             for name in names:
                 v = getattr(self, name)
-                if not (isinstance(v, int | float) and math.isfinite(v) and ok(v)):
+                if not (_is_number(v) and math.isfinite(v) and ok(v)):
                     raise ValueError(f"SimConfig.{name} must be {what}, got {v!r}")
-        if not (self.steering_rate > 0.0):
+        if not (_is_number(self.steering_rate) and self.steering_rate > 0.0):
             raise ValueError(
                 f"SimConfig.steering_rate must be > 0 (inf = instant), got {self.steering_rate!r}"
             )
@@ -134,6 +139,9 @@ class SimConfig:
                 bad = sorted(set(value) - m_names)
                 if bad:
                     raise ValueError(f"{where}.mounting.{bad[0]}: unknown key")
+                for k, v in value.items():
+                    if not _is_number(v):
+                        raise ValueError(f"{where}.mounting.{k}: must be a number (m), got {v!r}")
                 value = CameraMounting(**{k: float(v) for k, v in value.items()})
             kwargs[key] = value
         try:

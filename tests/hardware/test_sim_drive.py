@@ -235,3 +235,17 @@ def test_config_from_a_table_names_bad_keys() -> None:
         SimConfig.from_mapping({"mounting": {"roll": 1.0}})
     with pytest.raises(ValueError, match=r"^sim\.max_speed: "):
         SimConfig.from_mapping({"max_speed": -1.0})
+
+
+@pytest.mark.parametrize(
+    ("table", "key"),
+    [
+        ({"mounting": {"x": "front"}}, "mounting.x"),
+        ({"steering_rate": "fast"}, "steering_rate"),
+        ({"max_steering": "wide"}, "max_steering"),
+        ({"camera_fps": True}, "camera_fps"),
+    ],
+)
+def test_config_values_of_the_wrong_type_name_their_key(table: dict, key: str) -> None:
+    with pytest.raises(ValueError, match=rf"^sim\.{key}: "):
+        SimConfig.from_mapping(table)
