@@ -409,6 +409,8 @@ def make_decoder(name: str = DEFAULT_DECODER, **options: Any) -> Decoder:
         raise DecoderError(f"unknown decoder {name!r}; use one of {', '.join(DECODER_NAMES)}")
     try:
         return _FACTORIES[name](**options)
+    except TypeError as exc:  # an option this decoder does not take (a typo in a config file)
+        raise DecoderError(f"decoder {name!r}: {exc}; check the decoder options") from None
     except (ImportError, OSError) as exc:
         if name == "opencv":
             raise

@@ -92,6 +92,12 @@ def test_unknown_decoder_and_options_are_refused() -> None:
         make_decoder("zxing", binarizers=("Nope",))
 
 
+def test_an_option_the_decoder_does_not_take_is_a_decoder_error() -> None:
+    for name in ("zxing", "opencv"):
+        with pytest.raises(DecoderError, match="roi_scal.*check the decoder options"):
+            make_decoder(name, roi_scal=2.0)
+
+
 def test_bad_images_give_clear_errors() -> None:
     with pytest.raises(DecoderError, match="uint8"):
         as_gray(np.zeros((480, 640), np.float32))
