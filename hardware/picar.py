@@ -266,7 +266,6 @@ class PiCarDrive:
     ) -> None:
         self.hw = hw
         self.config = hw.config
-        self.pwm = hw.pwm
         self.pins = hw.pins
         self.guard = hw.guard
         self.motors = hw.motors
@@ -302,7 +301,7 @@ class PiCarDrive:
             try:
                 self.guard.run(act)
             except BaseException as exc:
-                stopped = self._stop_hardware()
+                stopped = self.hw.stop()
                 if not isinstance(exc, Exception):  # KeyboardInterrupt, SystemExit: stopped
                     raise
                 message = str(exc) if isinstance(exc, DriveFault) else f"drive failed: {exc}"
@@ -311,7 +310,7 @@ class PiCarDrive:
                 cause = exc.__cause__ if isinstance(exc, DriveFault) and exc.__cause__ else exc
                 raise DriveFault(message) from cause
             if self._halted:  # a signal handler ran while the command was being written
-                self._stop_hardware()
+                self.hw.stop()
                 raise DriveFault(f"the drive was halted by {self._halted}; the motors are off")
             angle = self.steering.angle
             applied_steer = (
@@ -321,9 +320,6 @@ class PiCarDrive:
                 units_to_speed(units, self.config.speed), applied_steer, self.clock.now(), None
             )
             return self._state
-
-    def _stop_hardware(self) -> bool:
-        return self.hw.stop()
 
     def halt(self, reason: str = "a stop signal") -> None:
         """Stop and refuse every later command (for signal handlers: once SIGINT/SIGTERM has
@@ -336,7 +332,7 @@ class PiCarDrive:
         with self._lock:
             if self._closed:
                 return
-            self._stop_hardware()
+            self.hw.stop()
             self._state = DriveState(0.0, 0.0, self.clock.now(), self._state.fault)
 
     @property
