@@ -322,8 +322,7 @@ class FakeCaptureSource:
     Frames come only when the test :meth:`push`-es them (a device with no pushed frame blocks
     in ``read``, like a stalled camera); :meth:`drop` kills the open device (``read`` fails,
     ``isOpened`` goes False); :meth:`unplug` / :meth:`plug` decide whether new devices open.
-    Each image carries its sequence number in pixel (0, 0) channel 0 (mod 256) and its full
-    number in :attr:`sequence_of` keyed by ``id(image)``.
+    Each image carries its sequence number in pixel (0, 0) channel 0 (mod 256).
     """
 
     def __init__(self, width: int = 64, height: int = 48) -> None:
