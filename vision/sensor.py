@@ -44,7 +44,7 @@ from vision.decoders import (
     as_gray,
     make_decoder,
 )
-from vision.fusion import FusionConfig, fuse_readings
+from vision.fusion import FusionConfig, NoiseModel, fuse_readings
 from vision.mounting import CameraMounting
 from vision.observation import Observation
 from vision.payload import QR_MODULES, parse_payload
@@ -113,8 +113,11 @@ class SensorConfig:
             raise SensorConfigError(f"unknown key(s) {sorted(unknown)}; known: {sorted(known)}")
         kwargs = dict(data)
         if "fusion" in kwargs and isinstance(kwargs["fusion"], Mapping):
+            fusion = dict(kwargs["fusion"])
             try:
-                kwargs["fusion"] = FusionConfig(**kwargs["fusion"])
+                if isinstance(fusion.get("noise"), Mapping):  # a [fusion.noise] table
+                    fusion["noise"] = NoiseModel(**fusion["noise"])
+                kwargs["fusion"] = FusionConfig(**fusion)
             except (TypeError, ValueError) as exc:
                 raise SensorConfigError(f"key 'fusion': {exc}") from exc
         try:

@@ -162,6 +162,13 @@ def test_config_errors_name_the_key() -> None:
     assert cfg.fusion.min_frames == 2
 
 
+def test_config_with_a_noise_table_builds_the_noise_model() -> None:
+    cfg = SensorConfig.from_mapping({"fusion": {"noise": {"range_floor_m": 0.02}}})
+    assert cfg.fusion.noise.range_var(1.0, 600.0, 0.1) > 0.02**2  # a NoiseModel, not a dict
+    with pytest.raises(SensorConfigError, match="'fusion'.*range_flor_m"):
+        SensorConfig.from_mapping({"fusion": {"noise": {"range_flor_m": 0.02}}})
+
+
 def test_draw_detections_outlines_tags() -> None:
     sc = tag_scene(0.6, 0.0, np.random.default_rng(4), tag_id=9)
     frames = frames_of(sc, 3, 4)
