@@ -47,7 +47,7 @@ from slam.geometry import wrap_angle  # noqa: E402
 from vision.camera import CameraModel  # noqa: E402
 from vision.decoders import DECODER_NAMES, DEFAULT_DECODER, make_decoder  # noqa: E402
 from vision.mounting import CameraMounting  # noqa: E402
-from vision.payload import parse_payload  # noqa: E402
+from vision.payload import QR_MODULES, parse_payload  # noqa: E402
 from vision.pose import PoseError, car_pose_from_tag, range_bearing, solve_tag_pose  # noqa: E402
 from vision.refine import refine_corners  # noqa: E402
 from vision.scenes import CAMERA_HEIGHT, facts_scene, tag_scene  # noqa: E402
@@ -121,7 +121,7 @@ def accuracy(name: str, frames, camera: CameraModel) -> tuple[list[Bucket], int]
             continue
         b.read += 1
         b.corner_raw.append(float(np.linalg.norm(hit.corners - truth, axis=1).mean()))
-        ref = refine_corners(gray, hit.corners, camera)
+        ref = refine_corners(gray, hit.corners, camera, modules=hit.modules or QR_MODULES)
         b.corner.append(float(np.linalg.norm(ref.corners - truth, axis=1).mean()))
         try:
             pose = solve_tag_pose(ref.corners_undistorted, camera.K, tag.size_m)
