@@ -257,6 +257,9 @@ async def run(args: argparse.Namespace) -> dict[str, Any]:
         "_step_ms_p50": float(np.percentile(step_ms, 50)) if step_ms.size else float("nan"),
         "_step_ms_max": float(step_ms.max()) if step_ms.size else float("nan"),
         "_stage_ms": h1["stage_ms"],
+        "_api_p90_ms": float(np.percentile(lat, 90)) if lat.size else float("nan"),
+        "_api_max_ms": float(lat.max()) if lat.size else float("nan"),
+        "_jitter_max_ms": float(late.max()) if late.size else float("nan"),
         "_api_errors": api.errors,
         "_api_skipped": api.skipped,
         "_api_sent": api.sent,
@@ -293,6 +296,8 @@ def table(r: dict[str, Any], args: argparse.Namespace) -> str:
         f"{r['_steps_seen']}; step time p50 {r['_step_ms_p50']:.1f} ms, max "
         f"{r['_step_ms_max']:.1f} ms",
         f"mean stage times [ms]: {stages}",
+        f"API latency p90 {r['_api_p90_ms']:.1f} ms, max {r['_api_max_ms']:.1f} ms; loop "
+        f"lateness max {r['_jitter_max_ms']:.1f} ms",
         f"API: {r['_api_sent']} sent, {r['_api_errors']} errors, {r['_api_skipped']} skipped "
         f"(over {MAX_IN_FLIGHT} in flight)",
         f"viewers: {r['_viewer_msgs']} websocket frames, {r['_viewer_kib_s']:.1f} KiB/s in all, "

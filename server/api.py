@@ -15,6 +15,7 @@ import logging
 import math
 import re
 import threading
+import time
 from collections.abc import AsyncIterator, Callable
 from pathlib import Path
 from typing import Annotated, Any
@@ -131,11 +132,29 @@ def _status_model(svc: Service, s: LoopState) -> StatusOut:
     )
 
 
+class Prerender:
+    """A loop publisher: renders the cached responses in the loop's own thread as soon as a
+    state is published - while someone polls (a request in the last ``keep_s``) - so that
+    requests find them ready instead of building them on the request path."""
+
+    def __init__(self, svc: Service, caches: dict[str, PublishedCache], keep_s: float = 10.0):
+        self.svc = svc
+        self.caches = caches
+        self.keep_s = keep_s
+        self.last_request = -math.inf
+
+    def publish(self, state: LoopState) -> None:
+        if time.monotonic() - self.last_request <= self.keep_s:
+            for cache in self.caches.values():
+                cache.render(self.svc, state)
+
+
 async def _published(request: Request, name: str) -> Response:
     """A cached response of the latest state: served on the event loop when cached (no thread
     hop), built in a worker thread otherwise (never blocking the loop's scheduler)."""
     svc = _service(request)
     cache: PublishedCache = request.app.state.caches[name]
+    request.app.state.prerender.last_request = time.monotonic()
     state = svc.loop.latest
     body = cache.peek(state)
     if body is None:
@@ -543,6 +562,8 @@ def create_app(
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         svc = service_factory()
         app.state.service = svc
+        app.state.prerender = Prerender(svc, app.state.caches)
+        svc.loop.publishers.append(app.state.prerender)
         try:
             if run_loop:
                 await svc.start(with_viser=with_viser)
