@@ -49,7 +49,9 @@ class Drive(Protocol):
     def apply(self, speed: float, steering: float) -> DriveState:
         """Command a speed (m/s) and steering angle (rad); returns what was applied after clamping.
 
-        Raises :class:`DriveFault` (with the motors stopped) when the hardware fails.
+        Raises :class:`DriveFault` (with the motors stopped) when the hardware fails, and
+        ``ValueError`` (with the motors stopped) for a NaN or infinite command: a bad command
+        is a bug upstream, made loud, never applied.
         """
         ...
 

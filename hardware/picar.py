@@ -290,6 +290,13 @@ class PiCarDrive:
                 raise DriveFault("the drive is closed; open the car again")
             if self._halted:
                 raise DriveFault(f"the drive was halted by {self._halted}; the motors are off")
+            if not (math.isfinite(speed) and math.isfinite(steering)):
+                self.hw.stop()
+                self._state = DriveState(0.0, 0.0, self.clock.now(), None)
+                raise ValueError(
+                    f"drive command must be finite, got speed={speed!r}, "
+                    f"steering={steering!r}; the car has been stopped"
+                )
             speed, steering = self.clamp(float(speed), float(steering))
             units = speed_to_units(speed, self.config.speed)
             servo_deg = steering_to_servo_deg(steering, self.config.steering)

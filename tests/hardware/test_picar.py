@@ -75,8 +75,9 @@ def test_apply_converts_and_clamps(bus, pins, clock) -> None:
     assert pins.levels == {17: False, 27: False}
     assert bus.counts(LEFT)[1] == round(70 * 4095 / 100)
     assert car.drive.state == state
-    state = car.drive.apply(float("nan"), 0.1)  # bad data: applied as a stop
-    assert state.speed == 0.0
+    with pytest.raises(ValueError, match="must be finite"):  # bad data: stop, then refuse
+        car.drive.apply(float("nan"), 0.1)
+    assert car.drive.state.speed == 0.0
     assert_stopped(bus)
     car.close()
 
