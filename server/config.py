@@ -98,7 +98,9 @@ class RecordSection:
 @dataclass(frozen=True)
 class ServiceConfig:
     """All sections. ``sim`` is the simulated car's table (``hardware.sim.config.SimConfig``
-    fields: noise, lag, camera fps, lens file, ...), checked when the simulated car is built."""
+    fields: noise, lag, camera fps, lens file, ...) and ``sensor`` the landmark sensor's
+    (``vision.sensor.SensorConfig``: decoder, refinement, fusion); both are checked by their
+    owners' own validation, with the key named."""
 
     service: ServiceSection = field(default_factory=ServiceSection)
     car: CarSection = field(default_factory=CarSection)
@@ -107,6 +109,7 @@ class ServiceConfig:
     navigation: NavigationSection = field(default_factory=NavigationSection)
     record: RecordSection = field(default_factory=RecordSection)
     sim: dict[str, Any] = field(default_factory=dict)
+    sensor: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         _check_ranges(self)
@@ -232,6 +235,18 @@ def _sim_table(value: Any) -> dict[str, Any]:
     return dict(value)
 
 
+def _sensor_table(value: Any) -> dict[str, Any]:
+    from vision.sensor import SensorConfig
+
+    if isinstance(value, dict) and "frames_per_step" in value:
+        raise ConfigError("sensor.frames_per_step: set it as loop.frames_per_step")
+    try:
+        SensorConfig.from_mapping(value)
+    except ValueError as exc:
+        raise ConfigError(f"sensor: {exc}") from exc
+    return dict(value)
+
+
 def config_from_mapping(data: dict[str, Any]) -> ServiceConfig:
     """Build and validate a :class:`ServiceConfig` from parsed TOML."""
     hints = typing.get_type_hints(ServiceConfig)
@@ -243,6 +258,9 @@ def config_from_mapping(data: dict[str, Any]) -> ServiceConfig:
             raise ConfigError(f"{name}: unknown section (known sections: {known})")
         if name == "sim":
             kwargs[name] = _sim_table(value)
+            continue
+        if name == "sensor":
+            kwargs[name] = _sensor_table(value)
             continue
         kwargs[name] = _section(hints[name], value, name)
     return ServiceConfig(**kwargs)

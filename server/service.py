@@ -166,7 +166,9 @@ def build_service(config: ServiceConfig, *, car: Car | None = None, world: Any =
             camera_model,
             geometry.camera,
             registry,
-            SensorConfig(frames_per_step=config.loop.frames_per_step),
+            SensorConfig.from_mapping(
+                {**config.sensor, "frames_per_step": config.loop.frames_per_step}
+            ),
         )
         perception = CameraPerception(car.camera, sensor, config.loop.frames_per_step)
 
@@ -259,7 +261,7 @@ def build_service(config: ServiceConfig, *, car: Car | None = None, world: Any =
 def asdict_sections(config: ServiceConfig) -> dict[str, Any]:
     """The config's sections (the token left out: it must never land in a log)."""
     out = {}
-    for name in ("service", "car", "loop", "slam", "navigation", "record", "sim"):
+    for name in ("service", "car", "loop", "slam", "navigation", "record", "sim", "sensor"):
         section = getattr(config, name)
         if name == "service":
             from dataclasses import replace
