@@ -64,14 +64,13 @@ class SavedMap:
         )
 
 
-def save_map(
-    path: str | os.PathLike[str],
+def map_document(
     source: EkfSlam | MapSnapshot,
     *,
     full_covariance: bool = False,
     metadata: dict[str, Any] | None = None,
-) -> None:
-    """Write the map of an :class:`EkfSlam` or a :class:`MapSnapshot` to ``path`` (atomically).
+) -> dict[str, Any]:
+    """The map of an :class:`EkfSlam` or a :class:`MapSnapshot` as a JSON-ready document.
 
     With ``full_covariance`` (only for an EkfSlam) the whole P is stored too, so that the
     correlations between landmarks survive the round trip.
@@ -85,7 +84,7 @@ def save_map(
         snap, full = source, None
     else:
         raise TypeError(f"save_map needs an EkfSlam or a MapSnapshot, got {type(source).__name__}")
-    doc = {
+    return {
         "format": MAP_FORMAT,
         "version": MAP_VERSION,
         "frame": "map",
@@ -104,6 +103,17 @@ def save_map(
         "covariance": None if full is None else full.tolist(),
         "metadata": dict(metadata or {}),
     }
+
+
+def save_map(
+    path: str | os.PathLike[str],
+    source: EkfSlam | MapSnapshot,
+    *,
+    full_covariance: bool = False,
+    metadata: dict[str, Any] | None = None,
+) -> None:
+    """Write :func:`map_document` of ``source`` to ``path`` (atomically)."""
+    doc = map_document(source, full_covariance=full_covariance, metadata=metadata)
     target = Path(path)
     text = json.dumps(doc, indent=1, allow_nan=False)
     fd, tmp = tempfile.mkstemp(dir=target.parent or Path("."), prefix=target.name, suffix=".tmp")
@@ -143,13 +153,27 @@ def load_map(path: str | os.PathLike[str]) -> SavedMap:
         raise MapFileError(f"{where}: no such file") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise MapFileError(f"{where}: cannot be read ({exc})") from None
+    return parse_map(text, where)
+
+
+def parse_map(text: str | bytes, where: str = "map") -> SavedMap:
+    """Check the text of a map file (``where`` names it in errors)."""
     try:
         doc = json.loads(text)
-    except json.JSONDecodeError as exc:
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        detail = (
+            f"line {exc.lineno}, column {exc.colno}: {exc.msg}"
+            if isinstance(exc, json.JSONDecodeError)
+            else str(exc)
+        )
         raise MapFileError(
-            f"{where}: not valid JSON (line {exc.lineno}, column {exc.colno}: {exc.msg});"
-            " the file is corrupt or not a map"
+            f"{where}: not valid JSON ({detail}); the file is corrupt or not a map"
         ) from None
+    return map_from_document(doc, where)
+
+
+def map_from_document(doc: Any, where: str = "map") -> SavedMap:
+    """Check a parsed map document (see :func:`map_document`)."""
     if not isinstance(doc, dict) or doc.get("format") != MAP_FORMAT:
         found = doc.get("format") if isinstance(doc, dict) else type(doc).__name__
         raise MapFileError(
