@@ -260,6 +260,7 @@ async def run(args: argparse.Namespace) -> dict[str, Any]:
         "_api_p90_ms": float(np.percentile(lat, 90)) if lat.size else float("nan"),
         "_api_max_ms": float(lat.max()) if lat.size else float("nan"),
         "_jitter_max_ms": float(late.max()) if late.size else float("nan"),
+        "_late_over_20": int(np.count_nonzero(late > 20.0)),
         "_api_errors": api.errors,
         "_api_skipped": api.skipped,
         "_api_sent": api.sent,
@@ -297,7 +298,8 @@ def table(r: dict[str, Any], args: argparse.Namespace) -> str:
         f"{r['_step_ms_max']:.1f} ms",
         f"mean stage times [ms]: {stages}",
         f"API latency p90 {r['_api_p90_ms']:.1f} ms, max {r['_api_max_ms']:.1f} ms; loop "
-        f"lateness max {r['_jitter_max_ms']:.1f} ms",
+        f"lateness max {r['_jitter_max_ms']:.1f} ms, {r['_late_over_20']} steps started over 20 ms "
+        "late (with 60 steps, p99 is about the worst step)",
         f"API: {r['_api_sent']} sent, {r['_api_errors']} errors, {r['_api_skipped']} skipped "
         f"(over {MAX_IN_FLIGHT} in flight)",
         f"viewers: {r['_viewer_msgs']} websocket frames, {r['_viewer_kib_s']:.1f} KiB/s in all, "
