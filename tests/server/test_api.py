@@ -743,3 +743,19 @@ def test_nothing_answers_500(make_harness: Callable[..., Harness], spec: dict[st
 
 def test_the_token_here_is_the_services(h: Harness) -> None:
     assert h.svc.token == TOKEN == h.token
+
+
+def test_status_and_state_are_the_latest_published_never_stale(h: Harness) -> None:
+    from server.api import state_out
+
+    assert h.post("/api/start", json={"mode": "circle"}).status_code == 200
+    for _ in range(5):
+        h.step()
+        for _ in range(3):  # repeated polls of one published state: the same answer
+            got = h.get("/api/state").json()
+            want = json.loads(state_out(h.svc.loop.latest).model_dump_json())
+            assert got == want
+        assert h.get("/api/status").json()["step"] == h.svc.loop.latest.step == h.steps
+    h.post("/api/stop", auth=False)  # an action republishes between steps: seen at once
+    assert h.get("/api/state").json()["mode"] == "idle"
+    assert h.get("/api/status").json()["message"] == "stopped from the API"
