@@ -14,6 +14,7 @@ and puts the loop in a fault state with the reason; only :meth:`clear_fault` lea
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import logging
 import math
 import threading
@@ -101,6 +102,9 @@ class ControlLoop:
         self._started_at = self._t_last
         self._frames_since = self._t_last
         self._applied = (0.0, 0.0)
+        # (clock time, (speed, steering)) whenever the applied control changes: the prediction
+        # integrates exactly what the motors got, also when a stop came between two steps
+        self._controls: list[tuple[float, tuple[float, float]]] = [(self._t_last, (0.0, 0.0))]
         self._trail: deque[tuple[float, float, float]] = deque(maxlen=settings.trail_length)
         self._step_index = 0
         self._pending_ops: list[dict[str, Any]] = []
@@ -119,7 +123,7 @@ class ControlLoop:
         with self._drive_lock:
             self._stop_epoch += 1
             self.car.drive.stop()
-            self._applied = (0.0, 0.0)
+            self._set_applied((0.0, 0.0))
         with self._lock:
             self.navigator.set_idle(reason or "stopped")
             self.message = reason or "stopped"
@@ -187,7 +191,7 @@ class ControlLoop:
         with self._drive_lock:
             self._stop_epoch += 1
             self.car.drive.stop()
-            self._applied = (0.0, 0.0)
+            self._set_applied((0.0, 0.0))
         with self._lock:
             self.fault = reason
             self.navigator.set_idle(f"fault: {reason}")
@@ -236,6 +240,18 @@ class ControlLoop:
         self._watchdog()
         t = time.perf_counter()
         self._step_index += 1
+        # recorded before the state is built, so the published health counts this step (its
+        # publish time and total are filled in below: stage_s is the same dict)
+        self.health.record(
+            StepTiming(
+                index=self._step_index,
+                deadline=now if deadline is None else deadline,
+                lateness_s=max(0.0, lateness_s),
+                stage_s=stages,
+                total_s=t - t_start,
+                overrun=False,
+            )
+        )
         state = self._build_state(command)
         self.latest = state
         for p in self.publishers:
@@ -255,17 +271,10 @@ class ControlLoop:
                 log.exception("recorder failed; recording stops")
                 self.recorder = None
         stages["publish"] = time.perf_counter() - t
-        total = time.perf_counter() - t_start
-        self.health.record(
-            StepTiming(
-                index=self._step_index,
-                deadline=now if deadline is None else deadline,
-                lateness_s=max(0.0, lateness_s),
-                stage_s=stages,
-                total_s=total,
-                overrun=False,
+        if self.health.recent and self.health.recent[-1].index == self._step_index:
+            self.health.recent[-1] = dataclasses.replace(
+                self.health.recent[-1], total_s=time.perf_counter() - t_start
             )
-        )
         return state
 
     def _estimate(self, now: float, perceived: Perceived, record: dict[str, Any]) -> None:
@@ -274,7 +283,8 @@ class ControlLoop:
         t_prev = self._t_last
         t_obs = float(np.median([o.stamp for o in obs])) if obs else now
         t_obs = min(max(t_obs, t_prev), now)
-        self._predict(t_obs - t_prev, record)
+        for dt, u in self._control_pieces(t_prev, t_obs):
+            self._predict(dt, u, record)
         for o in obs:
             new = o.landmark_id not in self.ekf.landmark_ids
             R = np.asarray(o.covariance, dtype=float)
@@ -294,17 +304,19 @@ class ControlLoop:
                 self.health.observations_accepted += 1
             else:
                 self.health.observations_gated += 1
-        self._predict(now - t_obs, record)
+        for dt, u in self._control_pieces(t_obs, now):
+            self._predict(dt, u, record)
+        self._forget_controls_before(now)
         self._t_last = now
         self.health.frames_used += perceived.frames_used
         self.health.foreign_codes += perceived.foreign_codes
         pose = self.ekf.pose
         self._trail.append((float(pose[0]), float(pose[1]), float(pose[2])))
 
-    def _predict(self, dt: float, record: dict[str, Any]) -> None:
+    def _predict(self, dt: float, u: tuple[float, float], record: dict[str, Any]) -> None:
         if dt <= 0.0:
             return
-        v, gamma = self._applied
+        v, gamma = u
         s = self.settings
         sv = s.speed_sigma_frac * abs(v) + s.speed_sigma_min
         U = np.diag([sv**2, s.steering_sigma**2])
@@ -326,11 +338,36 @@ class ControlLoop:
             if self.navigator.mode == "idle":
                 if self._applied != (0.0, 0.0):
                     self.car.drive.stop()
-                self._applied = (0.0, 0.0)
+                    self._set_applied((0.0, 0.0))
                 return (0.0, 0.0)
             state = self.car.drive.apply(speed, steering)
-            self._applied = (state.speed, state.steering)
+            self._set_applied((state.speed, state.steering))
             return self._applied
+
+    def _set_applied(self, u: tuple[float, float]) -> None:
+        """Note a change of the applied control (callers hold the drive lock)."""
+        self._applied = u
+        self._controls.append((self.car.clock.now(), u))
+
+    def _control_pieces(self, t0: float, t1: float) -> list[tuple[float, tuple[float, float]]]:
+        """``(duration, control)`` pieces covering [t0, t1] from the control history."""
+        with self._drive_lock:
+            history = list(self._controls)
+        pieces = []
+        for k, (t, u) in enumerate(history):
+            end = history[k + 1][0] if k + 1 < len(history) else math.inf
+            lo, hi = max(t, t0), min(end, t1)
+            if hi > lo:
+                pieces.append((hi - lo, u))
+        return pieces
+
+    def _forget_controls_before(self, t: float) -> None:
+        """Keep the control in force at ``t`` and what came after it."""
+        with self._drive_lock:
+            k = 0
+            while k + 1 < len(self._controls) and self._controls[k + 1][0] <= t:
+                k += 1
+            del self._controls[:k]
 
     def _watchdog(self) -> None:
         if self.fault is not None:

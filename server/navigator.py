@@ -121,9 +121,9 @@ class Navigator:
         legs: list[Path] = []
         start = np.asarray(pose, dtype=float)
         for i, g in enumerate(goals):
-            self.check_goal(g)
             goal_xy = np.array([g.x, g.y])
             try:
+                self.check_goal(g)
                 p = plan_from(world, start, goal_xy, planner, g.heading)
             except NoPathError as exc:
                 where = f"goal {i + 1} of {len(goals)}: " if len(goals) > 1 else ""

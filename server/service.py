@@ -192,7 +192,7 @@ def build_service(config: ServiceConfig, *, car: Car | None = None, world: Any =
         bounds=bounds,
         obstacles=ObstacleConfig(
             stand_radius=stand,
-            car_radius=geometry.radius,
+            car_radius=geometry.radius + geometry.wheelbase / 2,  # body disc ahead of the axle
             margin=nav.margin,
             k_sigma=nav.k_sigma,
         ),

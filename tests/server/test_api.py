@@ -49,11 +49,6 @@ def test_status_and_config_describe_the_simulated_car(h: Harness) -> None:
     assert s["health"]["steps"] >= 2
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="server/loop.py step_once records the step's timing after publishing the state, so "
-    "the published health lags one step (fix: record before _build_state; see the report)",
-)
 def test_published_health_counts_the_step_it_belongs_to(h: Harness) -> None:
     h.step(3)
     s = h.get("/api/status").json()
@@ -285,22 +280,11 @@ def test_goal_outside_the_arena_is_refused_with_the_reason(h: Harness) -> None:
     assert h.get("/api/status").json()["mode"] == "idle"  # nothing was started
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="server/navigator.py plan_route calls check_goal outside the try that prefixes "
-    "'goal i of n: ' (fix: move it into the try; see the report)",
-)
 def test_a_route_goal_outside_the_arena_is_named_by_its_place(h: Harness) -> None:
     r = h.post("/api/route", json={"goals": [{"x": 0.0, "y": 0.5}, {"x": 0.0, "y": -7.0}]})
     assert r.status_code == 409 and "goal 2 of 2" in r.json()["detail"]
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="the planner keeps the rear axle (the pose) a car radius from the arena edge, but the "
-    "simulated body disc is centred half a wheelbase ahead of it: a goal near the edge ends in "
-    "a collision fault (see the report)",
-)
 def test_a_goal_near_the_arena_edge_does_not_drive_into_it(h: Harness) -> None:
     r = h.post("/api/goal", json={"x": 1.84, "y": -0.3})
     if r.status_code == 409:  # refused: too close to the edge for the car's body
@@ -334,12 +318,6 @@ def test_map_reset_forgets_landmarks_and_keeps_the_pose(h: Harness) -> None:
     )
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="server/loop.py: stop() zeroes the applied control at once, so the next step "
-    "predicts standstill over the whole period and the motion before the stop is lost from "
-    "the estimate (fix: predict piecewise over control changes; see the report)",
-)
 def test_a_stop_between_steps_keeps_the_motion_before_it_in_the_estimate(h: Harness) -> None:
     assert h.post("/api/start", json={"mode": "circle"}).status_code == 200
     h.step(20)
