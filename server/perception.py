@@ -9,10 +9,10 @@ from typing import Protocol
 
 import numpy as np
 from numpy.typing import NDArray
-from vision.sensor import LandmarkSensor
 
 from hardware.interfaces import Camera
 from vision.observation import Observation
+from vision.sensor import LandmarkSensor
 
 
 @dataclass(frozen=True)
