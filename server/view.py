@@ -81,9 +81,7 @@ class ViserMap:
         self._handles: dict[str, object] = {}
         self._trail_frozen = 0
         self._publish_lock = threading.Lock()
-        server.gui.configure_theme(
-            control_layout="collapsible", control_width="small", show_share_button=False
-        )
+        server.gui.configure_theme(control_width="small", show_share_button=False)
         scene = server.scene
         scene.set_up_direction("+z")
         xmin, ymin, xmax, ymax = bounds
