@@ -36,6 +36,7 @@ class LoopHealth:
     observations_accepted: int = 0
     observations_gated: int = 0
     observations_new: int = 0
+    observations_refused: int = 0
     foreign_codes: int = 0
     drive_faults: int = 0
     camera_staleness_s: float = float("inf")
@@ -85,6 +86,7 @@ class LoopHealth:
             "observations_accepted": self.observations_accepted,
             "observations_gated": self.observations_gated,
             "observations_new": self.observations_new,
+            "observations_refused": self.observations_refused,
             "foreign_codes": self.foreign_codes,
             "drive_faults": self.drive_faults,
             "camera_staleness_s": None if stale == float("inf") else stale,

@@ -286,9 +286,14 @@ class ControlLoop:
         for dt, u in self._control_pieces(t_prev, t_obs):
             self._predict(dt, u, record)
         for o in obs:
-            new = o.landmark_id not in self.ekf.landmark_ids
+            new = not self.ekf.has_landmark(o.landmark_id)
             R = np.asarray(o.covariance, dtype=float)
-            result = self.ekf.update(o.landmark_id, o.z, R, o.sensor_offset)
+            try:
+                result = self.ekf.update(o.landmark_id, o.z, R, o.sensor_offset)
+            except ValueError as exc:  # refused (non-finite, degenerate); the state is unchanged
+                self.health.observations_refused += 1
+                log.warning("observation of landmark %s refused: %s", o.landmark_id, exc)
+                continue
             record["ops"].append(
                 {
                     "op": "update",

@@ -121,3 +121,18 @@ def test_deadlines_are_absolute_and_overruns_counted(tmp_path: Path) -> None:
     assert loop.health.overruns == 1
     assert np.diff(k)[4] == 4, "the missed deadlines are skipped, not run late in a burst"
     assert svc.car.drive.state.speed == 0.0  # run() ends with the motors stopped
+
+
+def test_a_bad_observation_is_refused_and_counted_not_a_fault(tmp_path: Path) -> None:
+    from server.perception import Perceived
+    from vision.observation import Observation
+
+    svc = make(tmp_path)
+    good = Observation(3, 1.0, 0.1, np.diag([1e-4, 1e-4]), stamp=0.5)
+    bad = Observation(4, float("nan"), 0.0, np.diag([1e-4, 1e-4]), stamp=0.5)
+    svc.loop.perception.perceive = lambda *_: Perceived([good, bad], newest_stamp=0.5)  # type: ignore[method-assign]
+    svc.car.clock.advance(0.5)
+    st = svc.loop.step_once()
+    assert st.fault is None
+    assert [lm.landmark_id for lm in st.landmarks] == [3]
+    assert st.health["observations_refused"] == 1 and st.health["observations_new"] == 1
