@@ -9,7 +9,7 @@ import contextlib
 import logging
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -19,14 +19,16 @@ from hardware.interfaces import Car
 from navigation.command import DriveCommand
 from navigation.controller import CarLimits
 from navigation.follower import FollowerConfig, PathFollower
+from navigation.path import NoPathError
 from navigation.world import ObstacleConfig
 from server.auth import load_or_create_token
 from server.car_factory import open_car
 from server.config import ServiceConfig
-from server.loop import ControlLoop, LoopSettings
+from server.loop import ControlLoop, LoopFaultError, LoopSettings
 from server.navigator import Navigator
 from server.perception import CameraPerception, DirectPerception, Perception
 from server.recorder import Recorder
+from server.state import GoalPose
 from vision.camera import CameraModel
 from vision.registry import LandmarkInfo, LandmarkRegistry
 from vision.sensor import LandmarkSensor, SensorConfig
@@ -49,7 +51,6 @@ class Service:
     viser_server: Any = None
     view: Any = None
     task: asyncio.Task[None] | None = None
-    extras: dict[str, Any] = field(default_factory=dict)
 
     async def start(self, with_viser: bool = True) -> None:
         """Start the viser server (optional) and the control loop task."""
@@ -89,10 +90,6 @@ class Service:
 
     def goal_from_click(self, x: float, y: float) -> str:
         """A goal set by clicking the viser ground plane (runs in viser's thread)."""
-        from navigation.path import NoPathError
-        from server.loop import LoopFaultError
-        from server.state import GoalPose
-
         try:
             legs = self.loop.start_route([GoalPose(x, y)], None)
         except (NoPathError, LoopFaultError) as exc:
@@ -102,7 +99,6 @@ class Service:
     async def stop(self) -> None:
         """Reverse order: loop (motors stopped), viser, recorder, car."""
         self.loop.stop("service stopping")
-        self.loop._running = False
         if self.task is not None:
             self.task.cancel()
             with contextlib.suppress(asyncio.CancelledError, Exception):
@@ -131,6 +127,14 @@ def build_service(config: ServiceConfig, *, car: Car | None = None, world: Any =
     token = load_or_create_token(config.service.token, config.service.token_file)
     if car is None:
         car, world = open_car(config)
+    try:
+        return _build(config, car, world, token)
+    except BaseException:
+        car.close()  # a bad file after the car was opened: motors off, camera released
+        raise
+
+
+def _build(config: ServiceConfig, car: Car, world: Any, token: str) -> Service:
     geometry = car.geometry
 
     if world is not None:
