@@ -27,6 +27,8 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
+from slam.geometry import wrap_angle
+
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
@@ -66,8 +68,7 @@ class GroundTruth:
         y = np.interp(times, self.t, self.pose[:, 1])
         unwrapped = np.unwrap(self.pose[:, 2])
         theta = np.interp(times, self.t, unwrapped)
-        theta = np.pi - np.mod(np.pi - theta, 2.0 * np.pi)
-        return np.column_stack([x, y, theta])
+        return np.column_stack([x, y, wrap_angle(theta)])
 
     def covers(self, times: FloatArray) -> NDArray[np.bool_]:
         """Which ``times`` lie inside the recorded span of ground truth."""
