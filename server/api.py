@@ -13,7 +13,6 @@ import asyncio
 import contextlib
 import logging
 import math
-import re
 import threading
 import time
 from collections.abc import AsyncIterator, Callable
@@ -369,8 +368,7 @@ def build_router() -> APIRouter:
         responses={409: {"description": "no path, or the car is in fault"}},
     )
     async def goal(request: Request, body: GoalRequest) -> PlanOut:
-        g = GoalIn(x=body.x, y=body.y, heading=body.heading)
-        return await _start_route(_service(request), _goals([g]), body.planner)
+        return await _start_route(_service(request), _goals([body]), body.planner)
 
     @r.post(
         "/route",
@@ -443,7 +441,7 @@ def build_router() -> APIRouter:
                 filter_from_json, raw, gate_chi2=svc.loop.settings.gate_chi2
             )
         except MapFileError as exc:
-            raise HTTPException(422, _upload_message(str(exc))) from exc
+            raise HTTPException(422, str(exc)) from exc
         except (RecursionError, ValueError, TypeError) as exc:  # nested too deep, odd values
             raise HTTPException(
                 422, f"the uploaded map is not a picar-slam map file ({type(exc).__name__})"
@@ -457,14 +455,6 @@ def build_router() -> APIRouter:
         return Ack(message="fault cleared")
 
     return r
-
-
-def _upload_message(text: str) -> str:
-    """The map reader's message without the temporary file's path."""
-    return _UPLOAD_PATH.sub("the uploaded map", text, count=1)
-
-
-_UPLOAD_PATH = re.compile(r"^map file \S*uploaded-map\.json")
 
 
 def _camera_jpeg(svc: Service) -> bytes | None:
