@@ -69,12 +69,11 @@ def _as_matrix(value: Any, key: str) -> NDArray[np.float64]:
         raise CameraFileError(f"must be a 3x3 matrix, got shape {K.shape}", key=key)
     if not np.all(np.isfinite(K)):
         raise CameraFileError("contains a non-finite number", key=key)
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    fx, fy = K[0, 0], K[1, 1]
     if not (fx > 0 and fy > 0):
         raise CameraFileError(f"focal lengths fx={fx:g}, fy={fy:g} must be positive", key=key)
     if K[1, 0] != 0 or not np.allclose(K[2], [0.0, 0.0, 1.0]):
         raise CameraFileError("must have the form [[fx, s, cx], [0, fy, cy], [0, 0, 1]]", key=key)
-    del cx, cy
     return K
 
 
@@ -268,26 +267,23 @@ class CameraModel:
     def _residual(
         self, xy: NDArray[np.float64], target: NDArray[np.float64]
     ) -> NDArray[np.float64]:
-        """Reprojection error (px) of normalized points, inf where the lens folds (det <= 0)."""
-        if not np.all(np.isfinite(xy)):
-            xy = np.where(np.isfinite(xy), xy, 0.0)
-        P = np.empty((len(xy), 1, 3))
-        P[:, 0, :2] = xy
-        P[:, 0, 2] = 1.0
+        """Reprojection error (px) of normalized points: inf where a point is not finite or the
+        lens folds there (det <= 0)."""
+        finite = np.all(np.isfinite(xy), axis=1)
+        P = np.c_[np.where(finite[:, None], xy, 0.0), np.ones(len(xy))].reshape(-1, 1, 3)
         uv, J = cv2.projectPoints(P, np.zeros(3), np.zeros(3), self.K, self.dist)
         r = uv.reshape(-1, 2) - target
         err = np.hypot(r[:, 0], r[:, 1])
         Jt = J[:, 3:5].reshape(-1, 2, 2)
         det = Jt[:, 0, 0] * Jt[:, 1, 1] - Jt[:, 0, 1] * Jt[:, 1, 0]
-        err[~(det > 0)] = np.inf
+        err[~(det > 0) | ~finite] = np.inf
         err[~np.isfinite(err)] = np.inf
         return err
 
     def _newton(
         self, xy: NDArray[np.float64], target: NDArray[np.float64]
     ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        xy = np.where(np.isfinite(xy), xy, 0.0).copy()
-        err = np.full(len(xy), np.inf)
+        xy = np.where(np.isfinite(xy), xy, 0.0)
         for _ in range(NEWTON_STEPS):
             P = np.c_[xy, np.ones(len(xy))].reshape(-1, 1, 3)
             uv, J = cv2.projectPoints(P, np.zeros(3), np.zeros(3), self.K, self.dist)
@@ -309,15 +305,7 @@ class CameraModel:
             scale = np.minimum(1.0, 0.5 / np.maximum(norm, 1e-300))
             xy -= step * scale[:, None]
         # Points where the projection is not locally invertible (folded lens) are not solutions.
-        P = np.c_[xy, np.ones(len(xy))].reshape(-1, 1, 3)
-        uv, J = cv2.projectPoints(P, np.zeros(3), np.zeros(3), self.K, self.dist)
-        r = uv.reshape(-1, 2) - target
-        err = np.hypot(r[:, 0], r[:, 1])
-        Jt = J[:, 3:5].reshape(-1, 2, 2)
-        det = Jt[:, 0, 0] * Jt[:, 1, 1] - Jt[:, 0, 1] * Jt[:, 1, 0]
-        err[~(det > 0)] = np.inf
-        err[~np.isfinite(err)] = np.inf
-        return xy, err
+        return xy, self._residual(xy, target)
 
     def project(self, points_optical: ArrayLike) -> NDArray[np.float64]:
         """Points (N, 3) in the optical frame -> distorted pixels (N, 2).

@@ -167,6 +167,13 @@ def test_pixels_beyond_the_lens_fold_are_nan() -> None:
     np.testing.assert_allclose(folded.project(np.c_[xy[1:], [1.0, 1.0]]), px[1:], atol=1e-6)
 
 
+def test_a_non_finite_ray_is_no_solution_for_any_pixel() -> None:
+    # The residual that decides "converged" must not score a NaN ray as the point (0, 0), which
+    # reprojects exactly onto the principal point.
+    err = WIDE._residual(np.array([[np.nan, np.nan], [0.0, 0.0]]), np.array([[WIDE.cx, WIDE.cy]]))
+    assert np.isinf(err[0]) and err[1] < 1e-9
+
+
 def test_shapes_are_checked() -> None:
     cam = CameraModel.default()
     assert cam.undistort_pixels(np.zeros((0, 2))).shape == (0, 2)
