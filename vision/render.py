@@ -164,15 +164,22 @@ def _noise_bank(height: int, width: int) -> NDArray[np.float32]:
 
 @dataclass(frozen=True)
 class _Canvas:
-    """Undistorted drawing space: pixels ``q = s * u_undistorted + offset``."""
+    """Undistorted drawing space: pixels ``q = scale * u_undistorted + offset``."""
 
-    K: NDArray[np.float64]  # projection of optical-frame points onto the canvas
+    scale: float
+    offset: NDArray[np.float64]  # (2,)
     width: int
     height: int
     map1: NDArray | None  # remap maps from output pixel to canvas pixel (None: identity)
     map2: NDArray | None
     map_x: NDArray[np.float32] | None = None  # the same maps in float, for point look-ups
     map_y: NDArray[np.float32] | None = None
+
+    def place(
+        self, camera: CameraModel, points_optical: NDArray[np.float64]
+    ) -> NDArray[np.float64]:
+        """Canvas pixels (N, 2) of optical-frame points (N, 3) in front of ``camera``."""
+        return camera.project_undistorted(points_optical) * self.scale + self.offset
 
     def lookup(self, px: NDArray[np.float64]) -> NDArray[np.float64]:
         """Canvas position of distorted output pixels (N, 2) through the map (bilinear)."""
@@ -197,7 +204,7 @@ def _canvas(camera: CameraModel) -> _Canvas:
     if found is not None:
         return found
     if not camera.has_distortion:
-        canvas = _Canvas(np.array(camera.K), camera.width, camera.height, None, None)
+        canvas = _Canvas(1.0, np.zeros(2), camera.width, camera.height, None, None)
         cache["render_canvas"] = canvas
         return canvas
     W, H = camera.width, camera.height
@@ -217,14 +224,6 @@ def _canvas(camera: CameraModel) -> _Canvas:
     s = min(1.0, math.sqrt(MAX_CANVAS_FACTOR * W * H / area))
     cw, ch = int(math.ceil((hi[0] - lo[0]) * s)) + 1, int(math.ceil((hi[1] - lo[1]) * s)) + 1
     offset = -lo * s
-    K = np.array(camera.K, dtype=float)
-    Kc = np.array(
-        [
-            [s * K[0, 0], s * K[0, 1], s * K[0, 2] + offset[0]],
-            [0.0, s * K[1, 1], s * K[1, 2] + offset[1]],
-            [0.0, 0.0, 1.0],
-        ]
-    )
     q = und * s + offset
     q[~valid] = -1000.0
     # Bilinear upsampling of the grid map to every output pixel.
@@ -236,18 +235,13 @@ def _canvas(camera: CameraModel) -> _Canvas:
     mx = cv2.remap(q[..., 0].astype(np.float32), FX, FY, cv2.INTER_LINEAR)
     my = cv2.remap(q[..., 1].astype(np.float32), FX, FY, cv2.INTER_LINEAR)
     map1, map2 = cv2.convertMaps(mx, my, cv2.CV_16SC2)
-    canvas = _Canvas(Kc, cw, ch, map1, map2, mx, my)
+    canvas = _Canvas(s, offset, cw, ch, map1, map2, mx, my)
     cache["render_canvas"] = canvas
     log.debug("render canvas %dx%d (scale %.3f) for a %dx%d camera", cw, ch, s, W, H)
     return canvas
 
 
 # --------------------------------------------------------------------------- rendering
-def _project(K: NDArray[np.float64], P: NDArray[np.float64]) -> NDArray[np.float64]:
-    uvw = P @ K.T
-    return uvw[:, :2] / uvw[:, 2:3]
-
-
 def _warp_texture(
     canvas_img: NDArray[np.uint8], tex: NDArray[np.uint8], quad: NDArray[np.float64]
 ) -> None:
@@ -376,7 +370,7 @@ def render_plane(
     img = _start(canvas, rng, background)
     P_o = (P - t) @ R
     if np.all(P_o[:, 2] > NEAR_M):
-        quad = _project(canvas.K, P_o)
+        quad = canvas.place(camera, P_o)
         edges = np.linalg.norm(quad[[1, 2, 3, 0]] - quad, axis=1)
         h, w = tex.shape[:2]
         scale = max(edges[0], edges[2]) / w, max(edges[1], edges[3]) / h
@@ -424,7 +418,7 @@ def render_frame(
         _, _, normal = tag.axes()
         view = t - np.array([tag.x, tag.y, tag.z])
         cos_view = float(view @ normal) / max(float(np.linalg.norm(view)), 1e-12)
-        quad = _project(canvas.K, card_o)
+        quad = canvas.place(camera, card_o)
         if (
             quad[:, 0].max() < 0
             or quad[:, 1].max() < 0
@@ -467,7 +461,7 @@ def render_frame(
             continue
         if np.any(px < -0.5) or np.any(px[:, 0] > W - 0.5) or np.any(px[:, 1] > H - 0.5):
             continue
-        code_quad = _project(canvas.K, code_o)
+        code_quad = canvas.place(camera, code_o)
         # Inside the lens model's valid region the distortion map takes the distorted corners
         # back onto the pinhole ones (beyond a fold of the polynomial it does not).
         if not np.allclose(canvas.lookup(px), code_quad, atol=0.5):
