@@ -184,12 +184,19 @@ def polygon_is_simple(poly: FloatArray) -> bool:
     return bool(np.all(d > TOL)) and polygon_area(poly) > 0.0
 
 
-def regular_polygon(center: ArrayLike, radius: float, sides: int) -> FloatArray:
-    """CCW regular polygon CIRCUMSCRIBING the disc (centre, radius): its edges touch the disc.
+def regular_polygons(centers: ArrayLike, radii: ArrayLike, sides: int) -> FloatArray:
+    """(N, sides, 2): for each disc (centre, radius) the CCW regular polygon CIRCUMSCRIBING it.
 
-    Vertex k lies at angle ``2 pi k / sides`` and distance ``radius / cos(pi / sides)``.
+    Vertex k lies at angle ``2 pi k / sides`` and distance ``radius / cos(pi / sides)`` from
+    the centre (the visibility planner relies on that placement).
     """
-    c = np.asarray(center, dtype=float)
+    c = np.asarray(centers, dtype=float).reshape(-1, 2)
+    rr = np.asarray(radii, dtype=float).reshape(-1) / np.cos(np.pi / sides)
     ang = 2.0 * np.pi * np.arange(sides) / sides
-    rr = radius / np.cos(np.pi / sides)
-    return c + rr * np.stack([np.cos(ang), np.sin(ang)], axis=1)
+    unit = np.stack([np.cos(ang), np.sin(ang)], axis=1)
+    return c[:, None, :] + rr[:, None, None] * unit[None]
+
+
+def regular_polygon(center: ArrayLike, radius: float, sides: int) -> FloatArray:
+    """The CCW regular polygon circumscribing one disc (see :func:`regular_polygons`)."""
+    return regular_polygons(center, [radius], sides)[0]

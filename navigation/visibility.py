@@ -27,7 +27,13 @@ from numpy.typing import NDArray
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from navigation.geometry2d import TOL, cross2, point_segment_distance, segments_cross
+from navigation.geometry2d import (
+    TOL,
+    cross2,
+    point_segment_distance,
+    regular_polygons,
+    segments_cross,
+)
 from navigation.path import NoPathError
 from navigation.world import PlanningWorld
 
@@ -60,16 +66,12 @@ def _obstacles(world: PlanningWorld) -> _Obstacles:
     outer = np.zeros(O)
     inner = np.zeros(O)
     if n_disc:
-        # The discs' regular polygons all at once (as geometry2d.regular_polygon makes them).
-        ang = 2.0 * np.pi * np.arange(sides) / sides
-        unit = np.stack([np.cos(ang), np.sin(ang)], axis=1)
-        rr = world.radii / math.cos(math.pi / sides)
-        verts[:n_disc, :sides] = world.centers[:, None, :] + rr[:, None, None] * unit[None]
+        verts[:n_disc, :sides] = regular_polygons(world.centers, world.radii, sides)
         verts[:n_disc, sides:] = verts[:n_disc, sides - 1 : sides]
         count[:n_disc] = sides
         center[:n_disc] = world.centers
         inner[:n_disc] = world.radii
-        outer[:n_disc] = rr
+        outer[:n_disc] = world.radii / math.cos(math.pi / sides)
     for i, p in enumerate(extra, start=n_disc):
         k = p.shape[0]
         verts[i, :k] = p
@@ -228,7 +230,7 @@ def _ring_hits_regular(
     dq = np.hypot(qc[:, 0], qc[:, 1])
     phi = np.arctan2(qc[:, 1], qc[:, 0])
     k = np.round(phi / step)
-    theta_v = k * step  # vertex k lies at angle k * step (see geometry2d.regular_polygon)
+    theta_v = k * step  # vertex k lies at angle k * step (see geometry2d.regular_polygons)
     beyond = R * np.cos(theta_v - phi) > dq + TOL
     # Edge normals at v: theta_v -/+ step / 2; where does the line cross those edge lines?
     tau = []

@@ -28,7 +28,7 @@ from navigation.geometry2d import (
     point_segment_distance,
     polygon_is_simple,
     polygon_signed_distance,
-    regular_polygon,
+    regular_polygons,
     segments_polygon_clearance,
 )
 from navigation.path import Path
@@ -149,7 +149,7 @@ class PlanningWorld:
 
     def disc_polygons(self) -> list[FloatArray]:
         """Each disc as the CCW regular polygon circumscribing it (``disc_sides`` sides)."""
-        return [regular_polygon(d.center, d.radius, self.disc_sides) for d in self.discs]
+        return list(regular_polygons(self.centers, self.radii, self.disc_sides))
 
     def inside_bounds(self, points: ArrayLike, tol: float = TOL) -> BoolArray:
         p = np.asarray(points, dtype=float).reshape(-1, 2)
