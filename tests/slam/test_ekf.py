@@ -71,7 +71,7 @@ def test_sparse_correction_matches_dense_textbook_correction() -> None:
     sparse, dense, lms, rng = _pair()
     model = BicycleModel(0.14)
     true_pose = sparse.pose
-    for step in range(8):
+    for _ in range(8):
         sparse.predict(model, (0.3, 0.25), U, 0.5)
         dense.predict(model, (0.3, 0.25), U, 0.5)
         true_pose, _, _ = model.step(true_pose, (0.3, 0.25), 0.5)
@@ -82,7 +82,6 @@ def test_sparse_correction_matches_dense_textbook_correction() -> None:
             assert c.accepted
             assert c.mahalanobis2 == pytest.approx(d2, rel=1e-9)
             _assert_same(sparse, dense)
-        assert step >= 0
     assert sparse.stats.accepted == 32
 
 
