@@ -63,6 +63,7 @@ class LoopSection:
     camera_stale_s: float = 2.0
     overrun_streak: int = 5
     start_mode: Literal["idle", "circle"] = "idle"
+    perception: Literal["process", "thread"] = "process"
 
 
 @dataclass(frozen=True)

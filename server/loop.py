@@ -473,6 +473,7 @@ class ControlLoop:
         self._running = False
         self.stop("service stopping")
         self._executor.shutdown(wait=True, cancel_futures=True)
+        self.perception.close()
 
 
 def _map_view(snap: Any) -> MapView:

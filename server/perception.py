@@ -3,16 +3,25 @@ this step's observations, plus what the dashboard shows of it (the newest frame,
 
 from __future__ import annotations
 
+import logging
+import multiprocessing
 from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from typing import Protocol
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
 from hardware.interfaces import Camera
+from vision.camera import CameraModel
+from vision.mounting import CameraMounting
 from vision.observation import Observation
-from vision.sensor import LandmarkSensor
+from vision.registry import LandmarkRegistry
+from vision.sensor import LandmarkSensor, SensorConfig, SensorStep
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -30,14 +39,54 @@ class Perceived:
 class Perception(Protocol):
     def perceive(self, since: float, pan: float, tilt: float) -> Perceived: ...
 
+    def close(self) -> None: ...
+
+
+@dataclass(frozen=True)
+class SensorSetup:
+    """What it takes to build a LandmarkSensor (picklable, for the perception process)."""
+
+    camera: CameraModel
+    mounting: CameraMounting
+    registry: LandmarkRegistry
+    config: SensorConfig
+
+    def build(self) -> LandmarkSensor:
+        return LandmarkSensor(self.camera, self.mounting, self.registry, self.config)
+
+
+@dataclass(frozen=True)
+class _GrayFrame:
+    stamp: float
+    image: NDArray[np.uint8]
+
 
 class CameraPerception:
-    """Frames since the last step -> the vision pipeline -> fused observations."""
+    """Frames since the last step -> the vision pipeline -> fused observations.
 
-    def __init__(self, camera: Camera, sensor: LandmarkSensor, frames_per_step: int) -> None:
+    ``in_process=False`` (the service's default) runs the pipeline in a child process: the
+    decoders hold the interpreter lock for tens of milliseconds at a time, which in a thread
+    delays the API and the loop's next deadline. Frames go over as grey images (a third of
+    the bytes); the newest colour frame stays here for the dashboard.
+    """
+
+    def __init__(
+        self, camera: Camera, setup: SensorSetup, frames_per_step: int, in_process: bool = True
+    ) -> None:
         self.camera = camera
-        self.sensor = sensor
         self.frames_per_step = frames_per_step
+        self._sensor: LandmarkSensor | None = None
+        self._pool: ProcessPoolExecutor | None = None
+        if in_process:
+            self._sensor = setup.build()
+        else:
+            self._pool = ProcessPoolExecutor(
+                max_workers=1,
+                mp_context=multiprocessing.get_context("spawn"),
+                initializer=_worker_init,
+                initargs=(setup,),
+            )
+            self._pool.submit(_worker_ready).result(timeout=120)  # start it now, not mid-step
 
     def perceive(self, since: float, pan: float, tilt: float) -> Perceived:
         frames = self.camera.frames_since(since)
@@ -45,7 +94,12 @@ class CameraPerception:
             return Perceived([])
         newest = frames[-1]
         frames = frames[-self.frames_per_step :]
-        step = self.sensor.process(frames, pan, tilt)
+        if self._pool is not None:
+            gray = [_GrayFrame(f.stamp, _to_gray(f.image)) for f in frames]
+            step = self._pool.submit(_worker_process, gray, pan, tilt).result(timeout=30)
+        else:
+            assert self._sensor is not None
+            step = self._sensor.process(frames, pan, tilt)
         return Perceived(
             observations=list(step.observations),
             frames_used=int(step.frames_used),
@@ -54,6 +108,33 @@ class CameraPerception:
             image=newest.image,
             detections=tuple(step.detections),
         )
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            self._pool = None
+
+
+def _to_gray(image: NDArray[np.uint8]) -> NDArray[np.uint8]:
+    if image.ndim == 3 and image.shape[2] == 3 and image.dtype == np.uint8:
+        return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    return image  # odd frames go over as they are: the sensor says what is wrong with them
+
+
+# The perception process's own sensor: one per child process, set by its initializer.
+_WORKER_SENSOR: list[LandmarkSensor] = []
+
+
+def _worker_init(setup: SensorSetup) -> None:
+    _WORKER_SENSOR.append(setup.build())
+
+
+def _worker_ready() -> bool:
+    return bool(_WORKER_SENSOR)
+
+
+def _worker_process(frames: list[_GrayFrame], pan: float, tilt: float) -> SensorStep:
+    return _WORKER_SENSOR[0].process(frames, pan, tilt)
 
 
 class DirectPerception:
@@ -66,3 +147,6 @@ class DirectPerception:
     def perceive(self, since: float, pan: float, tilt: float) -> Perceived:
         t = self._now()
         return Perceived(self._observe(t), newest_stamp=t)
+
+    def close(self) -> None:
+        pass

@@ -26,12 +26,12 @@ from server.car_factory import open_car
 from server.config import ServiceConfig
 from server.loop import ControlLoop, LoopFaultError, LoopSettings
 from server.navigator import Navigator
-from server.perception import CameraPerception, DirectPerception, Perception
+from server.perception import CameraPerception, DirectPerception, Perception, SensorSetup
 from server.recorder import Recorder
 from server.state import GoalPose
 from vision.camera import CameraModel
 from vision.registry import LandmarkInfo, LandmarkRegistry
-from vision.sensor import LandmarkSensor, SensorConfig
+from vision.sensor import SensorConfig
 
 log = logging.getLogger(__name__)
 
@@ -166,7 +166,7 @@ def _build(config: ServiceConfig, car: Car, world: Any, token: str) -> Service:
             for info in registry.entries.values()
             if info.position is not None
         }
-        sensor = LandmarkSensor(
+        setup = SensorSetup(
             camera_model,
             geometry.camera,
             registry,
@@ -174,7 +174,12 @@ def _build(config: ServiceConfig, car: Car, world: Any, token: str) -> Service:
                 {**config.sensor, "frames_per_step": config.loop.frames_per_step}
             ),
         )
-        perception = CameraPerception(car.camera, sensor, config.loop.frames_per_step)
+        perception = CameraPerception(
+            car.camera,
+            setup,
+            config.loop.frames_per_step,
+            in_process=config.loop.perception == "thread",
+        )
 
     nav = config.navigation
     stand = nav.stand_radius
