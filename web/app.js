@@ -11,7 +11,6 @@ $("token").value = localStorage.getItem("picar-token") || "";
 
 let config = null;
 let route = [];
-let lastStatus = null;
 
 function token() { return $("token").value.trim(); }
 
@@ -140,7 +139,6 @@ function renderTokenState() {
 }
 
 function renderStatus(s) {
-  lastStatus = s;
   const mode = s.fault ? "fault" : s.mode;
   $("mode").textContent = { idle: "idle", circle: "driving circle", goal: "driving to goal", fault: "FAULT" }[mode] || mode;
   $("mode").className = "badge mode-" + mode;
