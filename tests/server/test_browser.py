@@ -361,6 +361,21 @@ def test_the_dashboard_fits_a_phone(dashboard: Watched, server: Server) -> None:
         for sel in ("#goal-x", "#go", "#landmarks"):
             b = page.locator(sel).bounding_box()
             assert b is not None and b["x"] >= 0 and b["x"] + b["width"] <= 390, sel
+        # every badge at once (driving, simulated, the Wi-Fi gone): STOP still on screen. One
+        # synchronous script, so the page's own polling cannot redraw the header in between.
+        crowded = page.evaluate(
+            """() => {
+              const mode = document.getElementById("mode"), conn = document.getElementById("conn");
+              const sim = document.getElementById("sim");
+              const was = [mode.textContent, conn.hidden, sim.hidden];
+              mode.textContent = "driving to goal"; conn.hidden = false; sim.hidden = false;
+              const r = document.getElementById("stop").getBoundingClientRect();
+              const out = {right: r.right, width: document.documentElement.scrollWidth};
+              [mode.textContent, conn.hidden, sim.hidden] = was;
+              return out;
+            }"""
+        )
+        assert crowded["right"] <= 390 and crowded["width"] <= 390, crowded
         page.screenshot(path=str(SHOTS / "dashboard-phone.png"))
         page.mouse.wheel(0, 1500)  # STOP stays on screen while scrolling (sticky header)
         time.sleep(0.5)
