@@ -138,7 +138,7 @@ def _run(start, goal, limits, config, dt, time_limit, *, verbose):  # type: igno
             mode = status.mode
         if status.state != "driving":
             break
-        pose = model.step(pose, (status.command.speed, status.command.steering), dt)[0]
+        pose = model.move(pose, (status.command.speed, status.command.steering), dt)
         t += dt
     assert status is not None
     return {

@@ -214,7 +214,7 @@ def simulate(
             finished = True
             break
         speed = ramp(speed, cmd.speed, limits.max_accel, dt)
-        p = model.step(p, (speed, cmd.steering), dt)[0]
+        p = model.move(p, (speed, cmd.steering), dt)
         traj.append(p.copy())
         t += dt
     return p, speed, finished, np.array(traj), t

@@ -62,18 +62,28 @@ def sinc_half(d: float) -> tuple[float, float]:
     return c, 0.5 * dc_dh
 
 
+def arc_move(pose: ArrayLike, s: float, d: float) -> FloatArray:
+    """``pose`` moved along a circular arc of length ``s`` [m] turning by ``d`` [rad] (theta
+    wrapped), without Jacobians: for simulations that only need the pose."""
+    x, y, th = (float(a) for a in np.asarray(pose, dtype=float))
+    sc = s * sinc_half(d)[0]
+    phi = th + 0.5 * d
+    return np.array([x + sc * math.cos(phi), y + sc * math.sin(phi), wrap_angle(th + d)])
+
+
 def arc_step(pose: ArrayLike, s: float, d: float) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Move ``pose`` along a circular arc of length ``s`` [m] turning by ``d`` [rad].
 
-    Returns the new pose (theta wrapped), its Jacobian with respect to the pose (3x3) and with
-    respect to ``(s, d)`` (3x2). A straight line (``d = 0``) is the smooth limit.
+    Returns the new pose (theta wrapped, as :func:`arc_move`), its Jacobian with respect to the
+    pose (3x3) and with respect to ``(s, d)`` (3x2). A straight line (``d = 0``) is the smooth
+    limit.
     """
-    x, y, th = (float(a) for a in np.asarray(pose, dtype=float))
+    new = arc_move(pose, s, d)
+    th = float(np.asarray(pose, dtype=float)[2])
     c, dc = sinc_half(d)
     phi = th + 0.5 * d
     cp, sp = math.cos(phi), math.sin(phi)
     sc = s * c
-    new = np.array([x + sc * cp, y + sc * sp, wrap_angle(th + d)])
     F_x = np.array([[1.0, 0.0, -sc * sp], [0.0, 1.0, sc * cp], [0.0, 0.0, 1.0]])
     # d/ds and d/dd of (x', y', theta')
     F_sd = np.array(
@@ -111,17 +121,26 @@ class BicycleModel:
     def __repr__(self) -> str:
         return f"BicycleModel(wheelbase={self.wheelbase})"
 
-    def step(
-        self, pose: ArrayLike, u: ArrayLike, dt: float
-    ) -> tuple[FloatArray, FloatArray, FloatArray]:
-        """One step of the exact arc; Jacobians with respect to pose and ``(v, gamma)``."""
+    def _arc(self, u: ArrayLike, dt: float) -> tuple[float, float, float, float]:
+        """``(s, d, tan(gamma), kappa)``: arc length and turn of the step, checked control."""
         v, gamma = _control(u, 2, self.name)
         if abs(gamma) >= 0.5 * math.pi:
             raise ValueError(f"steering angle must be inside (-pi/2, pi/2), got {gamma!r}")
         t = math.tan(gamma)
         s = v * dt
         kappa = t / self.wheelbase
-        d = s * kappa
+        return s, s * kappa, t, kappa
+
+    def move(self, pose: ArrayLike, u: ArrayLike, dt: float) -> FloatArray:
+        """The new pose of :meth:`step` without the Jacobians (for simulating a controller)."""
+        s, d, _, _ = self._arc(u, dt)
+        return arc_move(pose, s, d)
+
+    def step(
+        self, pose: ArrayLike, u: ArrayLike, dt: float
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """One step of the exact arc; Jacobians with respect to pose and ``(v, gamma)``."""
+        s, d, t, kappa = self._arc(u, dt)
         new, F_x, F_sd = arc_step(pose, s, d)
         # s = v dt, d = v dt tan(gamma) / L
         ds_du = np.array([dt, 0.0])

@@ -120,3 +120,15 @@ def test_models_follow_protocol_and_factory() -> None:
         BicycleModel(0.0)
     with pytest.raises(ValueError, match="2 values"):
         UnicycleModel().step([0, 0, 0], (1.0,), 0.1)
+
+
+def test_bicycle_move_is_the_pose_of_step() -> None:
+    model = BicycleModel(0.14)
+    rng = np.random.default_rng(5)
+    for _ in range(200):
+        pose = rng.uniform([-3, -3, -math.pi], [3, 3, math.pi])
+        u = (rng.uniform(-0.4, 0.4), rng.choice([0.0, 1e-4, rng.uniform(-0.6, 0.6)]))
+        dt = rng.uniform(0.0, 0.5)
+        np.testing.assert_array_equal(model.move(pose, u, dt), model.step(pose, u, dt)[0])
+    with pytest.raises(ValueError, match="steering"):
+        model.move((0, 0, 0), (0.2, math.pi / 2), 0.1)
