@@ -35,6 +35,7 @@ CUT_GAP_MM = 1.5  # crop marks start this far outside the card's corner
 CUT_LEN_MM = 5.0
 GAP_MM = 2 * (CUT_GAP_MM + CUT_LEN_MM) + 2.0  # between neighbouring cards
 LABEL_PT = 9.0
+LABEL_MM = max(6.0, LABEL_PT * MM_PER_PT * 2.0)  # the card's strip under the quiet zone
 
 
 @dataclass(frozen=True)
@@ -62,11 +63,7 @@ class SheetLayout:
 
     @property
     def quiet_mm(self) -> float:
-        return self.size_mm * QUIET_MODULES / QR_MODULES
-
-    @property
-    def label_mm(self) -> float:
-        return max(6.0, LABEL_PT * MM_PER_PT * 2.0)
+        return _quiet_mm(self.size_mm)
 
     def card_mm(self, tag: PlacedTag) -> tuple[float, float, float, float]:
         """The card to cut out: (x, y, width, height) in mm from the page's top left."""
@@ -75,8 +72,17 @@ class SheetLayout:
             tag.x_mm - q,
             tag.y_mm - q,
             tag.size_mm + 2 * q,
-            tag.size_mm + 2 * q + self.label_mm,
+            tag.size_mm + 2 * q + LABEL_MM,
         )
+
+    def label_centre_mm(self, tag: PlacedTag) -> tuple[float, float]:
+        """Where the label's middle goes: centred on the card, in the strip under the code."""
+        x, _, w, _ = self.card_mm(tag)
+        return x + w / 2, tag.y_mm + tag.size_mm + self.quiet_mm + LABEL_MM * 0.45
+
+
+def _quiet_mm(size_mm: float) -> float:
+    return size_mm * QUIET_MODULES / QR_MODULES
 
 
 def layout_sheet(
@@ -97,9 +103,8 @@ def layout_sheet(
     pw, ph = PAPERS_MM[key]
     size_mm = round(size_m * 1000.0, 3)
     payloads = [encode_payload(int(i), size_m if include_size else None) for i in ids]
-    quiet = size_mm * QUIET_MODULES / QR_MODULES
-    label = max(6.0, LABEL_PT * MM_PER_PT * 2.0)
-    card_w, card_h = size_mm + 2 * quiet, size_mm + 2 * quiet + label
+    quiet = _quiet_mm(size_mm)
+    card_w, card_h = size_mm + 2 * quiet, size_mm + 2 * quiet + LABEL_MM
     room = CUT_GAP_MM + CUT_LEN_MM
     usable_w, usable_h = pw - 2 * MARGIN_MM - 2 * room, ph - 2 * MARGIN_MM - 2 * room
     if card_w > usable_w or card_h > usable_h:
@@ -168,12 +173,11 @@ def render_page_png(layout: SheetLayout, page: int, dpi: int = 300) -> NDArray[n
         scale = height_px / 22.0  # FONT_HERSHEY_SIMPLEX is ~22 px tall at scale 1
         thick = max(1, int(round(scale * 2)))
         (tw, th), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, thick)
-        x, y, w, h = layout.card_mm(tag)
-        base_y = (tag.y_mm + tag.size_mm + layout.quiet_mm + layout.label_mm * 0.45) * s + th / 2
+        lx, ly = layout.label_centre_mm(tag)
         cv2.putText(
             img,
             text,
-            (int(round((x + w / 2) * s - tw / 2)), int(round(base_y))),
+            (int(round(lx * s - tw / 2)), int(round(ly * s + th / 2))),
             cv2.FONT_HERSHEY_SIMPLEX,
             scale,
             0,
@@ -261,15 +265,10 @@ def pdf_bytes(layout: SheetLayout) -> bytes:
                     f"{x1 / MM_PER_PT:.3f} {ph - y1 / MM_PER_PT:.3f} m "
                     f"{x2 / MM_PER_PT:.3f} {ph - y2 / MM_PER_PT:.3f} l S"
                 )
-            cx, cy, cw, chh = layout.card_mm(tag)
+            lx, ly = layout.label_centre_mm(tag)
             text = _pdf_text(tag.label)
-            tw = _helvetica_width(tag.label, LABEL_PT)
-            tx = (cx + cw / 2) / MM_PER_PT - tw / 2
-            ty = (
-                ph
-                - (tag.y_mm + tag.size_mm + layout.quiet_mm + layout.label_mm * 0.45) / MM_PER_PT
-                - LABEL_PT * 0.36
-            )
+            tx = lx / MM_PER_PT - _helvetica_width(tag.label, LABEL_PT) / 2
+            ty = ph - ly / MM_PER_PT - LABEL_PT * 0.36
             ops.append(f"BT /F1 {LABEL_PT:g} Tf {tx:.3f} {ty:.3f} Td ({text}) Tj ET")
         content = add(stream("", "\n".join(ops).encode("latin-1")))
         page_ids.append(
@@ -327,7 +326,3 @@ def write_sheet(
         path.write_bytes(_png_with_dpi(render_page_png(layout, k, dpi), dpi))
         pngs.append(path)
     return SheetFiles(pdf, tuple(pngs), layout)
-
-
-def mm_to_pt(mm: float) -> float:
-    return mm / MM_PER_PT
