@@ -50,6 +50,7 @@ from server.models import (
     StatusOut,
     TruthOut,
 )
+from server.perception import Perceived
 from server.service import Service
 from server.state import GoalPose, LoopState, RouteProgress
 from slam.ellipse import covariance_ellipse
@@ -310,7 +311,7 @@ def build_router() -> APIRouter:
 
     @r.get("/camera.jpg", dependencies=read, responses={404: {"description": "no camera image"}})
     def camera_jpg(request: Request) -> Response:
-        jpg = _camera_jpeg(_service(request))
+        jpg = request.app.state.jpeg.get(_service(request).loop.last_perceived)
         if jpg is None:
             raise HTTPException(404, "no camera image yet (or this car has no camera)")
         return Response(jpg, media_type="image/jpeg", headers={"Cache-Control": "no-store"})
@@ -318,6 +319,7 @@ def build_router() -> APIRouter:
     @r.get("/camera.mjpeg", dependencies=read)
     async def camera_stream(request: Request) -> StreamingResponse:
         svc = _service(request)
+        jpeg: JpegCache = request.app.state.jpeg
 
         async def frames() -> AsyncIterator[bytes]:
             last = None
@@ -325,7 +327,7 @@ def build_router() -> APIRouter:
                 p = svc.loop.last_perceived
                 if p.image is not None and p.newest_stamp != last:
                     last = p.newest_stamp
-                    jpg = await asyncio.to_thread(_camera_jpeg, svc)
+                    jpg = await asyncio.to_thread(jpeg.get, p)
                     if jpg is not None:
                         yield b"--frame\r\nContent-Type: image/jpeg\r\n\r\n" + jpg + b"\r\n"
                 await asyncio.sleep(0.1)
@@ -457,8 +459,26 @@ def build_router() -> APIRouter:
     return r
 
 
-def _camera_jpeg(svc: Service) -> bytes | None:
-    p = svc.loop.last_perceived
+class JpegCache:
+    """The newest camera image with its tags drawn, encoded once per perceived step however
+    many streams and snapshot requests ask for it."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._key: Perceived | None = None
+        self._jpg: bytes | None = None
+
+    def get(self, p: Perceived) -> bytes | None:
+        with self._lock:
+            if self._key is p:
+                return self._jpg
+        jpg = _camera_jpeg(p)
+        with self._lock:
+            self._key, self._jpg = p, jpg
+        return jpg
+
+
+def _camera_jpeg(p: Perceived) -> bytes | None:
     if p.image is None:
         return None
     from vision.draw import draw_detections
@@ -569,6 +589,7 @@ def create_app(
         version="0.1.0",
         lifespan=lifespan,
     )
+    app.state.jpeg = JpegCache()
     app.state.caches = {
         "status": PublishedCache(_status_model),
         "state": PublishedCache(lambda _svc, s: state_out(s)),

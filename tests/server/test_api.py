@@ -183,6 +183,22 @@ def test_camera_jpeg_with_the_rendered_camera(make_harness: Callable[..., Harnes
     assert 20 < float(img.mean()) < 235 and float(img.std()) > 10  # a scene, not a blank frame
 
 
+def test_the_camera_image_is_encoded_once_per_step(
+    make_harness: Callable[..., Harness], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import server.api as api
+
+    h = make_harness(sensor="camera")
+    encoded: list[object] = []
+    real = api._camera_jpeg
+    monkeypatch.setattr(api, "_camera_jpeg", lambda p: encoded.append(p) or real(p))
+    h.step(1)
+    shots = [h.get("/api/camera.jpg").content for _ in range(3)]  # three viewers, one step
+    assert len(encoded) == 1 and shots[0] == shots[1] == shots[2]
+    h.step(1)
+    assert h.get("/api/camera.jpg").content != shots[0] and len(encoded) == 2
+
+
 # -- acting -------------------------------------------------------------------------------------
 def test_start_circle_drives_and_stop_stops(h: Harness) -> None:
     p0 = h.true_pose()
