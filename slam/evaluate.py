@@ -20,7 +20,8 @@ setting (one for all robots) and its docstring says why each value.
 Prediction is done from pre-integrated odometry (`Preintegration`): the odometry samples
 between two reading times are integrated, each with the exact unicycle arc, into one SE(2)
 increment whose covariance is the first-order propagation of every sample's control noise
-(vectorised in numpy). One filter prediction with that increment (`IncrementModel`) gives the
+(vectorised in numpy). One filter prediction with that increment (`slam.motion.IncrementModel`)
+gives the
 same mean and, to first order, the same covariance as one `UnicycleModel` prediction per sample
 (``MrclamSetting.merge_predictions = False`` does exactly that, for comparison) at a small
 fraction of the Python cost.
@@ -40,7 +41,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from slam.align import aligned_rmse
-from slam.geometry import wrap_angle, yaw_to_xyzw
+from slam.geometry import to_world, wrap_angle, yaw_to_xyzw
+from slam.motion import IncrementModel, UnicycleModel
 from slam.mrclam import GroundTruth, MrclamDataset, Odometry, RobotRecording
 
 if TYPE_CHECKING:
@@ -358,34 +360,10 @@ class Preintegration:
     def poses_from(self, i: int, j: int, pose: ArrayLike) -> FloatArray:
         """Poses (j - i + 1, 3) at grid times i..j, moving from ``pose`` at grid time i."""
         x, y, th = (float(a) for a in np.asarray(pose, dtype=float))
-        rot = th - self.theta[i]
-        c, s = math.cos(rot), math.sin(rot)
-        d = self.X[i : j + 1] - self.X[i]
         out = np.empty((j - i + 1, 3))
-        out[:, 0] = x + c * d[:, 0] - s * d[:, 1]
-        out[:, 1] = y + s * d[:, 0] + c * d[:, 1]
+        out[:, :2] = to_world((x, y, th - self.theta[i]), self.X[i : j + 1] - self.X[i])
         out[:, 2] = wrap_angle(th + self.theta[i : j + 1] - self.theta[i])
         return out
-
-
-class IncrementModel:
-    """Motion model for a pre-integrated SE(2) increment ``u = (dx, dy, dth)`` in the robot
-    frame: ``pose' = pose (+) u``. ``dt`` is ignored. Implements `slam.motion.MotionModel`."""
-
-    name = "increment"
-    control_dim = 3
-
-    def step(
-        self, pose: ArrayLike, u: ArrayLike, dt: float = 0.0
-    ) -> tuple[FloatArray, FloatArray, FloatArray]:
-        """``pose (+) u`` and its Jacobians with respect to the pose and to ``u``."""
-        x, y, th = (float(a) for a in np.asarray(pose, dtype=float))
-        dx, dy, dth = (float(a) for a in np.asarray(u, dtype=float).reshape(3))
-        c, s = math.cos(th), math.sin(th)
-        new = np.array([x + c * dx - s * dy, y + s * dx + c * dy, wrap_angle(th + dth)])
-        F_x = np.array([[1.0, 0.0, -s * dx - c * dy], [0.0, 1.0, c * dx - s * dy], [0, 0, 1.0]])
-        F_u = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-        return new, F_x, F_u
 
 
 # ---------------------------------------------------------------------------------------------
@@ -534,11 +512,7 @@ def run_robot(
         traj.append(poses)
     else:
         ekf = _new_filter(start_pose, start_cov, setting.gate_chi2)
-        unicycle = None
-        if not setting.merge_predictions:
-            from slam.motion import UnicycleModel
-
-            unicycle = UnicycleModel()
+        unicycle = None if setting.merge_predictions else UnicycleModel()
         increment_model = IncrementModel()
         R_of = _reading_covariance(setting)
         inflation = setting.correction_inflation**2

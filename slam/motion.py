@@ -10,6 +10,8 @@ control Jacobian by the estimator.
 - :class:`UnicycleModel`: ``u = (v, omega)`` [m/s, rad/s]; exact arc integration.
 - :class:`OdometryModel`: the increment model of Solà's course, ``u = (dx, dalpha)``:
   ``x' = x + dx cos(a)``, ``y' = y + dx sin(a)``, ``a' = a + dalpha`` (``dt`` is ignored).
+- :class:`IncrementModel`: ``u = (dx, dy, dtheta)``, an SE(2) increment in the robot frame
+  (pre-integrated odometry), ``pose' = pose (+) u`` (``dt`` is ignored).
 
 The arc of length ``s`` turning by ``d`` is integrated in the chord form
 ``x' = x + s * sinc(d/2) * cos(theta + d/2)`` (same for y with sin), which equals the textbook
@@ -25,7 +27,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from slam.geometry import wrap_angle
+from slam.geometry import compose, wrap_angle
 
 FloatArray = NDArray[np.float64]
 
@@ -187,6 +189,27 @@ class OdometryModel:
         new = np.array([x + dx * ca, y + dx * sa, wrap_angle(a + da)])
         F_x = np.array([[1.0, 0.0, -dx * sa], [0.0, 1.0, dx * ca], [0.0, 0.0, 1.0]])
         F_u = np.array([[ca, 0.0], [sa, 0.0], [0.0, 1.0]])
+        return new, F_x, F_u
+
+
+class IncrementModel:
+    """Motion model for a pre-integrated SE(2) increment ``u = (dx, dy, dth)`` in the robot
+    frame: ``pose' = pose (+) u`` (:func:`slam.geometry.compose`). ``dt`` is ignored. For
+    odometry pre-integrated over many samples (``slam.evaluate.Preintegration``)."""
+
+    name = "increment"
+    control_dim = 3
+
+    def step(
+        self, pose: ArrayLike, u: ArrayLike, dt: float = 0.0
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """``pose (+) u`` and its Jacobians with respect to the pose and to ``u``."""
+        th = float(np.asarray(pose, dtype=float)[2])
+        dx, dy, _ = (float(a) for a in np.asarray(u, dtype=float).reshape(3))
+        c, s = math.cos(th), math.sin(th)
+        new = compose(pose, u)
+        F_x = np.array([[1.0, 0.0, -s * dx - c * dy], [0.0, 1.0, c * dx - s * dy], [0, 0, 1.0]])
+        F_u = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
         return new, F_x, F_u
 
 

@@ -14,7 +14,6 @@ import pytest
 from slam.evaluate import (
     RESULT_KEYS,
     Controls,
-    IncrementModel,
     MrclamSetting,
     Preintegration,
     condition_controls,
@@ -27,7 +26,7 @@ from slam.evaluate import (
 )
 from slam.evaluate_cli import add_eval_command
 from slam.geometry import rot2, wrap_angle
-from slam.motion import UnicycleModel
+from slam.motion import IncrementModel, UnicycleModel
 from slam.mrclam import GroundTruth, Odometry, load_dataset
 
 ROOT = Path(__file__).resolve().parents[2]
