@@ -7,6 +7,8 @@ import math
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from slam.geometry import rot2
+
 FloatArray = NDArray[np.float64]
 
 
@@ -23,8 +25,7 @@ def rigid_align_2d(source: ArrayLike, target: ArrayLike) -> tuple[FloatArray, Fl
     ca, cb = a.mean(axis=0), b.mean(axis=0)
     H = (a - ca).T @ (b - cb)
     angle = math.atan2(H[0, 1] - H[1, 0], H[0, 0] + H[1, 1])
-    c, s = math.cos(angle), math.sin(angle)
-    R = np.array([[c, -s], [s, c]])
+    R = rot2(angle)
     return R, cb - R @ ca, angle
 
 

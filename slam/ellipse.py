@@ -9,6 +9,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from slam.geometry import to_world
+
 FloatArray = NDArray[np.float64]
 
 
@@ -70,7 +72,5 @@ def covariance_ellipse(
     elif angle <= -math.pi / 2:
         angle += math.pi
     t = np.linspace(0.0, 2.0 * math.pi, n_points, endpoint=False)
-    ca, sa = math.cos(angle), math.sin(angle)
-    ex, ey = a * np.cos(t), b * np.sin(t)
-    pts = np.column_stack([c[0] + ca * ex - sa * ey, c[1] + sa * ex + ca * ey])
+    pts = to_world((c[0], c[1], angle), np.column_stack([a * np.cos(t), b * np.sin(t)]))
     return Ellipse(center=c.copy(), semi_major=a, semi_minor=b, angle=angle, points=pts)
