@@ -15,8 +15,8 @@ loopback ports, then for ``--duration`` seconds:
 Loop figures come from the loop itself: each step's start lateness (the time from its deadline
 to its start) from ``/api/status`` health (its chart of the last 60 steps, polled every 5 s and
 merged by step index), overruns as the difference of the counter over the run, CPU per step as
-the service process's CPU time (``/proc/PID/stat`` utime + stime: loop, API, viser and all) over
-the run divided by the steps run.
+the CPU time of the service and its child processes (``/proc/*/stat`` utime + stime: loop, API,
+viser, the perception process and all) over the run divided by the steps run.
 
     .venv/bin/python benchmarks/load.py [--duration 30] [--viewers 10] [--rate 50]
         [--sensor camera|direct] [--json]
@@ -92,10 +92,22 @@ def stop_service(proc: subprocess.Popen[bytes]) -> None:
 
 
 def cpu_seconds(pid: int) -> float:
-    """utime + stime of a process (all its threads), from /proc/PID/stat."""
-    text = Path(f"/proc/{pid}/stat").read_text()
-    fields = text[text.rindex(")") + 2 :].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    """utime + stime of a process and its descendants (all threads; the perception process
+    pool does the vision work), from /proc/*/stat."""
+    parent: dict[int, int] = {}
+    ticks: dict[int, int] = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            text = stat.read_text()
+        except OSError:  # gone meanwhile
+            continue
+        fields = text[text.rindex(")") + 2 :].split()
+        p = int(stat.parent.name)
+        parent[p], ticks[p] = int(fields[1]), int(fields[11]) + int(fields[12])
+    tree = {pid}
+    while grown := {p for p, pp in parent.items() if pp in tree} - tree:
+        tree |= grown
+    return sum(ticks.get(p, 0) for p in tree) / os.sysconf("SC_CLK_TCK")
 
 
 @dataclass
@@ -291,7 +303,7 @@ def table(r: dict[str, Any], args: argparse.Namespace) -> str:
         f"{'overruns':<28}{r['overruns']:>12d}  0  {ok(r['overruns'] == 0)}",
         f"{'API latency p50 [ms]':<28}{r['api_p50_ms']:>12.2f}",
         f"{'API latency p99 [ms]':<28}{r['api_p99_ms']:>12.2f}  <= 20  {ok(r['api_p99_ms'] <= 20)}",
-        f"{'CPU per step [ms]':<28}{r['cpu_ms_per_step']:>12.1f}  (whole process)",
+        f"{'CPU per step [ms]':<28}{r['cpu_ms_per_step']:>12.1f}  (service + children)",
         "",
         f"steps {r['_steps']} (expected {r['_expected_steps']:.0f}), lateness seen for "
         f"{r['_steps_seen']}; step time p50 {r['_step_ms_p50']:.1f} ms, max "
