@@ -345,8 +345,8 @@ def build_router() -> APIRouter:
         if body.mode == "circle":
             if body.goal is not None or body.route is not None:
                 raise HTTPException(422, "mode 'circle' takes no goal or route")
-            try:
-                svc.loop.start_circle()
+            try:  # off the event loop, like every other action: it republishes the state
+                await asyncio.to_thread(svc.loop.start_circle)
             except LoopFaultError as exc:
                 raise HTTPException(409, str(exc)) from exc
             return Ack(message="driving a circle")
