@@ -82,39 +82,31 @@ def _dense_filter(first: list[tuple]) -> DenseEkfSlam:
     return ekf
 
 
-def time_sparse(first: list[tuple], plan: list[tuple], mode: str) -> tuple[float, EkfSlam]:
-    """Median seconds per step of EkfSlam and the final filter."""
-    ekf = _sparse_filter(first)
-    times = []
-    for u, ids, z in plan:
-        Rs = np.broadcast_to(R, (len(ids), 2, 2))
-        t0 = time.perf_counter()
-        ekf.predict(MODEL, u, U, DT)
-        if mode == "batched":
-            ekf.correct_many(ids.tolist(), z, Rs)
-        else:
-            for i, zi in zip(ids, z, strict=True):
-                ekf.correct(int(i), zi, R)
-        _ = ekf.pose_cov  # a read, as the server does each step: applies pending updates to P
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times[1:] if len(times) > 2 else times)), ekf
+def run_step(ekf: EkfSlam | DenseEkfSlam, step: tuple, mode: str) -> None:
+    """One predict and the step's corrections (batched: one stacked update)."""
+    u, ids, z = step
+    ekf.predict(MODEL, u, U, DT)
+    if mode == "batched":
+        ekf.correct_many(ids.tolist(), z, np.broadcast_to(R, (len(ids), 2, 2)))
+    else:
+        for i, zi in zip(ids, z, strict=True):
+            ekf.correct(int(i), zi, R)
 
 
-def time_dense(first: list[tuple], plan: list[tuple], mode: str) -> tuple[float, DenseEkfSlam]:
-    """Median seconds per step of the dense textbook filter doing the same update."""
-    ekf = _dense_filter(first)
+def time_steps(ekf: EkfSlam | DenseEkfSlam, plan: list[tuple], mode: str) -> float:
+    """Median seconds per step of ``ekf`` over ``plan`` (the first step not counted).
+
+    ``EkfSlam``'s step ends with a read of the pose covariance, as the server reads the map
+    each step: that applies its pending updates to P inside the timed step.
+    """
     times = []
-    for u, ids, z in plan:
-        Rs = np.broadcast_to(R, (len(ids), 2, 2))
+    for step in plan:
         t0 = time.perf_counter()
-        ekf.predict(MODEL, u, U, DT)
-        if mode == "batched":
-            ekf.correct_many(ids.tolist(), z, Rs)
-        else:
-            for i, zi in zip(ids, z, strict=True):
-                ekf.correct(int(i), zi, R)
+        run_step(ekf, step, mode)
+        if isinstance(ekf, EkfSlam):
+            _ = ekf.pose_cov
         times.append(time.perf_counter() - t0)
-    return float(np.median(times[1:] if len(times) > 2 else times)), ekf
+    return float(np.median(times[1:] if len(times) > 2 else times))
 
 
 def steps_for(n: int, mode: str, dense: bool) -> int:
@@ -144,8 +136,8 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for n in args.sizes:
         steps = steps_for(n, args.mode, dense=False)
-        lms, first, plan = make_inputs(n, steps, args.seed)
-        sec, ekf = time_sparse(first, plan, args.mode)
+        _, first, plan = make_inputs(n, steps, args.seed)
+        sec = time_steps(_sparse_filter(first), plan, args.mode)
         row = {
             "n": n,
             "observations": max(1, n // 5),
@@ -155,16 +147,11 @@ def main(argv: list[str] | None = None) -> int:
         diff = None
         if n <= DENSE_MAX_N:
             d_steps = steps_for(n, args.mode, dense=True)
-            dsec, dense = time_dense(first, plan[:d_steps], args.mode)
-            row["dense_ms_per_step"] = dsec * 1e3
-            ref = _sparse_filter(first)
-            for u, ids, z in plan[:d_steps]:
-                ref.predict(MODEL, u, U, DT)
-                if args.mode == "batched":
-                    ref.correct_many(ids.tolist(), z, np.broadcast_to(R, (len(ids), 2, 2)))
-                else:
-                    for i, zi in zip(ids, z, strict=True):
-                        ref.correct(int(i), zi, R)
+            dense = _dense_filter(first)
+            row["dense_ms_per_step"] = time_steps(dense, plan[:d_steps], args.mode) * 1e3
+            ref = _sparse_filter(first)  # the same steps as the dense filter
+            for step in plan[:d_steps]:
+                run_step(ref, step, args.mode)
             diff = float(np.abs(ref.mean - dense.x).max())
         row["_max_diff"] = diff
         rows.append(row)
