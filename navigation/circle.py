@@ -76,7 +76,10 @@ class CircleMode:
         p = np.asarray(pose, dtype=float).reshape(-1)
         if p.shape != (3,) or not np.all(np.isfinite(p)) or not math.isfinite(t):
             self._state = "failed"
-            return FollowStatus(DriveCommand.stop(self.steering), "failed", "bad_pose", 0, "circle")
+            self._reason = f"bad_pose: pose {pose!r} at t={t!r} is not a finite (3,)"
+            return FollowStatus(
+                DriveCommand.stop(self.steering), "failed", self._reason, 0, "circle"
+            )
         if self._t0 is None:
             self._t0 = t
             self._last_theta = float(p[2])

@@ -220,6 +220,16 @@ def test_circle_mode_for_a_duration_clamps_to_the_limits():
     assert log[-1][0] == pytest.approx(3.0, abs=0.11)
 
 
+def test_circle_mode_keeps_the_bad_pose_reason_on_later_steps():
+    c = CircleMode(CircleConfig(), LIMITS)
+    c.step([0.0, 0.0, 0.0], 0.0)
+    first = c.step([math.nan, 0.0, 0.0], 0.1)
+    later = c.step([0.0, 0.0, 0.0], 0.2)
+    for st in (first, later):
+        assert st.state == "failed" and st.reason.startswith("bad_pose")
+        assert st.command.speed == 0.0
+
+
 def test_circle_config_needs_a_stop_condition():
     with pytest.raises(ValueError, match="laps or duration"):
         CircleConfig(laps=None, duration=None)
