@@ -210,7 +210,13 @@ async function getJson(path) {
   return res.json();
 }
 
+// One poll at a time (on a slow link they would pile up and land out of order); a poll asked for
+// meanwhile (after an action) runs as soon as the current one is done.
+let polling = false, pollAgain = false;
+
 async function poll() {
+  if (polling) { pollAgain = true; return; }
+  polling = true;
   try {
     const [status, state] = await Promise.all([getJson("/api/status"), getJson("/api/state")]);
     $("conn").hidden = true;
@@ -223,6 +229,9 @@ async function poll() {
     } else {
       $("conn").hidden = false;
     }
+  } finally {
+    polling = false;
+    if (pollAgain) { pollAgain = false; poll(); }
   }
 }
 

@@ -346,6 +346,38 @@ def test_a_goal_from_the_page_drives_the_car_and_stop_stops_it(
     assert dashboard.errors == [] and dashboard.bad == []
 
 
+SLOW_STATE = """
+window.__inflight = 0; window.__maxInflight = 0; window.__answered = 0;
+const realFetch = window.fetch;
+window.fetch = async (...args) => {
+  if (!String(args[0]).includes("/api/state")) return realFetch(...args);
+  window.__inflight++;
+  window.__maxInflight = Math.max(window.__maxInflight, window.__inflight);
+  try {
+    const res = await realFetch(...args);
+    await new Promise((done) => setTimeout(done, 1500));  // a slow link: 3 poll periods
+    window.__answered++;
+    return res;
+  } finally {
+    window.__inflight--;
+  }
+};
+"""
+
+
+def test_polls_do_not_pile_up_on_a_slow_link(browser: Any, server: Server) -> None:
+    w = Watched(browser, server)
+    try:
+        w.page.add_init_script(SLOW_STATE)
+        w.page.goto(f"{server.base}/?token={TOKEN}")
+        w.page.wait_for_function("window.__answered >= 2", timeout=20_000)
+        assert w.page.evaluate("window.__maxInflight") == 1  # one poll at a time, never 3
+        assert w.page.locator("#pose").inner_text().startswith("x ")  # and the state shows
+        assert w.errors == [] and w.bad == []
+    finally:
+        w.page.close()
+
+
 def test_the_dashboard_fits_a_phone(dashboard: Watched, server: Server) -> None:
     page = dashboard.page
     page.set_viewport_size({"width": 390, "height": 844})
