@@ -15,6 +15,7 @@ one the goal heading when given, else along the last segment.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -115,11 +116,14 @@ class VoronoiPlanner:
         goal: ArrayLike,
         goal_heading: float | None = None,
     ) -> Path:
-        s, g, gh = _prepare(world, start, goal, goal_heading)
-        if float(np.hypot(*(g - s))) <= 1e-12:
-            return make_path(world, s[None], self.name, gh)
-        xy, _ = voronoi_route(world, s, g, self.config)
-        return make_path(world, xy, self.name, gh)
+        return _plan(
+            lambda s, g: voronoi_route(world, s, g, self.config)[0],
+            self.name,
+            world,
+            start,
+            goal,
+            goal_heading,
+        )
 
 
 @dataclass(frozen=True)
@@ -135,16 +139,25 @@ class VisibilityPlanner:
         goal: ArrayLike,
         goal_heading: float | None = None,
     ) -> Path:
-        s, g, gh = _prepare(world, start, goal, goal_heading)
-        if float(np.hypot(*(g - s))) <= 1e-12:
-            return make_path(world, s[None], self.name, gh)
-        xy, _ = visibility_route(world, s, g)
-        return make_path(world, xy, self.name, gh)
+        return _plan(
+            lambda s, g: visibility_route(world, s, g)[0],
+            self.name,
+            world,
+            start,
+            goal,
+            goal_heading,
+        )
 
 
-def _prepare(
-    world: PlanningWorld, start: ArrayLike, goal: ArrayLike, goal_heading: float | None
-) -> tuple[FloatArray, FloatArray, float | None]:
+def _plan(
+    route: Callable[[FloatArray, FloatArray], FloatArray],
+    name: str,
+    world: PlanningWorld,
+    start: ArrayLike,
+    goal: ArrayLike,
+    goal_heading: float | None,
+) -> Path:
+    """Check the request, run ``route(start_xy, goal_xy) -> polyline`` and pack the Path."""
     s, _ = _split_pose(start, "start")
     g, gh = _split_pose(goal, "goal")
     if goal_heading is not None:
@@ -152,7 +165,9 @@ def _prepare(
             raise ValueError(f"goal_heading must be finite, got {goal_heading!r}")
         gh = float(goal_heading)
     check_endpoints(world, s, g)
-    return s, g, gh
+    if float(np.hypot(*(g - s))) <= 1e-12:
+        return make_path(world, s[None], name, gh)
+    return make_path(world, route(s, g), name, gh)
 
 
 def make_planner(planner: str) -> VoronoiPlanner | VisibilityPlanner:
