@@ -263,6 +263,7 @@ def build_router() -> APIRouter:
     r = APIRouter(prefix="/api")
     read = [Depends(read_access)]
     act = [Depends(require_token)]
+    refused = {409: {"description": "no path, or the car is in fault"}}
 
     @r.get("/status", response_model=StatusOut, dependencies=read)
     async def status(request: Request) -> Response:
@@ -334,12 +335,7 @@ def build_router() -> APIRouter:
 
         return StreamingResponse(frames(), media_type="multipart/x-mixed-replace; boundary=frame")
 
-    @r.post(
-        "/start",
-        response_model=PlanOut | Ack,
-        dependencies=act,
-        responses={409: {"description": "no path, or the car is in fault"}},
-    )
+    @r.post("/start", response_model=PlanOut | Ack, dependencies=act, responses=refused)
     async def start(request: Request, body: StartRequest) -> PlanOut | Ack:
         svc = _service(request)
         if body.mode == "circle":
@@ -363,21 +359,11 @@ def build_router() -> APIRouter:
         _service(request).loop.stop("stopped from the API")
         return Ack(message="stopped: motors off")
 
-    @r.post(
-        "/goal",
-        response_model=PlanOut,
-        dependencies=act,
-        responses={409: {"description": "no path, or the car is in fault"}},
-    )
+    @r.post("/goal", response_model=PlanOut, dependencies=act, responses=refused)
     async def goal(request: Request, body: GoalRequest) -> PlanOut:
         return await _start_route(_service(request), _goals([body]), body.planner)
 
-    @r.post(
-        "/route",
-        response_model=PlanOut,
-        dependencies=act,
-        responses={409: {"description": "no path, or the car is in fault"}},
-    )
+    @r.post("/route", response_model=PlanOut, dependencies=act, responses=refused)
     async def route(request: Request, body: RouteRequest) -> PlanOut:
         return await _start_route(_service(request), _goals(body.goals), body.planner)
 
