@@ -362,9 +362,14 @@ class PathFollower:
     def _path_direction_ahead(self) -> float:
         """Direction from the car's place on the path to the point a lookahead further on."""
         assert self._tracker is not None
-        line, s = self._line, self._tracker.s
-        a, _, _ = line.point_at(s)
-        b, heading, _ = line.point_at(s + max(self.config.lookahead, 0.15))
+        s = self._tracker.s
+        return self._path_direction(s, s + max(self.config.lookahead, 0.15))
+
+    def _path_direction(self, a_s: float, b_s: float) -> float:
+        """Direction from the path's point at arc length ``a_s`` to the one at ``b_s`` (the
+        path's heading at ``b_s`` where they coincide)."""
+        a, _, _ = self._line.point_at(a_s)
+        b, heading, _ = self._line.point_at(b_s)
         d = b - a
         if float(np.hypot(*d)) < 1e-9:
             return heading
@@ -492,11 +497,7 @@ class PathFollower:
                 period=period,
             )
 
-        def direction(a_s: float, b_s: float) -> float:
-            a, _, _ = line.point_at(a_s)
-            b, h, _ = line.point_at(b_s)
-            d = b - a
-            return h if float(np.hypot(*d)) < 1e-9 else math.atan2(float(d[1]), float(d[0]))
+        direction = self._path_direction
 
         out: list[tuple[str, Callable[[], list], tuple[float, int] | None]] = []  # type: ignore[type-arg]
         headings: list[float] = []
