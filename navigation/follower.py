@@ -363,17 +363,7 @@ class PathFollower:
         """Direction from the car's place on the path to the point a lookahead further on."""
         assert self._tracker is not None
         s = self._tracker.s
-        return self._path_direction(s, s + max(self.config.lookahead, 0.15))
-
-    def _path_direction(self, a_s: float, b_s: float) -> float:
-        """Direction from the path's point at arc length ``a_s`` to the one at ``b_s`` (the
-        path's heading at ``b_s`` where they coincide)."""
-        a, _, _ = self._line.point_at(a_s)
-        b, heading, _ = self._line.point_at(b_s)
-        d = b - a
-        if float(np.hypot(*d)) < 1e-9:
-            return heading
-        return math.atan2(float(d[1]), float(d[0]))
+        return self._line.direction(s, s + max(self.config.lookahead, 0.15))
 
     def _track_is_safe(self, p: NDArray[np.float64]) -> bool:
         """Would tracking the path from here for ``guard_horizon`` s keep clear?"""
@@ -497,7 +487,7 @@ class PathFollower:
                 period=period,
             )
 
-        direction = self._path_direction
+        direction = line.direction
 
         out: list[tuple[str, Callable[[], list], tuple[float, int] | None]] = []  # type: ignore[type-arg]
         headings: list[float] = []

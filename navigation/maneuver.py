@@ -336,10 +336,16 @@ class Polyline:
         to the end (robust to a tiny last segment)."""
         if len(self.seg_len) == 0:
             return 0.0
-        back, _, _ = self.point_at(self.length - span)
-        d = self.xy[-1] - back
+        return self.direction(self.length - span, self.length)
+
+    def direction(self, a_s: float, b_s: float) -> float:
+        """Direction from the point at arc length ``a_s`` to the one at ``b_s`` (the path's
+        direction at ``b_s`` where they coincide)."""
+        a, _, _ = self.point_at(a_s)
+        b, heading, _ = self.point_at(b_s)
+        d = b - a
         if float(np.hypot(*d)) < 1e-9:
-            return float(self.seg_dir[-1])
+            return heading
         return math.atan2(float(d[1]), float(d[0]))
 
     def point_at(self, s: float) -> tuple[NDArray[np.float64], float, int]:
@@ -349,7 +355,7 @@ class Polyline:
         s = min(max(s, 0.0), self.length)
         i = int(np.searchsorted(self.cum, s, side="right")) - 1
         i = min(max(i, 0), len(self.seg_len) - 1)
-        u = np.array([math.cos(self.seg_dir[i]), math.sin(self.seg_dir[i])])
+        u = np.array(self._unit[i])
         return self.xy[i] + (s - self.cum[i]) * u, float(self.seg_dir[i]), i
 
     def project(
