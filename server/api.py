@@ -419,9 +419,7 @@ def build_router() -> APIRouter:
     )
     async def load_map(request: Request) -> Ack:
         svc = _service(request)
-        raw = await request.body()
-        if len(raw) > MAX_MAP_BYTES:
-            raise HTTPException(413, f"a map file is at most {MAX_MAP_BYTES // 1_000_000} MB")
+        raw = await _body_at_most(request, MAX_MAP_BYTES, "a map file")
         if not raw.strip():
             raise HTTPException(422, "send the map file (JSON, as saved by GET /api/map)")
         try:
@@ -443,6 +441,22 @@ def build_router() -> APIRouter:
         return Ack(message="fault cleared")
 
     return r
+
+
+async def _body_at_most(request: Request, limit: int, what: str) -> bytes:
+    """The request body, refused with a 413 as soon as it is known to exceed ``limit`` bytes
+    (from its Content-Length, or while it streams in): never held in memory whole."""
+    too_large = HTTPException(413, f"{what} is at most {limit // 1_000_000} MB")
+    declared = request.headers.get("content-length", "")
+    if declared.isdigit() and int(declared) > limit:
+        raise too_large
+    chunks, size = [], 0
+    async for chunk in request.stream():
+        size += len(chunk)
+        if size > limit:
+            raise too_large
+        chunks.append(chunk)
+    return b"".join(chunks)
 
 
 class JpegCache:

@@ -591,6 +591,9 @@ def test_a_bad_map_upload_is_a_422_and_keeps_the_map(
 def test_a_huge_map_upload_is_refused_early(h: Harness) -> None:
     r = h.post("/api/map/load", content=b" " * 20_000_001)
     assert r.status_code == 413 and "at most" in r.json()["detail"]
+    # refused from its declared length, before reading it (a Pi has little memory to spare)
+    r = h.post("/api/map/load", content=b"{}", headers={"Content-Length": "900000000"})
+    assert r.status_code == 413 and "at most" in r.json()["detail"]
 
 
 # -- property: nothing answers 500 ---------------------------------------------------------------
