@@ -14,7 +14,7 @@ import logging
 import math
 import time
 from collections.abc import Callable, Iterable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -48,8 +48,8 @@ class BoardView:
 @dataclass(frozen=True)
 class CalibrationResult:
     """The fitted camera, the overall RMS reprojection error (px), each used image's RMS error,
-    the names of the images not used (no board found, or dropped as an outlier), and the board
-    poses (rvec, tvec) and detected corners of the used images."""
+    the names of the images not used (no board found, or dropped as an outlier: those are also
+    in ``outliers``), and the board poses (rvec, tvec) and detected corners of the used images."""
 
     camera: CameraModel
     rms_px: float
@@ -62,6 +62,7 @@ class CalibrationResult:
     corners: dict[str, NDArray[np.float64]] = field(default_factory=dict)
     coverage: float = 0.0  # share of an 8x6 grid of image cells that holds a board corner
     corners_covered: int = 0  # how many of the four image-corner cells do (0..4)
+    outliers: tuple[str, ...] = ()
 
     @property
     def n_used(self) -> int:
@@ -173,6 +174,7 @@ def calibrate(
         result = fit_boards(
             kept, pattern, square_m, size, tuple(rejected) + tuple(bad), fix_aspect, rational
         )
+        result = replace(result, outliers=tuple(bad))
     return result
 
 

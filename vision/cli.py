@@ -111,7 +111,7 @@ def _calibrate(args: argparse.Namespace) -> int:
         flag = "  <- high: check this image" if err > 3 * max(result.rms_px, 0.1) else ""
         print(f"{name:<32} {err:8.3f}{flag}")
     for name in result.rejected:
-        print(f"{name:<32} {'no board':>8}")
+        print(f"{name:<32} {'outlier' if name in result.outliers else 'no board':>8}")
     print(f"boards used: {result.n_used}, rejected: {len(result.rejected)}")
     print(f"RMS reprojection error: {result.rms_px:.3f} px")
     print(

@@ -143,6 +143,43 @@ def test_calibrate_command_writes_a_loadable_camera_file(
     assert main(["calibrate", "--images", str(folder), "--board", "11", "--out", str(out2)]) == 2
 
 
+def test_an_outlier_view_is_dropped_and_reported_as_one(
+    tmp_path: Path,
+    views: list[tuple[str, np.ndarray]],
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    import vision.calibrate as cal
+    from server.cli import main
+
+    shots = views[:10]
+    name, bent_image = shots[3]
+    real = cal.find_board
+    rng = np.random.default_rng(5)
+
+    def find_bent(image: np.ndarray, pattern: tuple[int, int]) -> np.ndarray | None:
+        corners = real(image, pattern)
+        if corners is not None and np.array_equal(image, bent_image):  # misdetected: 3 px off
+            corners = corners + rng.normal(0.0, 3.0, corners.shape)
+        return corners
+
+    monkeypatch.setattr(cal, "find_board", find_bent)
+    res = calibrate(shots, PATTERN, SQUARE_M)
+    assert res.outliers == (name,) and name in res.rejected
+    assert res.n_used == 9 and res.rms_px < 0.2
+
+    folder = tmp_path / "shots"
+    folder.mkdir()
+    for n, img in shots:
+        cv2.imwrite(str(folder / f"{n}.png"), img)  # lossless: read back equal
+    cv2.imwrite(str(folder / "empty.png"), np.full((480, 640, 3), 90, np.uint8))
+    args = ["--board", "11x8", "--square-mm", "22", "--out", str(tmp_path / "cam.json")]
+    assert main(["calibrate", "--images", str(folder), *args]) == 0
+    rows = [line.split() for line in capsys.readouterr().out.splitlines() if ".png" in line]
+    label = {row[0]: " ".join(row[1:]) for row in rows}
+    assert label[f"{name}.png"] == "outlier" and label["empty.png"] == "no board"
+
+
 def test_tags_command(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     from server.cli import main
 
