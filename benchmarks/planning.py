@@ -86,7 +86,6 @@ CLOCKS = {"wall": time.perf_counter, "cpu": time.process_time}
 
 
 def time_ours(discs, size, start, goal, planner: str, repeats: int, clock=time.perf_counter):
-    build_world(discs, size)
     plan(build_world(discs, size), start, goal, planner)  # warm-up
     ts = []
     path = None
