@@ -154,10 +154,11 @@ def calibrate(
             views.append(BoardView(name, corners))
     if n_images == 0 or size is None:
         raise CalibrationError("no images to calibrate from")
-    if len(views) < min_boards:
+    needed = max(min_boards, 1)  # OpenCV's fit asserts on no boards at all
+    if len(views) < needed:
         raise CalibrationError(
             f"the {pattern[0]}x{pattern[1]} board was found in only {len(views)} of {n_images} "
-            f"images; at least {min_boards} are needed. Check the board size (inner corners, "
+            f"images; at least {needed} are needed. Check the board size (inner corners, "
             "e.g. 9x6 for 10x7 squares), light and focus, and show the board at several angles "
             "and across the whole image, corners included."
         )

@@ -68,6 +68,8 @@ def test_too_few_boards_is_refused_with_a_clear_message(
         calibrate([views[0], ("small", np.zeros((240, 320, 3), np.uint8))], PATTERN, SQUARE_M)
     with pytest.raises(CalibrationError, match="no images"):
         calibrate([], PATTERN, SQUARE_M)
+    with pytest.raises(CalibrationError, match="found in only 0 of 2 images; at least 1"):
+        calibrate(blank, PATTERN, SQUARE_M, min_boards=0)  # --min-boards 0, no board seen
 
 
 def test_wrong_board_size_finds_nothing(views: list[tuple[str, np.ndarray]]) -> None:
