@@ -131,15 +131,19 @@ def _calibrate(args: argparse.Namespace) -> int:
         )
     if result.rms_px > 1.0:
         print("warning: RMS above 1 px - blurred or bent board, or a wrong --board size?")
-    cam.save(
-        args.out,
-        extra={
-            "rms_px": round(result.rms_px, 4),
-            "n_images": result.n_used,
-            "board": args.board,
-            "square_mm": args.square_mm,
-        },
-    )
+    try:
+        cam.save(
+            args.out,
+            extra={
+                "rms_px": round(result.rms_px, 4),
+                "n_images": result.n_used,
+                "board": args.board,
+                "square_mm": args.square_mm,
+            },
+        )
+    except OSError as exc:
+        print(f"error: cannot write the camera file {args.out} ({exc})")
+        return 1
     print(f"camera file written: {args.out}")
     return 0
 
@@ -159,6 +163,9 @@ def _tags(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"error: {exc}")
         return 2
+    except OSError as exc:
+        print(f"error: cannot write the sheet into {args.out} ({exc})")
+        return 1
     for page, tags in enumerate(files.layout.pages, start=1):
         for tag in tags:
             print(f"page {page}: ID {tag.tag_id:<5} payload {tag.payload}")

@@ -131,6 +131,10 @@ def test_calibrate_command_writes_a_loadable_camera_file(
     assert "RMS reprojection error" in text and "empty.png" in text and "no board" in text
     cam = CameraModel.load(out)
     assert abs(cam.fx / TRUE.fx - 1) < 0.02
+    # a camera file that cannot be written: a message and exit code 1, not a traceback
+    nowhere = tmp_path / "no-such-folder" / "camera.json"
+    rc = main(["calibrate", "--images", str(folder), "--board", "11x8", "--out", str(nowhere)])
+    assert rc == 1 and "cannot write the camera file" in capsys.readouterr().out
     # too few boards: refused, exit code 1, nothing written
     few = tmp_path / "few"
     few.mkdir()
@@ -190,6 +194,10 @@ def test_tags_command(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> Non
     assert "PSLAM1:3:60" in capsys.readouterr().out
     assert main(["tags", "--ids", "1", "--size-mm", "400", "--out", str(tmp_path)]) == 2
     assert "more than fits" in capsys.readouterr().out
+    a_file = tmp_path / "a-file"
+    a_file.write_text("not a folder")
+    assert main(["tags", "--ids", "1", "--out", str(a_file)]) == 1
+    assert "cannot write the sheet" in capsys.readouterr().out
 
 
 class _FakeCapture:
