@@ -467,12 +467,6 @@ class Maneuver:
         self.phases = phases
         self.index = 0
 
-    @property
-    def phase_name(self) -> str:
-        if self.index >= len(self.phases):
-            return "done"
-        return type(self.phases[self.index]).__name__
-
     def step(self, pose: ArrayLike, last_speed: float) -> DriveCommand | None:
         while self.index < len(self.phases):
             cmd = self.phases[self.index].step(pose, last_speed)

@@ -224,10 +224,6 @@ class PlanningWorld:
         out[rows] = np.minimum.reduceat(d, starts)
         return out
 
-    def segments_free(self, a: ArrayLike, b: ArrayLike, min_clearance: float = 0.0) -> BoolArray:
-        """(S,) True where the segment keeps at least ``min_clearance`` (touching counts free)."""
-        return self.segment_clearance(a, b) >= min_clearance - TOL
-
     def path_clearance(self, xy: ArrayLike) -> float:
         """Smallest clearance along a polyline (M, 2)."""
         p = np.asarray(xy, dtype=float).reshape(-1, 2)
