@@ -201,7 +201,7 @@ def simulate(
     with the speed ramp. Returns (final pose, last speed, finished, trajectory (N, 3), time)."""
     model = model or BicycleModel(limits.wheelbase)
     p = np.asarray(pose, dtype=float).copy()
-    traj = [p.copy()]
+    traj = [p]
     t = 0.0
     speed = last_speed
     finished = False
@@ -214,8 +214,8 @@ def simulate(
             finished = True
             break
         speed = ramp(speed, cmd.speed, limits.max_accel, dt)
-        p = model.move(p, (speed, cmd.steering), dt)
-        traj.append(p.copy())
+        p = model.move(p, (speed, cmd.steering), dt)  # a new array: no copy needed
+        traj.append(p)
         t += dt
     return p, speed, finished, np.array(traj), t
 
