@@ -656,9 +656,7 @@ class PathFollower:
         if self._mode != "final":
             self._best_t = t
             return None
-        cost = self._distance(p) + self.limits.min_turning_radius * math.radians(
-            self._heading_error_deg(p)
-        )
+        cost = self._distance(p) + self.limits.min_turning_radius * self._heading_error(p)
         if cost < self._best_cost - 0.01:
             self._best_cost = cost
             self._best_t = t
@@ -675,8 +673,11 @@ class PathFollower:
     def _distance(self, p: NDArray[np.float64]) -> float:
         return float(math.hypot(p[0] - self._goal[0], p[1] - self._goal[1]))
 
+    def _heading_error(self, p: NDArray[np.float64]) -> float:
+        return abs(float(wrap_angle(p[2] - self._goal[2])))
+
     def _heading_error_deg(self, p: NDArray[np.float64]) -> float:
-        return abs(math.degrees(float(wrap_angle(p[2] - self._goal[2]))))
+        return math.degrees(self._heading_error(p))
 
     def _mode_name(self) -> str:
         if self._path is None:
