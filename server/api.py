@@ -32,7 +32,7 @@ from navigation.path import Path as NavPath
 from server.auth import token_matches
 from server.figure import map_png, map_svg
 from server.loop import LoopFaultError
-from server.mapfile import MapFileError, filter_from_json, map_json
+from server.mapfile import MapFileError, filter_from_json
 from server.models import (
     Ack,
     ConfigOut,
@@ -292,8 +292,7 @@ def build_router() -> APIRouter:
     @r.get("/map", dependencies=read)
     def download_map(request: Request) -> Response:
         svc = _service(request)
-        with svc.loop._lock:
-            text = map_json(svc.loop.ekf)
+        text = svc.loop.map_json()
         return Response(
             text,
             media_type="application/json",
@@ -578,7 +577,7 @@ def create_app(
             if run_loop:
                 await svc.start(with_viser=with_viser)
             elif with_viser:
-                svc._start_viser()
+                svc.start_viser()
             yield
         finally:
             await svc.stop()

@@ -137,23 +137,31 @@ class ControlLoop:
         self._republish()
 
     def plan_route(self, goals: Sequence[GoalPose], planner: str | None) -> list[Path]:
-        """Plan a route from the current estimate without starting it (NoPathError if none)."""
+        """Plan a route from the current estimate without starting it (NoPathError if none).
+
+        Only the snapshot is taken under the lock: planning itself never holds up a step.
+        """
         with self._lock:
             snap = self.ekf.snapshot()
-            return self.navigator.plan_route(
-                snap.pose, goals, planner or self.navigator.default_planner, _map_view(snap)
-            )
+        chosen = planner or self.navigator.default_planner
+        return self.navigator.plan_route(snap.pose, goals, chosen, _map_view(snap))
 
     def start_route(self, goals: Sequence[GoalPose], planner: str | None) -> list[Path]:
         """Plan a route and start driving it; answers the legs' paths."""
+        self._refuse_in_fault()
+        chosen = planner or self.navigator.default_planner
+        legs = self.plan_route(goals, chosen)
         with self._lock:
-            self._refuse_in_fault()
-            chosen = planner or self.navigator.default_planner
-            legs = self.plan_route(goals, chosen)
+            self._refuse_in_fault()  # a fault may have come while planning
             self.navigator.start_route(goals, chosen, legs[0])
             self.message = f"driving to goal 1 of {len(goals)}"
         self._republish()
         return legs
+
+    def map_json(self) -> str:
+        """The current map as the text of a map file (full covariance)."""
+        with self._lock:
+            return map_json(self.ekf)
 
     def cancel_route(self) -> None:
         self.stop("route cancelled")

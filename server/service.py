@@ -55,12 +55,12 @@ class Service:
     async def start(self, with_viser: bool = True) -> None:
         """Start the viser server (optional) and the control loop task."""
         if with_viser:
-            self._start_viser()
+            self.start_viser()
         if self.config.loop.start_mode == "circle":
             self.loop.start_circle()
         self.task = asyncio.create_task(self.loop.run(), name="picar-loop")
 
-    def _start_viser(self) -> None:
+    def start_viser(self) -> None:
         import viser
 
         from server.view import ViserMap
@@ -69,8 +69,7 @@ class Service:
         self.viser_server = viser.ViserServer(host=cfg.host, port=cfg.viser_port, verbose=False)
         hfov = math.radians(60.0)
         if self.camera_model is not None:
-            fx = float(self.camera_model.K[0, 0])
-            hfov = 2 * math.atan(self.camera_model.width / (2 * fx))
+            hfov = horizontal_fov(self.camera_model)
         self.view = ViserMap(
             self.viser_server,
             self.bounds,
@@ -110,6 +109,18 @@ class Service:
         if self.recorder is not None:
             self.recorder.close()
         self.car.close()
+
+
+def horizontal_fov(camera: CameraModel) -> float:
+    """The lens's horizontal field of view (rad), through its distortion: the image's left and
+    right edge mid-points undistorted (the pinhole formula alone understates a wide lens)."""
+    K = camera.K
+    cy = float(K[1, 2])
+    edges = camera.undistort_pixels(np.array([[0.0, cy], [camera.width - 1.0, cy]]))
+    x = (edges[:, 0] - K[0, 2]) / K[0, 0]
+    if not np.all(np.isfinite(x)):  # beyond the lens model's valid region: pinhole
+        return 2.0 * math.atan(camera.width / (2.0 * float(K[0, 0])))
+    return float(math.atan(abs(x[0])) + math.atan(abs(x[1])))
 
 
 def _registry(config: ServiceConfig, world: Any | None) -> LandmarkRegistry:

@@ -12,6 +12,7 @@ Clicking the ground sets a goal, for a viewer that typed the API token into its 
 
 from __future__ import annotations
 
+import hmac
 import logging
 import math
 import threading
@@ -32,6 +33,8 @@ SURVEY = (120, 120, 120)
 CAR = (240, 140, 30)
 PATH = (200, 40, 160)
 TRAIL_CHUNK = 200
+TRUTH_RING_R = 0.06
+_RING_T = np.linspace(0.0, 2.0 * np.pi, 24, endpoint=False)
 Z = 0.01
 
 
@@ -143,7 +146,8 @@ class ViserMap:
             return
         if self._token is not None:
             box = self._client_tokens.get(event.client_id)
-            if box is None or getattr(box, "value", "") != self._token:
+            typed = str(getattr(box, "value", "")) if box is not None else ""
+            if not hmac.compare_digest(typed.encode(), self._token.encode()):
                 event.client.add_notification(
                     "Not allowed",
                     "Type the API token in the Token box to set goals.",
@@ -278,8 +282,11 @@ class ViserMap:
         if self._changed("/truth/car", np.asarray(p, dtype=float)):
             self.truth_car.position = (float(p[0]), float(p[1]), 0.0)
             self.truth_car.wxyz = tuple(yaw_to_wxyz(float(p[2])))
-        for lid, xy in state.truth.landmarks.items():
-            self._sphere(f"/truth/landmarks/{lid}", xy, TRUTH, 0.025)
+        for lid, xy in state.truth.landmarks.items():  # a ring: visible around a good estimate
+            ring = xy + TRUTH_RING_R * np.column_stack([np.cos(_RING_T), np.sin(_RING_T)])
+            self._lines(
+                f"/truth/landmarks/{lid}", polyline_segments(ring, 0.004, True), TRUTH, 0.012
+            )
 
     def _publish_surveyed(self, state: LoopState) -> None:
         est = {lm.landmark_id: lm.mean for lm in state.landmarks}
