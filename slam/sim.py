@@ -134,6 +134,6 @@ class CircleSimulation:
         sc = self.scenario
         u = np.array([sc.speed, sc.steering]) if u is None else np.asarray(u, dtype=float)
         u_true = u + self.rng.normal(0.0, 1.0, 2) * [sc.sigma_v, sc.sigma_gamma]
-        self.pose, _, _ = self.model.step(self.pose, u_true, sc.dt)
+        self.pose = self.model.move(self.pose, u_true, sc.dt)
         ids, zs = self.sense()
         return SimStep(self.pose.copy(), u, ids, zs)
