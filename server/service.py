@@ -196,11 +196,7 @@ def _build(config: ServiceConfig, car: Car, world: Any, token: str) -> Service:
     stand = nav.stand_radius
     if stand is None:
         stand = float(getattr(world, "stand_radius", 0.10))
-    limits = CarLimits(
-        wheelbase=geometry.wheelbase,
-        max_steering=geometry.max_steering,
-        max_speed=geometry.max_speed,
-    )
+    limits = CarLimits.from_geometry(geometry)
     follower = PathFollower(
         limits,
         FollowerConfig(
