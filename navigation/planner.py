@@ -104,7 +104,8 @@ def make_path(
 
 @dataclass(frozen=True)
 class VoronoiPlanner:
-    """Maximin-clearance path on the generalized Voronoi roadmap."""
+    """A path along the generalized Voronoi roadmap (edges midway between obstacles): the
+    shortest on it by default, the widest with ``VoronoiConfig(objective="maximin")``."""
 
     config: VoronoiConfig = field(default_factory=VoronoiConfig)
     name: str = "voronoi"
