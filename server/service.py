@@ -69,7 +69,7 @@ class Service:
         self.viser_server = viser.ViserServer(host=cfg.host, port=cfg.viser_port, verbose=False)
         hfov = math.radians(60.0)
         if self.camera_model is not None:
-            hfov = horizontal_fov(self.camera_model)
+            hfov = 2.0 * self.camera_model.half_fov()[0]
         self.view = ViserMap(
             self.viser_server,
             self.bounds,
@@ -109,18 +109,6 @@ class Service:
         if self.recorder is not None:
             self.recorder.close()
         self.car.close()
-
-
-def horizontal_fov(camera: CameraModel) -> float:
-    """The lens's horizontal field of view (rad), through its distortion: the image's left and
-    right edge mid-points undistorted (the pinhole formula alone understates a wide lens)."""
-    K = camera.K
-    cy = float(K[1, 2])
-    edges = camera.undistort_pixels(np.array([[0.0, cy], [camera.width - 1.0, cy]]))
-    x = (edges[:, 0] - K[0, 2]) / K[0, 0]
-    if not np.all(np.isfinite(x)):  # beyond the lens model's valid region: pinhole
-        return 2.0 * math.atan(camera.width / (2.0 * float(K[0, 0])))
-    return float(math.atan(abs(x[0])) + math.atan(abs(x[1])))
 
 
 def _registry(config: ServiceConfig, world: Any | None) -> LandmarkRegistry:

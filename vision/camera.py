@@ -204,6 +204,20 @@ class CameraModel:
         return self._cache
 
     # ----------------------------------------------------------------- geometry
+    def half_fov(self) -> tuple[float, float]:
+        """Half the horizontal and vertical field of view (radians) through the principal
+        point, through the lens distortion (the pinhole formula understates a wide lens)."""
+        W, H = self.width, self.height
+        cx, cy = self.cx, self.cy
+        edge = np.array([[0.0, cy], [W - 1.0, cy], [cx, 0.0], [cx, H - 1.0]])
+        xy = self.undistort_normalized(edge)
+        if not np.all(np.isfinite(xy)):
+            # A lens whose model folds inside the image: fall back to the pinhole field of view.
+            xy = (edge - [cx, cy]) / [self.fx, self.fy]
+        hx = min(abs(math.atan(xy[0, 0])), abs(math.atan(xy[1, 0])))
+        hy = min(abs(math.atan(xy[2, 1])), abs(math.atan(xy[3, 1])))
+        return hx, hy
+
     def undistort_pixels(self, px: ArrayLike) -> NDArray[np.float64]:
         """Distorted pixel coordinates (N, 2) -> undistorted pixel coordinates with the same K.
 

@@ -63,20 +63,6 @@ class Scene:
         )
 
 
-def _half_fov(camera: CameraModel) -> tuple[float, float]:
-    """Half the horizontal and vertical field of view (radians) through the principal point."""
-    W, H = camera.width, camera.height
-    cx, cy = camera.cx, camera.cy
-    edge = np.array([[0.0, cy], [W - 1.0, cy], [cx, 0.0], [cx, H - 1.0]])
-    xy = camera.undistort_normalized(edge)
-    if not np.all(np.isfinite(xy)):
-        # A lens whose model folds inside the image: fall back to the pinhole field of view.
-        xy = (edge - [camera.cx, camera.cy]) / [camera.fx, camera.fy]
-    hx = min(abs(math.atan(xy[0, 0])), abs(math.atan(xy[1, 0])))
-    hy = min(abs(math.atan(xy[2, 1])), abs(math.atan(xy[3, 1])))
-    return hx, hy
-
-
 def tag_scene(
     range_m: float,
     yaw_rad: float,
@@ -97,7 +83,7 @@ def tag_scene(
     cam = camera if camera is not None else CameraModel.default()
     card = size_m * 29.0 / 21.0
     half = math.atan2(card / 2.0, range_m)
-    hx, hy = _half_fov(cam)
+    hx, hy = cam.half_fov()
     margin = math.radians(1.0)
     b_max = max(hx - half - margin, 0.0)
     h_max = max(math.tan(max(hy - half - margin, 0.0)) * range_m, 0.0)

@@ -187,3 +187,15 @@ def test_scaled_keeps_the_field_of_view() -> None:
     half = WIDE.scaled(320, 240)
     ray = np.array([[0.4, -0.25, 1.0]])
     np.testing.assert_allclose((half.project(ray) + 0.5) * 2.0, WIDE.project(ray) + 0.5)
+
+
+def test_half_fov_through_the_lens() -> None:
+    import math
+
+    from vision.scenes import wide_lens
+
+    hx, hy = CameraModel.default().half_fov()
+    assert hx == pytest.approx(math.atan(319 / 600)) and hy == pytest.approx(math.atan(239 / 600))
+    wide = wide_lens()
+    pinhole = math.atan(min(wide.cx, wide.width - 1 - wide.cx) / wide.fx)
+    assert wide.half_fov()[0] > pinhole + math.radians(5)  # barrel distortion widens the view
