@@ -191,10 +191,7 @@ def _path_out(p: NavPath) -> PathOut:
 
 def state_out(s: LoopState, trail_points: int = 400) -> StateOut:
     """The published loop state as the API's response model."""
-    refs: dict[int, np.ndarray] = {}
-    if s.truth is not None:
-        refs.update(s.truth.landmarks)
-    refs.update(s.surveyed)
+    refs = s.reference_landmarks
     landmarks = []
     for lm in s.landmarks:
         ref = refs.get(lm.landmark_id)

@@ -56,9 +56,7 @@ def map_svg(state: LoopState, bounds: tuple[float, float, float, float], width: 
             f'<polyline points="{_poly(px(state.path[:, :2]))}" fill="none" '
             f'stroke="{PATH}" stroke-width="2" stroke-dasharray="6 4"/>'
         )
-    refs = dict(state.surveyed)
-    if state.truth is not None:
-        refs.update(state.truth.landmarks)
+    refs = state.reference_landmarks
     for lid, xy in refs.items():
         c = px(np.asarray(xy)[:2])[0]
         out.append(
@@ -117,9 +115,7 @@ def map_png(state: LoopState, bounds: tuple[float, float, float, float], width: 
         cv2.polylines(img, [pts(state.trail[:, :2])], False, _bgr(CAR), 1, cv2.LINE_AA)
     if state.path is not None and len(state.path) > 1:
         cv2.polylines(img, [pts(state.path[:, :2])], False, _bgr(PATH), 2, cv2.LINE_AA)
-    refs = dict(state.surveyed)
-    if state.truth is not None:
-        refs.update(state.truth.landmarks)
+    refs = state.reference_landmarks
     for xy in refs.values():
         c = pts(np.asarray(xy)[:2]).reshape(2)
         cv2.rectangle(img, tuple(c - 4), tuple(c + 4), _bgr(TRUTH), -1)

@@ -67,3 +67,13 @@ class LoopState:
     truth: Truth | None = None
     surveyed: dict[int, NDArray[np.float64]] = field(default_factory=dict)
     message: str | None = None
+
+    @property
+    def reference_landmarks(self) -> dict[int, NDArray[np.float64]]:
+        """Where each landmark really is, where known: the simulator's truth, and the surveyed
+        positions (which win: they are what the user measured)."""
+        refs: dict[int, NDArray[np.float64]] = {}
+        if self.truth is not None:
+            refs.update(self.truth.landmarks)
+        refs.update(self.surveyed)
+        return refs
