@@ -238,6 +238,15 @@ class PolarController:
         self.direction: int | None = None
         self.last_speed = 0.0
 
+    def fresh(self) -> PolarController:
+        """A new controller with the same settings and none of the state (for simulations)."""
+        return PolarController(
+            self.gains,
+            self.limits,
+            reverse_hysteresis=self.reverse_hysteresis,
+            allow_reverse=self.allow_reverse,
+        )
+
     def reset(self, last_speed: float | None = None) -> None:
         self.direction = None
         if last_speed is not None:

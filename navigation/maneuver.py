@@ -236,12 +236,7 @@ def predict_polar(
 ) -> Prediction:
     """Would the polar law (a copy of ``controller``'s settings) bring the car from ``pose`` to
     ``goal`` within the tolerances in ``horizon_s`` without leaving free space?"""
-    sim = PolarController(
-        controller.gains,
-        controller.limits,
-        reverse_hysteresis=controller.reverse_hysteresis,
-        allow_reverse=controller.allow_reverse,
-    )
+    sim = controller.fresh()
     g = np.asarray(goal, dtype=float)
 
     def policy(p: NDArray[np.float64], _speed: float) -> DriveCommand:
@@ -407,15 +402,9 @@ class PathTracker:
 
     def clone(self, *, end_tolerance: float | None = None) -> PathTracker:
         """A copy at the same place on the path, with its own controller state."""
-        c = self.controller
         return PathTracker(
             self.line,
-            PolarController(
-                c.gains,
-                c.limits,
-                reverse_hysteresis=c.reverse_hysteresis,
-                allow_reverse=c.allow_reverse,
-            ),
+            self.controller.fresh(),
             lookahead=self.lookahead,
             cruise_speed=self.cruise_speed,
             s=self.s,
