@@ -67,6 +67,15 @@ class LoopSettings:
     trail_length: int = 4000
 
 
+def start_filter(
+    pose: Sequence[float], sigma_xy: float, sigma_theta: float, gate_chi2: float
+) -> EkfSlam:
+    """A new filter at ``pose`` with independent position and heading uncertainty (the loop's
+    start and map reset; the replay of a log starts the same way)."""
+    cov = np.diag([sigma_xy**2, sigma_xy**2, sigma_theta**2])
+    return EkfSlam(np.asarray(pose, dtype=float), cov, gate_chi2=gate_chi2)
+
+
 class ControlLoop:
     """Owns the estimator and the navigator; the API talks to it through its methods."""
 
@@ -114,8 +123,7 @@ class ControlLoop:
     # -- construction helpers -------------------------------------------------------------------
     def _new_filter(self, pose: np.ndarray) -> EkfSlam:
         s = self.settings
-        cov = np.diag([s.initial_sigma_xy**2, s.initial_sigma_xy**2, s.initial_sigma_theta**2])
-        return EkfSlam(pose, cov, gate_chi2=s.gate_chi2)
+        return start_filter(pose, s.initial_sigma_xy, s.initial_sigma_theta, s.gate_chi2)
 
     # -- actions (any thread) -------------------------------------------------------------------
     def stop(self, reason: str | None = None) -> None:

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from server.loop import start_filter
 from server.mapfile import filter_from_json
 from server.recorder import read_log
 from slam.ekf import EkfSlam
@@ -24,9 +25,12 @@ class ReplayResult:
 
 
 def _initial_filter(meta: dict, pose: list[float] | None = None) -> EkfSlam:
-    sxy, sth = float(meta["initial_sigma_xy"]), float(meta["initial_sigma_theta"])
-    p = np.asarray(pose if pose is not None else meta["initial_pose"], dtype=float)
-    return EkfSlam(p, np.diag([sxy**2, sxy**2, sth**2]), gate_chi2=float(meta["gate_chi2"]))
+    return start_filter(
+        meta["initial_pose"] if pose is None else pose,
+        float(meta["initial_sigma_xy"]),
+        float(meta["initial_sigma_theta"]),
+        float(meta["gate_chi2"]),
+    )
 
 
 def replay(path: str | Path) -> ReplayResult:
