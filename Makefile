@@ -21,6 +21,7 @@ test: $(STAMP)
 	@scripts/system-deps.sh --browser
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
+	$(VENV)/bin/mypy
 	OPENBLAS_NUM_THREADS=1 $(VENV)/bin/pytest $(ARGS)
 
 lint: $(STAMP)

@@ -10,7 +10,10 @@ import errno
 import logging
 import threading
 from collections.abc import Sequence
-from typing import Any, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
+
+if TYPE_CHECKING:
+    import smbus2
 
 log = logging.getLogger(__name__)
 
@@ -47,7 +50,7 @@ class SMBusI2C:
 
     def __init__(self, bus_number: int = 1) -> None:
         self.bus_number = bus_number
-        self._bus = None
+        self._bus: smbus2.SMBus | None = None
         self._lock = threading.RLock()  # re-entrant: a signal handler may stop the car
 
     @property

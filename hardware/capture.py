@@ -237,8 +237,11 @@ class ThreadedCamera:
                     self._stop.wait(self.reconnect_delay_s)
                     continue
                 failures = 0
+            device = self._device
+            if device is None:  # released by close() meanwhile
+                continue
             try:
-                ok, image = self._device.read()
+                ok, image = device.read()
             except Exception as exc:
                 ok, image = False, None
                 self._last_error = f"read failed: {exc}"
@@ -256,7 +259,7 @@ class ThreadedCamera:
             failures += 1
             still_open = False
             try:
-                still_open = bool(self._device.isOpened())
+                still_open = bool(device.isOpened())
             except Exception as exc:
                 log.debug("isOpened failed: %s", exc)
             if failures >= self.max_read_failures or not still_open:

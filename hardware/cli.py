@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import errno
+import functools
 import glob
 import math
 import sys
@@ -293,11 +294,11 @@ def _pulse_motors(hw: PiCarHardware, say: Say, sleep: Callable[[float], None], d
     ):
         # each write guarded on its own: a retried write must not run the pulse again
         try:
-            hw.guard.run(lambda motor=motor: motor.set(units))
+            hw.guard.run(functools.partial(motor.set, units))
             sleep(dwell)
             hw.guard.run(motor.stop)
             sleep(dwell / 2)
-            hw.guard.run(lambda motor=motor: motor.set(-units))
+            hw.guard.run(functools.partial(motor.set, -units))
             sleep(dwell)
         finally:
             hw.guard.run(motor.stop)

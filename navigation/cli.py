@@ -13,9 +13,27 @@ import argparse
 import collections
 import json
 import math
+from typing import TYPE_CHECKING, TypedDict
+
+if TYPE_CHECKING:
+    import numpy as np
+    from numpy.typing import NDArray
+
+    from navigation.controller import CarLimits
+    from navigation.follower import FollowerConfig
 
 
-def add_commands(sub: argparse._SubParsersAction) -> None:
+class DriveResult(TypedDict):
+    """One simulated drive to a goal (the ``--json`` object of ``drive-sim --goal``)."""
+
+    state: str
+    reason: str | None
+    time_s: float
+    position_error_m: float
+    heading_error_deg: float
+
+
+def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser(
         "drive-sim",
         help="drive the simulated car to a goal pose (or many random ones) with the controller",
@@ -116,7 +134,16 @@ def _drive_sim(args: argparse.Namespace) -> int:
     return 0
 
 
-def _run(start, goal, limits, config, dt, time_limit, *, verbose):  # type: ignore[no-untyped-def]
+def _run(
+    start: NDArray[np.float64],
+    goal: NDArray[np.float64],
+    limits: CarLimits,
+    config: FollowerConfig,
+    dt: float,
+    time_limit: float,
+    *,
+    verbose: bool,
+) -> DriveResult:
     import numpy as np
 
     from navigation.follower import PathFollower
@@ -150,7 +177,9 @@ def _run(start, goal, limits, config, dt, time_limit, *, verbose):  # type: igno
     }
 
 
-def _random_case(rng, i, limits):  # type: ignore[no-untyped-def]
+def _random_case(
+    rng: np.random.Generator, i: int, limits: CarLimits
+) -> tuple[str, NDArray[np.float64], NDArray[np.float64]]:
     import numpy as np
 
     from slam.geometry import compose, wrap_angle

@@ -33,6 +33,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -42,6 +43,17 @@ from slam.geometry import wrap_angle
 
 FORWARD = 1
 REVERSE = -1
+
+
+class CarGeometryLike(Protocol):
+    """What `CarLimits.from_geometry` reads (the car's `CarGeometry` has it)."""
+
+    @property
+    def wheelbase(self) -> float: ...
+    @property
+    def max_steering(self) -> float: ...
+    @property
+    def max_speed(self) -> float: ...
 
 
 def _finite(name: str, value: object) -> float:
@@ -91,7 +103,7 @@ class PolarGains:
         if unknown:
             raise ValueError(f"{where}: unknown key(s) {unknown}; expected some of {sorted(known)}")
         try:
-            return cls(**{k: _finite(f"{where}.{k}", v) for k, v in data.items()})  # type: ignore[arg-type]
+            return cls(**{k: _finite(f"{where}.{k}", v) for k, v in data.items()})
         except ValueError as exc:
             raise ValueError(f"{where}: {exc}") from None
 
@@ -127,12 +139,12 @@ class CarLimits:
         return math.tan(self.max_steering) / self.wheelbase
 
     @classmethod
-    def from_geometry(cls, geometry: object, **overrides: float) -> CarLimits:
+    def from_geometry(cls, geometry: CarGeometryLike, **overrides: float) -> CarLimits:
         """From anything with ``wheelbase``, ``max_steering`` and ``max_speed`` (CarGeometry)."""
         values = {
-            "wheelbase": geometry.wheelbase,  # type: ignore[attr-defined]
-            "max_steering": geometry.max_steering,  # type: ignore[attr-defined]
-            "max_speed": geometry.max_speed,  # type: ignore[attr-defined]
+            "wheelbase": geometry.wheelbase,
+            "max_steering": geometry.max_steering,
+            "max_speed": geometry.max_speed,
         }
         values.update(overrides)
         return cls(**values)

@@ -47,6 +47,7 @@ from navigation.maneuver import (
     Maneuver,
     ManeuverSettings,
     PathTracker,
+    PhasesFactory,
     Polyline,
     choose_maneuver,
     keeps_clear,
@@ -467,7 +468,7 @@ class PathFollower:
 
     def _turn_candidates(
         self,
-    ) -> list[tuple[str, Callable[[], list], tuple[float, int] | None]]:  # type: ignore[type-arg]
+    ) -> list[tuple[str, PhasesFactory, tuple[float, int] | None]]:
         """(name, phases factory, where to resume on the path) of the turns onto the path worth
         simulating: in place onto the direction of the path a little ahead, or after driving on
         to one of the next corners, onto the direction after it."""
@@ -489,7 +490,8 @@ class PathFollower:
 
         direction = line.direction
 
-        out: list[tuple[str, Callable[[], list], tuple[float, int] | None]] = []  # type: ignore[type-arg]
+        out: list[tuple[str, PhasesFactory, tuple[float, int] | None]] = []
+        # mypy cannot type a lambda with default arguments (python/mypy#15459): the ignores
         headings: list[float] = []
         for span in (0.15, 0.3, 0.5):
             h = direction(s0, s0 + span)
@@ -498,7 +500,7 @@ class PathFollower:
         variants = [(f, arc) for f in (1, -1) for arc in (m.max_arc, 0.5 * m.max_arc)]
         for h in headings:
             for f, arc in variants:
-                out.append(("turn", lambda h=h, f=f, arc=arc: [turn(h, f, arc)], None))
+                out.append(("turn", lambda h=h, f=f, arc=arc: [turn(h, f, arc)], None))  # type: ignore[misc]
         # corners ahead within reach of the guard: drive to the corner, then turn there
         reach = self.config.cruise_speed * self.config.guard_horizon + self.config.lookahead
         corners = 0
@@ -532,7 +534,7 @@ class PathFollower:
                 out.append(
                     (
                         "corner",
-                        lambda d=drive_to, h=h_out, f=f, arc=arc: [d(), turn(h, f, arc)],
+                        lambda d=drive_to, h=h_out, f=f, arc=arc: [d(), turn(h, f, arc)],  # type: ignore[misc]
                         (sj, j),
                     )
                 )

@@ -108,14 +108,16 @@ def points_in_polygon(points: FloatArray, poly: FloatArray) -> BoolArray:
         dy != 0.0, dy, 1.0
     )
     hits = straddle & (px < x_at)
-    return (np.count_nonzero(hits, axis=1) % 2) == 1
+    odd: NDArray[np.bool_] = (np.count_nonzero(hits, axis=1) % 2) == 1
+    return odd
 
 
 def polygon_signed_distance(points: FloatArray, poly: FloatArray) -> FloatArray:
     """Signed distance from (N, 2) points to a polygon: negative inside, positive outside."""
     a, b = polygon_edges(poly)
     d = point_segment_distance(points[:, None, :], a[None], b[None]).min(axis=1)
-    return np.where(points_in_polygon(points, poly), -d, d)
+    signed: FloatArray = np.where(points_in_polygon(points, poly), -d, d)
+    return signed
 
 
 def segments_polygon_clearance(a: FloatArray, b: FloatArray, poly: FloatArray) -> FloatArray:
@@ -133,7 +135,8 @@ def segments_polygon_clearance(a: FloatArray, b: FloatArray, poly: FloatArray) -
     sd = polygon_signed_distance(np.concatenate([a, b, mid]), poly).reshape(3, -1)
     depth = np.max(-sd, axis=0)
     inside = crossing | (depth > TOL)
-    return np.where(inside, -np.maximum(depth, TOL * 10.0), dist)
+    clearance: FloatArray = np.where(inside, -np.maximum(depth, TOL * 10.0), dist)
+    return clearance
 
 
 def offset_polygon(poly: FloatArray, radius: float, sides: int) -> FloatArray:
@@ -194,9 +197,11 @@ def regular_polygons(centers: ArrayLike, radii: ArrayLike, sides: int) -> FloatA
     rr = np.asarray(radii, dtype=float).reshape(-1) / np.cos(np.pi / sides)
     ang = 2.0 * np.pi * np.arange(sides) / sides
     unit = np.stack([np.cos(ang), np.sin(ang)], axis=1)
-    return c[:, None, :] + rr[:, None, None] * unit[None]
+    polygons: FloatArray = c[:, None, :] + rr[:, None, None] * unit[None]
+    return polygons
 
 
 def regular_polygon(center: ArrayLike, radius: float, sides: int) -> FloatArray:
     """The CCW regular polygon circumscribing one disc (see :func:`regular_polygons`)."""
-    return regular_polygons(center, [radius], sides)[0]
+    polygon: FloatArray = regular_polygons(center, [radius], sides)[0]
+    return polygon

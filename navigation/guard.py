@@ -157,7 +157,8 @@ def relative_covariances(cov: ArrayLike) -> FloatArray:
     k = np.arange(n)
     blocks = P[3:, 3:].reshape(n, 2, n, 2)[k, :, k, :]  # (n, 2, 2) diagonal blocks
     cross = P[:2, 3:].reshape(2, n, 2).transpose(1, 0, 2)  # (n, 2, 2): [k, a, b] = P[a, l_k b]
-    return blocks + P[None, :2, :2] - cross - np.transpose(cross, (0, 2, 1))
+    rel: FloatArray = blocks + P[None, :2, :2] - cross - np.transpose(cross, (0, 2, 1))
+    return rel
 
 
 def make_scene(

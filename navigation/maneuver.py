@@ -18,8 +18,9 @@ clear of obstacles (:func:`keeps_clear`), so the follower only manoeuvres when i
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -32,6 +33,16 @@ from slam.motion import BicycleModel
 ClearanceFn = Callable[[NDArray[np.float64]], NDArray[np.float64]]
 """Signed clearance (m) of (N, 2) points from the (inflated) obstacles and walls: >= 0 is free
 (``PlanningWorld.point_clearance`` is one)."""
+
+
+class Phase(Protocol):
+    """One part of a maneuver: a command per control step, None once it is done."""
+
+    def step(self, pose: ArrayLike, last_speed: float) -> DriveCommand | None: ...
+
+
+PhasesFactory = Callable[[], Sequence[Phase]]
+"""Makes the phases of a candidate maneuver afresh (each phase keeps state)."""
 
 
 def keeps_clear(
@@ -451,9 +462,9 @@ class PathTracker:
 class Maneuver:
     """A named sequence of phases (objects with ``step(pose, last_speed)``) run in turn."""
 
-    def __init__(self, name: str, phases: list) -> None:  # type: ignore[type-arg]
+    def __init__(self, name: str, phases: Sequence[Phase]) -> None:
         self.name = name
-        self.phases = phases
+        self.phases = list(phases)
         self.index = 0
 
     def step(self, pose: ArrayLike, last_speed: float) -> DriveCommand | None:
@@ -526,12 +537,14 @@ def candidate_maneuvers(
             g[:2], float(g[2]), side * D, limits, speed=settings.speed, period=period
         )
 
-    def middles(at: NDArray[np.float64]) -> list[tuple[str, Callable[[], list]]]:  # type: ignore[type-arg]
+    def middles(at: NDArray[np.float64]) -> list[tuple[str, PhasesFactory]]:
         along, _across, heading_error = goal_frame(at, g)
         local_goal = to_local(at, g[:2])
         first = 1 if local_goal[0] >= 0.0 else -1
         sides = (-1.0, 1.0) if along <= 0.0 else (1.0, -1.0)
-        out: list[tuple[str, Callable[[], list]]] = [("", list)]  # type: ignore[type-arg]
+        out: list[tuple[str, PhasesFactory]] = [("", list)]
+        # the lambdas' default arguments bind the loop variables; mypy cannot infer the type of
+        # a lambda with default arguments (python/mypy#15459): hence the ignores here and below
         needs_turn = abs(heading_error) > settings.turn_threshold
         if needs_turn:
             for f, arc in (
@@ -539,28 +552,30 @@ def candidate_maneuvers(
                 (-first, settings.max_arc),
                 (first, short_arc),
             ):
-                out.append((f"turn_{_label(f, arc)}+", lambda f=f, arc=arc: [turn(f, arc)]))
+                out.append((f"turn_{_label(f, arc)}+", lambda f=f, arc=arc: [turn(f, arc)]))  # type: ignore[misc]
         for side in sides:
             name = f"stage_{'behind' if side < 0 else 'ahead'}+"
             if needs_turn:
-                out.append(
-                    ("turn+" + name, lambda side=side: [turn(first, settings.max_arc), stage(side)])
-                )
+
+                def turn_stage(side: float = side) -> list[Phase]:
+                    return [turn(first, settings.max_arc), stage(side)]
+
+                out.append(("turn+" + name, turn_stage))
             else:
-                out.append((name, lambda side=side: [stage(side)]))
+                out.append((name, lambda side=side: [stage(side)]))  # type: ignore[misc]
         return out
 
     p = np.asarray(pose, dtype=float)[:3].copy()
     result: list[Callable[[], Maneuver]] = []
     for name, make in middles(p):
-        result.append(lambda name=name, make=make: Maneuver(name + "polar", [*make(), approach()]))
+        result.append(lambda name=name, make=make: Maneuver(name + "polar", [*make(), approach()]))  # type: ignore[misc]
     if arrive is not None:
         line = arrive().line
         end_heading = line.end_direction() if len(line.seg_dir) else float(p[2])
         at_end = np.array([line.xy[-1, 0], line.xy[-1, 1], end_heading])
         for name, make in middles(at_end):
             result.append(
-                lambda name=name, make=make: Maneuver(
+                lambda name=name, make=make: Maneuver(  # type: ignore[misc]
                     "arrive+" + name + "polar", [arrive(), *make(), approach()]
                 )
             )

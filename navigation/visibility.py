@@ -120,7 +120,8 @@ def _inside_pairs(points: FloatArray, oi: IntArray, obs: _Obstacles) -> BoolArra
     x_at = a[..., 0] + (p[..., 1] - a[..., 1]) * e[..., 0] / dy
     odd = (np.count_nonzero(straddle & (p[..., 0] < x_at), axis=1) % 2) == 1
     dist_edge = np.where(valid, point_segment_distance(p, a, b), np.inf).min(axis=1)
-    return np.where(obs.is_disc[oi], conv_inside, odd & (dist_edge > TOL))
+    inside: NDArray[np.bool_] = np.where(obs.is_disc[oi], conv_inside, odd & (dist_edge > TOL))
+    return inside
 
 
 def _blocked(

@@ -134,14 +134,15 @@ def voronoi_ridges(points: FloatArray) -> tuple[FloatArray, IntArray, IntArray]:
     safe = np.where(np.abs(d) > 0.0, d, 1.0)
     ux = (c[:, 1] * b2 - b[:, 1] * c2) / safe
     uy = (b[:, 0] * c2 - c[:, 0] * b2) / safe
-    centres = P[:, 0] + np.stack([ux, uy], axis=1)
+    centres: FloatArray = P[:, 0] + np.stack([ux, uy], axis=1)
     nb = tri.neighbors
     t, k = np.nonzero(nb > np.arange(simp.shape[0])[:, None])
     n = nb[t, k]
     ok = (np.abs(d[t]) > 0.0) & (np.abs(d[n]) > 0.0)
     t, k, n = t[ok], k[ok], n[ok]
-    ridge_points = np.stack([simp[t, (k + 1) % 3], simp[t, (k + 2) % 3]], axis=1)
-    return centres, np.stack([t, n], axis=1), ridge_points
+    ridge_points: IntArray = np.stack([simp[t, (k + 1) % 3], simp[t, (k + 2) % 3]], axis=1)
+    ridge_vertices: IntArray = np.stack([t, n], axis=1)
+    return centres, ridge_vertices, ridge_points
 
 
 def roadmap_threshold(world: PlanningWorld, cfg: VoronoiConfig) -> float:

@@ -32,6 +32,7 @@ from navigation.geometry2d import (
     segments_polygon_clearance,
 )
 from navigation.path import Path
+from slam.snapshot import MapSnapshot
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -307,15 +308,15 @@ def world_from_map(
 
 
 def world_from_snapshot(
-    snapshot: object,
+    snapshot: MapSnapshot,
     config: ObstacleConfig,
     bounds: ArrayLike,
     polygons: Sequence[ArrayLike] = (),
 ) -> PlanningWorld:
     """``world_from_map`` on a ``slam.snapshot.MapSnapshot`` (its landmark means and covs)."""
     return world_from_map(
-        snapshot.landmark_means,  # type: ignore[attr-defined]
-        snapshot.landmark_covs,  # type: ignore[attr-defined]
+        snapshot.landmark_means,
+        snapshot.landmark_covs,
         config,
         bounds,
         polygons,

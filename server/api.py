@@ -15,7 +15,7 @@ import logging
 import math
 import threading
 import time
-from collections.abc import AsyncIterator, Callable
+from collections.abc import AsyncIterator, Callable, Sequence
 from typing import Annotated, Any
 
 import cv2
@@ -191,6 +191,12 @@ async def _published(request: Request, name: str) -> Response:
     return Response(body, media_type="application/json")
 
 
+def _triple(v: Sequence[float] | np.ndarray) -> tuple[float, float, float]:
+    """A pose or waypoint (x, y, theta) as three floats (ValueError unless it has three)."""
+    x, y, theta = (float(a) for a in v)
+    return (x, y, theta)
+
+
 def _ellipse(e: slam_ellipse.Ellipse) -> Ellipse:
     return Ellipse(semi_major=e.semi_major, semi_minor=e.semi_minor, angle=e.angle)
 
@@ -210,7 +216,7 @@ def _route_out(r: RouteProgress | None) -> RouteOut | None:
 
 def _path_out(p: NavPath) -> PathOut:
     return PathOut(
-        waypoints=[tuple(map(float, w)) for w in p.waypoints],
+        waypoints=[_triple(w) for w in p.waypoints],
         length_m=float(p.length_m),
         clearance_m=float(p.clearance_m),
         planner=p.planner,
@@ -247,7 +253,7 @@ def state_out(s: LoopState, trail_points: int = 400) -> StateOut:
     truth = None
     if s.truth is not None:
         truth = TruthOut(
-            pose=tuple(map(float, s.truth.pose)),
+            pose=_triple(s.truth.pose),
             landmarks={k: (float(v[0]), float(v[1])) for k, v in s.truth.landmarks.items()},
         )
     return StateOut(
@@ -265,7 +271,7 @@ def state_out(s: LoopState, trail_points: int = 400) -> StateOut:
             ),
         ),
         landmarks=landmarks,
-        path=[tuple(map(float, w)) for w in s.path] if s.path is not None else None,
+        path=[_triple(w) for w in s.path] if s.path is not None else None,
         route=_route_out(s.route),
         command=(float(s.command[0]), float(s.command[1])),
         truth=truth,

@@ -361,7 +361,8 @@ def with_overrides(cfg: ServiceConfig, **sections: dict[str, Any]) -> ServiceCon
     data: dict[str, Any] = {}
     for f in dataclasses.fields(cfg):
         v = getattr(cfg, f.name)
-        data[f.name] = dataclasses.asdict(v) if dataclasses.is_dataclass(v) else dict(v)
+        is_value = dataclasses.is_dataclass(v) and not isinstance(v, type)
+        data[f.name] = dataclasses.asdict(v) if is_value else dict(v)
     for name, values in sections.items():
         if name not in data:
             raise ConfigError(f"{name}: unknown section")

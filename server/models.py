@@ -49,7 +49,7 @@ class RouteRequest(Strict):
     planner: Planner | None = None
 
 
-def _null() -> dict[str, str]:
+def _null() -> dict[str, JsonValue]:
     return {"type": "null"}
 
 

@@ -285,7 +285,7 @@ def _perceived(step: SensorStep, newest_stamp: float, image: NDArray[np.uint8] |
 
 def _to_gray(image: NDArray[np.uint8]) -> NDArray[np.uint8]:
     if image.ndim == 3 and image.shape[2] == 3 and image.dtype == np.uint8:
-        return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+        return np.asarray(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY), np.uint8)
     return image  # odd frames go over as they are: the sensor says what is wrong with them
 
 

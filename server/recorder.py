@@ -115,7 +115,7 @@ class Recorder:
             ("/frame", IMAGE_SCHEMA),
         ):
             sid = self._writer.register_schema(
-                schema["title"], "jsonschema", json.dumps(schema).encode()
+                str(schema["title"]), "jsonschema", json.dumps(schema).encode()
             )
             self._channels[topic] = self._writer.register_channel(topic, "json", sid)
         self._tum = open(self.directory / "trajectory.tum", "w", encoding="utf-8")  # noqa: SIM115

@@ -184,8 +184,10 @@ def build_service(config: ServiceConfig, *, car: Car | None = None, world: Any =
 def _build(config: ServiceConfig, car: Car, world: Any, token: str) -> Service:
     geometry = car.geometry
 
+    bounds: tuple[float, float, float, float]
     if world is not None:
-        bounds = tuple(float(b) for b in world.bounds)
+        xmin, ymin, xmax, ymax = (float(b) for b in world.bounds)
+        bounds = (xmin, ymin, xmax, ymax)
     elif config.navigation.arena is not None:
         bounds = config.navigation.arena
     else:
@@ -263,7 +265,8 @@ def _build(config: ServiceConfig, car: Car, world: Any, token: str) -> Service:
     s = config.slam
     initial_pose = s.initial_pose
     if car.simulated and car.truth is not None and s.initial_pose == (0.0, 0.0, 0.0):
-        initial_pose = tuple(float(v) for v in car.truth.true_pose())  # the map frame = world
+        x, y, theta = (float(v) for v in car.truth.true_pose())
+        initial_pose = (x, y, theta)  # the map frame = the world frame
     settings = LoopSettings(
         camera_stale_s=config.loop.camera_stale_s,
         watch_camera=config.car.sensor == "camera",
@@ -313,7 +316,7 @@ def _build(config: ServiceConfig, car: Car, world: Any, token: str) -> Service:
         car=car,
         loop=loop,
         navigator=navigator,
-        bounds=bounds,  # type: ignore[arg-type]
+        bounds=bounds,
         token=token,
         camera_model=camera_model,
         recorder=recorder,

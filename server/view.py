@@ -139,7 +139,7 @@ class ViserMap:
         self.show_truth.on_update(self._truth_toggled)
         self._client_tokens: dict[int, object] = {}
         server.on_client_connect(self._client_connected)
-        server.on_client_disconnect(lambda c: self._client_tokens.pop(c.client_id, None))
+        server.on_client_disconnect(self._client_disconnected)
         scene.on_click()(self._clicked)
 
     # -- viewers and clicks ---------------------------------------------------------------------
@@ -148,6 +148,9 @@ class ViserMap:
             box = client.gui.add_text("Token (to set goals by click)", initial_value="")
             self._client_tokens[client.client_id] = box
         client.gui.add_markdown("Click the ground to send the car there.")
+
+    def _client_disconnected(self, client: viser.ClientHandle) -> None:
+        self._client_tokens.pop(client.client_id, None)
 
     def _clicked(self, event: viser.SceneClickEvent) -> None:
         hit = ground_hit(event.ray_origin, event.ray_direction)
@@ -174,7 +177,9 @@ class ViserMap:
     def _truth_toggled(self, event: viser.GuiEvent) -> None:
         """A viewer flipped "Show truth": kept with the token, put back for all without it."""
         if event.client_id is not None and not self._holds_token(event.client_id):
-            self.show_truth.value = self._truth_shown  # back, for every viewer
+            # back, for every viewer. viser 1.1 defines the setter of `value` apart from its
+            # getter (another method between them), which mypy reads as a read-only property
+            self.show_truth.value = self._truth_shown  # type: ignore[misc]
             if event.client is not None:
                 event.client.add_notification(
                     "Not allowed",

@@ -6,7 +6,7 @@ import argparse
 import time
 
 
-def add_commands(sub: argparse._SubParsersAction) -> None:
+def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Register the slam subcommands on the ``picar-slam`` parser."""
     _add_demo(sub)
     # `picar-slam eval mrclam ...` (helper "mrclam")
@@ -15,7 +15,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     add_eval_command(sub)
 
 
-def _add_demo(sub: argparse._SubParsersAction) -> None:
+def _add_demo(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser(
         "demo",
         help="simulated EKF-SLAM: a car drives a circle among landmarks",

@@ -66,7 +66,8 @@ class DenseEkfSlam:
         self, landmark_id: int, z: ArrayLike, R: ArrayLike, sensor_offset: ArrayLike = (0.0, 0.0)
     ) -> float:
         """Textbook update with a full 2 x n H; returns the squared Mahalanobis distance."""
-        return self.correct_many([landmark_id], [z], [R], [sensor_offset])[0]
+        zs, Rs, offsets = (np.asarray(a, dtype=float)[None] for a in (z, R, sensor_offset))
+        return self.correct_many([landmark_id], zs, Rs, offsets)[0]
 
     def correct_many(
         self,

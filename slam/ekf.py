@@ -202,7 +202,8 @@ def _covariance(a: ArrayLike, n: int, what: str, allow_singular: bool = True) ->
     if w.min() < -tol or (not allow_singular and w.min() <= 0.0):
         kind = "positive semi-definite" if allow_singular else "positive definite"
         raise ValueError(f"{what} must be {kind}, eigenvalues {w.tolist()}")
-    return arr
+    out: FloatArray = arr
+    return out
 
 
 class EkfSlam:

@@ -187,7 +187,7 @@ class MrclamSetting:
             if key not in values:
                 raise TypeError(f"MrclamSetting has no field {key!r}")
         values.update(changes)
-        return MrclamSetting(**values)  # type: ignore[arg-type]
+        return MrclamSetting(**values)
 
     def range_std(self, range_m: FloatArray | float) -> FloatArray | float:
         """Range noise std [m] of a reading at ``range_m``."""
@@ -410,7 +410,8 @@ def pose_nees(poses: FloatArray, covs: FloatArray, truth_poses: FloatArray) -> F
     e = np.asarray(poses, dtype=float) - np.asarray(truth_poses, dtype=float)
     e[:, 2] = wrap_angle(e[:, 2])
     sol = np.linalg.solve(np.asarray(covs, dtype=float), e[:, :, None])[:, :, 0]
-    return np.einsum("ij,ij->i", e, sol)
+    nees: FloatArray = np.einsum("ij,ij->i", e, sol)
+    return nees
 
 
 # ---------------------------------------------------------------------------------------------

@@ -23,7 +23,7 @@ from slam.evaluate import RESULT_KEYS, MrclamSetting, RobotResult, mean_result
 ROBOT_CHOICES = (1, 2, 3, 4, 5)
 
 
-def add_eval_command(sub: argparse._SubParsersAction) -> None:
+def add_eval_command(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Register ``eval`` (with its data set subcommand ``mrclam``) on the ``picar-slam`` parser."""
     p = sub.add_parser(
         "eval",

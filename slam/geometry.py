@@ -8,6 +8,7 @@ A pose is an array-like ``(x, y, theta)``.
 from __future__ import annotations
 
 import math
+from typing import overload
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -15,6 +16,10 @@ from numpy.typing import ArrayLike, NDArray
 FloatArray = NDArray[np.float64]
 
 
+@overload
+def wrap_angle(angle: float) -> float: ...
+@overload
+def wrap_angle(angle: ArrayLike) -> FloatArray | float: ...
 def wrap_angle(angle: ArrayLike) -> FloatArray | float:
     """Wrap an angle (or array of angles) to the half-open interval (-pi, pi].
 
@@ -53,15 +58,17 @@ def inverse(a: ArrayLike) -> FloatArray:
 def to_world(pose: ArrayLike, points: ArrayLike) -> FloatArray:
     """Points given in the frame of ``pose`` (shape (2,) or (N, 2)) in the parent frame."""
     x, y, t = np.asarray(pose, dtype=float)
-    p = np.asarray(points, dtype=float)
-    return p @ rot2(t).T + np.array([x, y])
+    p = np.asarray(points, dtype=np.float64)
+    out: FloatArray = p @ rot2(t).T + np.array([x, y])
+    return out
 
 
 def to_local(pose: ArrayLike, points: ArrayLike) -> FloatArray:
     """Points given in the parent frame (shape (2,) or (N, 2)) in the frame of ``pose``."""
     x, y, t = np.asarray(pose, dtype=float)
-    p = np.asarray(points, dtype=float)
-    return (p - np.array([x, y])) @ rot2(t)
+    p = np.asarray(points, dtype=np.float64)
+    out: FloatArray = (p - np.array([x, y])) @ rot2(t)
+    return out
 
 
 def yaw_to_wxyz(yaw: float) -> FloatArray:

@@ -73,7 +73,8 @@ class GroundTruth:
     def covers(self, times: FloatArray) -> NDArray[np.bool_]:
         """Which ``times`` lie inside the recorded span of ground truth."""
         times = np.asarray(times, dtype=float)
-        return (times >= self.t[0]) & (times <= self.t[-1])
+        inside: NDArray[np.bool_] = (times >= self.t[0]) & (times <= self.t[-1])
+        return inside
 
 
 @dataclass(frozen=True)

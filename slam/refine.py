@@ -314,10 +314,11 @@ def _jacobian(x: FloatArray, ly: _Layout) -> sp.csr_matrix:
 
 def _information(J: sp.csr_matrix, w: FloatArray) -> sp.csc_matrix:
     """``J^T diag(w) J`` (the Gauss-Newton information with robust weights ``w``)."""
-    return (J.T @ sp.diags(w) @ J).tocsc()
+    info: sp.csc_matrix = (J.T @ sp.diags(w) @ J).tocsc()
+    return info
 
 
-def _tridiagonal_blocks(A: sp.spmatrix, m: int) -> tuple[FloatArray, FloatArray]:
+def _tridiagonal_blocks(A: sp.csc_matrix, m: int) -> tuple[FloatArray, FloatArray]:
     """Diagonal (m, 3, 3) and super-diagonal (m-1, 3, 3) blocks of a block-tridiagonal A."""
     coo = A.tocoo()
     bi, bj = coo.row // 3, coo.col // 3

@@ -115,7 +115,9 @@ class CircleSimulation:
         zs[:, 1] = wrap_angle(zs[:, 1])
         return ids, zs
 
-    def circle_control(self, estimate: FloatArray, gain_r: float = 0.6, gain_h: float = 1.0):
+    def circle_control(
+        self, estimate: FloatArray, gain_r: float = 0.6, gain_h: float = 1.0
+    ) -> FloatArray:
         """A steering command that brings the car from ``estimate`` back onto the circle.
 
         The nominal steering plus corrections for the radial and heading errors (the car is

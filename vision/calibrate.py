@@ -215,7 +215,12 @@ def fit_boards(
         proj, _ = cv2.projectPoints(obj, rvec, tvec, K, dist)
         err = proj.reshape(-1, 2) - view.corners
         per_image[view.name] = float(np.sqrt(np.mean(np.sum(err**2, axis=1))))
-    camera = CameraModel(K=K, dist=dist.ravel()[: 8 if rational else 5], width=w, height=h)
+    camera = CameraModel(
+        K=np.asarray(K, np.float64),
+        dist=np.asarray(dist, np.float64).ravel()[: 8 if rational else 5],
+        width=w,
+        height=h,
+    )
     all_px = np.vstack([v.corners for v in views])
     cells = np.zeros((COVERAGE_GRID[1], COVERAGE_GRID[0]), bool)
     cx = np.clip((all_px[:, 0] / w * COVERAGE_GRID[0]).astype(int), 0, COVERAGE_GRID[0] - 1)
@@ -235,8 +240,8 @@ def fit_boards(
         rejected=rejected,
         pattern=pattern,
         square_m=square_m,
-        rvecs=tuple(np.asarray(r).ravel() for r in rvecs),
-        tvecs=tuple(np.asarray(t).ravel() for t in tvecs),
+        rvecs=tuple(np.asarray(r, np.float64).ravel() for r in rvecs),
+        tvecs=tuple(np.asarray(t, np.float64).ravel() for t in tvecs),
         corners={v.name: v.corners for v in views},
         coverage=float(cells.mean()),
         corners_covered=int(cells[0, 0])
@@ -260,7 +265,7 @@ def images_in(folder: str | Path) -> Iterator[tuple[str, NDArray[np.uint8]]]:
             log.warning("%s: cannot be read as an image, skipped", f.name)
             yield f.name, np.zeros((0, 0), np.uint8)
             continue
-        yield f.name, image
+        yield f.name, np.asarray(image, np.uint8)
 
 
 def grab_frames(

@@ -254,8 +254,11 @@ class CameraModel:
             y = (p[:, 1] - self.cy) / self.fy
             x = (p[:, 0] - self.cx - self.K[0, 1] * y) / self.fx
             return np.c_[x, y]
-        start = cv2.undistortPoints(
-            p.reshape(-1, 1, 2), self.K, self.dist, criteria=UNDISTORT_CRITERIA
+        start = np.asarray(
+            cv2.undistortPoints(
+                p.reshape(-1, 1, 2), self.K, self.dist, criteria=UNDISTORT_CRITERIA
+            ),
+            np.float64,
         ).reshape(-1, 2)
         # Most pixels: OpenCV's answer already reprojects exactly (and lies where the lens is
         # locally invertible); only the others need Newton steps.

@@ -167,7 +167,7 @@ class ZxingDecoder:
             self._passes.append(_Pass(binarizer, try_rotate, try_downscale, try_invert))
         if not roi_scale >= 1.0:
             raise DecoderError(f"roi_scale must be >= 1, got {roi_scale}")
-        self._formats = zxingcpp.BarcodeFormat.QRCode
+        self._formats = zxingcpp.BarcodeFormats(zxingcpp.BarcodeFormat.QRCode)
         self._roi_retry = roi_retry
         self._roi_scale = float(roi_scale)
         self._roi_margin = float(roi_margin)
@@ -218,7 +218,10 @@ class ZxingDecoder:
         if x1 - x0 < 8 or y1 - y0 < 8:
             return []
         s = self._roi_scale
-        roi = cv2.resize(gray[y0:y1, x0:x1], None, fx=s, fy=s, interpolation=cv2.INTER_CUBIC)
+        roi = np.asarray(
+            cv2.resize(gray[y0:y1, x0:x1], None, fx=s, fy=s, interpolation=cv2.INTER_CUBIC),
+            np.uint8,
+        )
         out = []
         for r in self._found(roi):
             # pixel centres: x_roi = (x + 0.5) * s - 0.5
@@ -238,17 +241,22 @@ class ZxingDecoder:
         dst = np.array([[m, m], [m + L, m], [m + L, m + L], [m, m + L]]) - 0.5
         try:
             H = cv2.getPerspectiveTransform(corners.astype(np.float32), dst.astype(np.float32))
-            warped = cv2.warpPerspective(
-                gray, H, (size, size), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE
+            warped = np.asarray(
+                cv2.warpPerspective(
+                    gray, H, (size, size), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE
+                ),
+                np.uint8,
             )
             Hinv = np.linalg.inv(H)
         except (cv2.error, np.linalg.LinAlgError):
             return []
         out = []
         for r in self._found(warped):
-            cr = cv2.perspectiveTransform(self._corners(r).reshape(-1, 1, 2), Hinv).reshape(4, 2)
+            cr = np.asarray(
+                cv2.perspectiveTransform(self._corners(r).reshape(-1, 1, 2), Hinv), np.float64
+            ).reshape(4, 2)
             if _valid_corners(cr):
-                out.append(RawDetection(r.text, cr.astype(np.float64), self.name, _modules(r)))
+                out.append(RawDetection(r.text, cr, self.name, _modules(r)))
         return out
 
     def _retry_roi(
@@ -372,7 +380,8 @@ class PyzbarDecoder:
             with pz._image() as img:
                 zw.zbar_image_set_format(img, pz._FOURCC["L800"])
                 zw.zbar_image_set_size(img, width, height)
-                zw.zbar_image_set_data(img, ctypes.cast(pixels, ctypes.c_void_p), len(pixels), None)
+                buffer = ctypes.cast(ctypes.c_char_p(pixels), ctypes.c_void_p)  # no copy
+                zw.zbar_image_set_data(img, buffer, len(pixels), None)
                 if zw.zbar_scan_image(scanner, img) < 0:
                     raise DecoderError("zbar refused the image format")
                 symbol = zw.zbar_image_first_symbol(img)

@@ -26,9 +26,11 @@ def draw_detections(image: NDArray[np.uint8], detections: Iterable[Any]) -> NDAr
             f"draw_detections needs a non-empty uint8 HxW or HxWx3 image, got "
             f"{img.dtype} {img.shape}"
         )
-    out = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR) if img.ndim == 2 else img[:, :, :3].copy()
+    out = np.asarray(
+        cv2.cvtColor(img, cv2.COLOR_GRAY2BGR) if img.ndim == 2 else img[:, :, :3].copy(), np.uint8
+    )
     if out.ndim == 3 and out.shape[2] == 1:
-        out = cv2.cvtColor(out, cv2.COLOR_GRAY2BGR)
+        out = np.asarray(cv2.cvtColor(out, cv2.COLOR_GRAY2BGR), np.uint8)
     scale = max(out.shape[0], out.shape[1]) / 640.0
     thick = max(1, round(2 * scale))
     for det in detections:

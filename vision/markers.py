@@ -118,7 +118,9 @@ def marker_cells(family: str | TagFamily, tag_id: int) -> NDArray[np.bool_]:
     border included, from OpenCV's ``generateImageMarker``. Read-only, cached."""
     spec = marker_spec(family)
     landmark_key(spec.family, tag_id)  # checks the ID's range
-    img = cv2.aruco.generateImageMarker(_dictionary(spec.dictionary), tag_id, spec.cells, 1)
+    img = cv2.aruco.generateImageMarker(
+        _dictionary(spec.dictionary), tag_id, spec.cells, borderBits=1
+    )
     dark = np.asarray(img) < 128
     if dark.shape != (spec.cells, spec.cells) or not (
         dark[0].all() and dark[-1].all() and dark[:, 0].all() and dark[:, -1].all()

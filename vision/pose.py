@@ -159,8 +159,8 @@ def solve_tag_pose(
         raise PoseError(f"solvePnP failed: {exc}") from exc
     if not ok:
         raise PoseError("solvePnP found no solution")
-    R, _ = cv2.Rodrigues(rvec)
-    t = tvec.reshape(3)
+    R = np.asarray(cv2.Rodrigues(rvec)[0], dtype=np.float64)
+    t = np.asarray(tvec, dtype=np.float64).reshape(3)
     if not np.all(np.isfinite(t)) or t[2] <= 0:
         raise PoseError("the tag pose is behind the camera")
     proj, _ = cv2.projectPoints(obj, rvec, tvec, Km, None)

@@ -249,13 +249,22 @@ def refine_corners(
     if not (x1 > x0 + 1 and y1 > y0 + 1):
         return fallback
     img = gray[y0:y1, x0:x1].astype(np.float32)
-    remap = dict(interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0)
-    prof = cv2.remap(img, (px_d - x0).astype(np.float32), (py_d - y0).astype(np.float32), **remap)
+    linear, outside = cv2.INTER_LINEAR, cv2.BORDER_CONSTANT  # -1 outside the image
+    prof = cv2.remap(
+        img,
+        (px_d - x0).astype(np.float32),
+        (py_d - y0).astype(np.float32),
+        linear,
+        borderMode=outside,
+        borderValue=-1.0,
+    )
     ev = cv2.remap(
         img,
         (extra[:, 0:1] - x0).astype(np.float32),
         (extra[:, 1:2] - y0).astype(np.float32),
-        **remap,
+        linear,
+        borderMode=outside,
+        borderValue=-1.0,
     ).ravel()
     k = lay.centres.shape[0]
     dark_v = ev[:k]

@@ -167,7 +167,7 @@ def _pyramid(dark: NDArray[np.bool_], margin: int) -> tuple[NDArray[np.uint8], .
     for ppm in MIP_LEVELS:
         f = MIP_LEVELS[-1] // ppm
         lvl = top if f == 1 else cv2.resize(top, (n * ppm, n * ppm), interpolation=cv2.INTER_AREA)
-        bgr = cv2.cvtColor(lvl, cv2.COLOR_GRAY2BGR)
+        bgr = np.asarray(cv2.cvtColor(lvl, cv2.COLOR_GRAY2BGR), np.uint8)
         bgr.setflags(write=False)
         levels.append(bgr)
     return tuple(levels)
@@ -179,7 +179,7 @@ def _background(height: int, width: int) -> NDArray[np.uint8]:
     rng = np.random.default_rng(20240611)
     h, w = height + _BG_MARGIN, width + _BG_MARGIN
     low = rng.uniform(60, 190, size=(max(2, h // 60), max(2, w // 60), 3)).astype(np.float32)
-    img = cv2.resize(low, (w, h), interpolation=cv2.INTER_CUBIC)
+    img = np.asarray(cv2.resize(low, (w, h), interpolation=cv2.INTER_CUBIC), np.float32)
     n_shapes = int(h * w / 6000) + 10
     for _ in range(n_shapes):
         color = tuple(float(c) for c in rng.uniform(20, 235, size=3))
@@ -191,7 +191,7 @@ def _background(height: int, width: int) -> NDArray[np.uint8]:
             x1, y1 = int(rng.integers(0, w)), int(rng.integers(0, h))
             cv2.line(img, (x0, y0), (x1, y1), color, int(rng.integers(1, 4)), cv2.LINE_AA)
     img += rng.normal(0.0, 6.0, size=img.shape).astype(np.float32)
-    img = cv2.GaussianBlur(img, (0, 0), 0.8)
+    img = np.asarray(cv2.GaussianBlur(img, (0, 0), 0.8), np.float32)
     out = np.clip(img, 0, 255).astype(np.uint8)
     out.setflags(write=False)
     return out
@@ -275,8 +275,8 @@ def _canvas(camera: CameraModel) -> _Canvas:
     fx = np.interp(px, gx, np.arange(len(gx))).astype(np.float32)
     fy = np.interp(py, gy, np.arange(len(gy))).astype(np.float32)
     FX, FY = np.meshgrid(fx, fy)
-    mx = cv2.remap(q[..., 0].astype(np.float32), FX, FY, cv2.INTER_LINEAR)
-    my = cv2.remap(q[..., 1].astype(np.float32), FX, FY, cv2.INTER_LINEAR)
+    mx = np.asarray(cv2.remap(q[..., 0].astype(np.float32), FX, FY, cv2.INTER_LINEAR), np.float32)
+    my = np.asarray(cv2.remap(q[..., 1].astype(np.float32), FX, FY, cv2.INTER_LINEAR), np.float32)
     map1, map2 = cv2.convertMaps(mx, my, cv2.CV_16SC2)
     canvas = _Canvas(s, offset, cw, ch, map1, map2, mx, my)
     cache["render_canvas"] = canvas
@@ -361,7 +361,7 @@ def _start(canvas: _Canvas, rng: np.random.Generator, background: bool) -> NDArr
 def _distort(img: NDArray[np.uint8], canvas: _Canvas) -> NDArray[np.uint8]:
     if canvas.map1 is None:
         return img
-    return cv2.remap(
+    out = cv2.remap(
         img,
         canvas.map1,
         canvas.map2,
@@ -369,20 +369,23 @@ def _distort(img: NDArray[np.uint8], canvas: _Canvas) -> NDArray[np.uint8]:
         borderMode=cv2.BORDER_CONSTANT,
         borderValue=(0, 0, 0),
     )
+    return np.asarray(out, np.uint8)
 
 
 def _degrade(
     img: NDArray[np.uint8], rng: np.random.Generator, blur_sigma: float, noise_sigma: float
 ) -> NDArray[np.uint8]:
     if blur_sigma > 0:
-        img = cv2.GaussianBlur(img, (0, 0), blur_sigma)
+        img = np.asarray(cv2.GaussianBlur(img, (0, 0), blur_sigma), np.uint8)
     if noise_sigma > 0:
         H, W = img.shape[:2]
         bank = _noise_bank(H, W)
         n = H * W * 3
         start = int(rng.integers(0, bank.size - n + 1))
         noise = bank[start : start + n].reshape(H, W, 3)
-        img = cv2.addWeighted(img, 1.0, noise, float(noise_sigma), 0.0, dtype=cv2.CV_8U)
+        img = np.asarray(
+            cv2.addWeighted(img, 1.0, noise, float(noise_sigma), 0.0, dtype=cv2.CV_8U), np.uint8
+        )
     return img
 
 
@@ -408,7 +411,11 @@ def render_plane(
     P = np.asarray(corners_world, dtype=float)
     if P.shape != (4, 3):
         raise ValueError(f"corners_world must be (4, 3), got {P.shape}")
-    tex = texture if texture.ndim == 3 else cv2.cvtColor(texture, cv2.COLOR_GRAY2BGR)
+    tex = (
+        texture
+        if texture.ndim == 3
+        else np.asarray(cv2.cvtColor(texture, cv2.COLOR_GRAY2BGR), np.uint8)
+    )
     canvas = _canvas(camera)
     img = _start(canvas, rng, background)
     P_o = (P - t) @ R
@@ -419,7 +426,7 @@ def render_plane(
         scale = max(edges[0], edges[2]) / w, max(edges[1], edges[3]) / h
         if max(scale) < 1.0:
             size = (max(2, int(math.ceil(w * max(scale)))), max(2, int(math.ceil(h * max(scale)))))
-            tex = cv2.resize(tex, size, interpolation=cv2.INTER_AREA)
+            tex = np.asarray(cv2.resize(tex, size, interpolation=cv2.INTER_AREA), np.uint8)
         _warp_texture(img, tex, quad)
     return _degrade(_distort(img, canvas), rng, blur_sigma, noise_sigma)
 

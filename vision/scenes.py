@@ -152,8 +152,11 @@ def chessboard_texture(
         for i in range(margin_squares, cols - margin_squares):
             if (i + j) % 2 == 0:
                 cells[j, i] = 25
-    return cv2.resize(
-        cells, (cols * px_per_square, rows * px_per_square), interpolation=cv2.INTER_NEAREST
+    return np.asarray(
+        cv2.resize(
+            cells, (cols * px_per_square, rows * px_per_square), interpolation=cv2.INTER_NEAREST
+        ),
+        np.uint8,
     )
 
 

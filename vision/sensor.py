@@ -100,8 +100,12 @@ MIN_FRAMES_PER_STEP = 5  # the budget's floor: the fusion's robust trend fit nee
 
 
 class FrameLike(Protocol):
-    stamp: float
-    image: NDArray[np.uint8]
+    """A frame as the sensor reads it (read-only: frozen dataclasses and lazy frames match)."""
+
+    @property
+    def stamp(self) -> float: ...
+    @property
+    def image(self) -> NDArray[np.uint8]: ...
 
 
 class SensorConfigError(ValueError):

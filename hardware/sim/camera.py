@@ -170,7 +170,7 @@ def blank_render(height: int, width: int) -> Render:
     """The mid-grey frame of ``render_frames=False`` (one, read-only, per size)."""
     img = np.full((height, width, 3), 128, np.uint8)
     img.setflags(write=False)
-    return Render(image=img, corners={}, visible=[])
+    return Render(image=img, corners={}, visible=())
 
 
 class RecipeFrame:

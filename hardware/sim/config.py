@@ -73,10 +73,10 @@ class SimConfig:
     history_s: float = 30.0
 
     def __post_init__(self) -> None:
-        positive = ("wheelbase", "max_speed", "max_steering", "car_radius", "physics_dt")
-        positive += ("camera_fps", "history_s")
-        nonneg = ("speed_time_constant", "speed_noise", "steering_noise", "blur_sigma")
-        nonneg += ("image_noise_sigma", "pan_limit")
+        positive: tuple[str, ...] = ("wheelbase", "max_speed", "max_steering", "car_radius")
+        positive += ("physics_dt", "camera_fps", "history_s")
+        nonneg: tuple[str, ...] = ("speed_time_constant", "speed_noise", "steering_noise")
+        nonneg += ("blur_sigma", "image_noise_sigma", "pan_limit")
         finite = ("speed_scale_error", "steering_offset", "tilt_min", "tilt_max")
         for names, ok, what in (
             (positive, lambda v: v > 0.0, "a positive number"),
