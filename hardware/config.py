@@ -8,8 +8,10 @@ PiCar-V's geometry or speed, so ``wheelbase_m``, ``mps_per_unit``, ``dead_band_u
 BCM 17/27, servo ranges) are the vendor's (FACTS.md section 1).
 
 A file may leave out any key or section. A bad file is refused with a :class:`ConfigError`
-naming the key and saying what to do: an unknown key, a wrong type, a value out of range, a
-channel or pin used twice, a steering limit beyond what the servo can reach.
+naming the key and saying what to do: an unknown key (with a "did you mean"), a wrong type, a
+value out of range, a channel or pin used twice, a steering limit beyond what the servo can
+reach. Types and unknown keys are checked by the one config validator (:mod:`common.config`),
+the ranges and the checks across keys by :func:`validate`.
 
 Every key with its default and a comment: ``hardware/car.example.toml`` (a test keeps it
 equal to :class:`CarConfig`'s defaults).
@@ -21,121 +23,123 @@ import dataclasses
 import json
 import math
 import os
-import tomllib
-import typing
-from dataclasses import dataclass, field
+from dataclasses import field
 from pathlib import Path
 from typing import Any
 
+from common.config import (
+    Bool,
+    ConfigError,
+    Float,
+    Int,
+    Str,
+    config_dataclass,
+    json_schema,
+)
+from common.config import validate as validate_table
+from common.paths import CAR_FILE, config_dir
+from common.tomlfile import read_toml
 from hardware.interfaces import CarGeometry
 from hardware.pca9685 import prescale_for
 from vision.mounting import CameraMounting
 
 CONFIG_ENV = "PICAR_SLAM_CAR_CONFIG"
+SOURCE = "car config"  # what a message names when the config was not read from a file
 
 
 def default_config_path() -> Path:
-    """``$PICAR_SLAM_CAR_CONFIG`` or ``~/.config/picar-slam/car.toml``."""
+    """``$PICAR_SLAM_CAR_CONFIG``, else ``car.toml`` in ``$XDG_CONFIG_HOME/picar-slam``
+    (``~/.config/picar-slam``), where ``serve`` looks for it."""
     env = os.environ.get(CONFIG_ENV)
-    return Path(env) if env else Path.home() / ".config" / "picar-slam" / "car.toml"
+    return Path(env) if env else config_dir() / CAR_FILE
 
 
-class ConfigError(ValueError):
-    """A bad car config; ``key`` is the dotted name of the offending key."""
-
-    def __init__(self, key: str, message: str, source: str = "car config") -> None:
-        super().__init__(f"{source}: {key}: {message}")
-        self.key = key
-        self.problem = message
-        self.source = source
-
-
-@dataclass(frozen=True)
+@config_dataclass
 class I2CConfig:
-    bus: int = 1
-    address: int = 0x40
-    software_reset: bool = True
-    retries: int = 3
-    retry_delay_s: float = 0.02
+    bus: Int = 1
+    address: Int = 0x40
+    software_reset: Bool = True
+    retries: Int = 3
+    retry_delay_s: Float = 0.02
 
 
-@dataclass(frozen=True)
+@config_dataclass
 class PwmConfig:
-    frequency_hz: float = 60.0
-    oscillator_hz: float = 25_000_000.0
+    frequency_hz: Float = 60.0
+    oscillator_hz: Float = 25_000_000.0
 
 
-@dataclass(frozen=True)
+@config_dataclass
 class GpioConfig:
-    chip: str = "gpiochip0"
+    chip: Str = "gpiochip0"
 
 
-@dataclass(frozen=True)
+@config_dataclass
 class ServoConfig:
-    channel: int
-    min_deg: float = 0.0
-    max_deg: float = 180.0
-    centre_deg: float = 90.0
-    offset_deg: float = 0.0
-    positive_is_higher: bool = True
+    channel: Int
+    min_deg: Float = 0.0
+    max_deg: Float = 180.0
+    centre_deg: Float = 90.0
+    offset_deg: Float = 0.0
+    positive_is_higher: Bool = True
 
 
-@dataclass(frozen=True)
+@config_dataclass
 class SteeringConfig(ServoConfig):
-    channel: int = 0
-    min_deg: float = 45.0
-    max_deg: float = 135.0
-    positive_is_higher: bool = False
-    wheel_per_servo: float = 1.0
-    max_angle_rad: float = 0.6
+    channel: Int = 0
+    min_deg: Float = 45.0
+    max_deg: Float = 135.0
+    positive_is_higher: Bool = False
+    wheel_per_servo: Float = 1.0
+    max_angle_rad: Float = 0.6
 
 
-@dataclass(frozen=True)
+@config_dataclass
 class PanConfig(ServoConfig):
-    channel: int = 1
+    channel: Int = 1
 
 
-@dataclass(frozen=True)
+@config_dataclass
 class TiltConfig(ServoConfig):
-    channel: int = 2
+    channel: Int = 2
 
 
-@dataclass(frozen=True)
+@config_dataclass
 class MotorsConfig:
-    left_channel: int = 4
-    right_channel: int = 5
-    left_pin: int = 17
-    right_pin: int = 27
-    left_forward_high: bool = True
-    right_forward_high: bool = True
+    left_channel: Int = 4
+    right_channel: Int = 5
+    left_pin: Int = 17
+    right_pin: Int = 27
+    left_forward_high: Bool = True
+    right_forward_high: Bool = True
 
 
-@dataclass(frozen=True)
+@config_dataclass
 class SpeedConfig:
-    mps_per_unit: float = 0.005
-    dead_band_units: float = 10.0
-    max_mps: float = 0.3
+    mps_per_unit: Float = 0.005
+    dead_band_units: Float = 10.0
+    max_mps: Float = 0.3
 
 
-@dataclass(frozen=True)
+@config_dataclass
 class GeometryConfig:
-    wheelbase_m: float = 0.14
-    radius_m: float = 0.15
+    wheelbase_m: Float = 0.14
+    radius_m: Float = 0.15
 
 
-@dataclass(frozen=True)
+@config_dataclass
 class CameraConfig:
-    device: int | str = 0
-    width: int = 640
-    height: int = 480
-    fps: float = 15.0
-    buffer_frames: int = 8
-    stale_after_s: float = 1.0
-    reconnect_delay_s: float = 1.0
-    calibration_file: str = ""
+    device: Int | Str = 0
+    width: Int = 640
+    height: Int = 480
+    fps: Float = 15.0
+    buffer_frames: Int = 8
+    stale_after_s: Float = 1.0
+    reconnect_delay_s: Float = 1.0
+    calibration_file: Str = ""
 
 
-@dataclass(frozen=True)
+@config_dataclass
 class CarConfig:
     i2c: I2CConfig = field(default_factory=I2CConfig)
     pwm: PwmConfig = field(default_factory=PwmConfig)
@@ -183,15 +187,14 @@ def steering_reach_rad(st: SteeringConfig, wheel_per_servo: float) -> float:
 
 
 # -- validation --------------------------------------------------------------------------------
-def _require(ok: bool, key: str, message: str, source: str) -> None:
+def _require(ok: bool, key: str, message: str, source: str | None) -> None:
     if not ok:
         raise ConfigError(key, message, source)
 
 
-def validate(cfg: CarConfig, source: str = "car config") -> None:
-    """Range and consistency checks; raises :class:`ConfigError` naming the key."""
-    for section in SECTIONS:
-        _check_types(section, getattr(cfg, section), source)
+def validate(cfg: CarConfig, source: str | None = None) -> None:
+    """Range and consistency checks; raises :class:`ConfigError` naming the key (the types
+    were checked as the sections were built)."""
     i2c = cfg.i2c
     _require(i2c.bus >= 0, "i2c.bus", f"{i2c.bus} is not a bus number (/dev/i2c-N, N >= 0)", source)
     _require(
@@ -340,7 +343,7 @@ def validate(cfg: CarConfig, source: str = "car config") -> None:
     _require(c.reconnect_delay_s >= 0.0, "camera.reconnect_delay_s", "must be >= 0", source)
 
 
-def _unique(values: dict[str, int], lo: int, hi: int, what: str, source: str) -> None:
+def _unique(values: dict[str, int], lo: int, hi: int, what: str, source: str | None) -> None:
     seen: dict[int, str] = {}
     for key, value in values.items():
         _require(lo <= value <= hi, key, f"{value} is not a {what} ({lo}..{hi})", source)
@@ -354,90 +357,26 @@ def _unique(values: dict[str, int], lo: int, hi: int, what: str, source: str) ->
         seen[value] = key
 
 
-_TYPE_NAMES = {int: "an integer", float: "a number", bool: "true or false", str: "a string"}
-
-
-def _allowed(hint: Any) -> tuple[type, ...]:
-    args = typing.get_args(hint)
-    return tuple(args) if args else (hint,)
-
-
-def _type_ok(value: Any, allowed: tuple[type, ...]) -> bool:
-    if isinstance(value, bool):
-        return bool in allowed
-    if isinstance(value, int) and (int in allowed or float in allowed):
-        return True
-    if isinstance(value, float):
-        return float in allowed and math.isfinite(value)
-    return isinstance(value, str) and str in allowed
-
-
-def _check_types(section: str, obj: Any, source: str) -> None:
-    hints = typing.get_type_hints(type(obj))
-    for f in dataclasses.fields(obj):
-        allowed = _allowed(hints[f.name])
-        value = getattr(obj, f.name)
-        if not _type_ok(value, allowed):
-            names = " or ".join(_TYPE_NAMES[t] for t in allowed)
-            raise ConfigError(
-                f"{section}.{f.name}", f"{value!r} is not {names} (finite); fix the value", source
-            )
-
-
 # -- reading and writing -----------------------------------------------------------------------
-def config_from_dict(data: dict[str, Any], source: str = "car config") -> CarConfig:
+def config_from_dict(data: dict[str, Any], source: str = SOURCE) -> CarConfig:
     """Build and validate a config from parsed TOML (missing keys take their defaults)."""
-    if not isinstance(data, dict):
-        raise ConfigError("(top level)", "expected tables such as [steering]", source)
-    sections: dict[str, Any] = {}
-    for name, table in data.items():
-        if name not in SECTIONS:
-            raise ConfigError(
-                name, f"unknown section [{name}]; known sections: {', '.join(SECTIONS)}", source
-            )
-        if not isinstance(table, dict):
-            raise ConfigError(name, f"expected a table [{name}], not {table!r}", source)
-        cls = SECTIONS[name]
-        hints = typing.get_type_hints(cls)
-        known = {f.name for f in dataclasses.fields(cls)}
-        for key in table:
-            if key not in known:
-                raise ConfigError(
-                    f"{name}.{key}",
-                    f"unknown key; [{name}] knows: {', '.join(sorted(known))} (check the spelling)",
-                    source,
-                )
-        # TOML's 1 for a float key is 1.0; every type is checked by validate (_check_types)
-        values = {
-            k: (float(v) if type(v) is int and _allowed(hints[k]) == (float,) else v)
-            for k, v in table.items()
-        }
-        try:
-            sections[name] = cls(**values)
-        except ConfigError as exc:
-            raise ConfigError(exc.key, exc.problem, source) from None
-    try:
-        return CarConfig(**sections)
-    except ConfigError as exc:
-        raise ConfigError(exc.key, exc.problem, source) from None
+    return validate_table(CarConfig, data, source=source)
 
 
 def load_config(path: str | os.PathLike[str]) -> CarConfig:
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError(
-            "(file)",
-            f"{path} does not exist; run `picar-slam calibrate-car` "
-            "to write one, or leave --config out to use the defaults",
-            str(path),
-        ) from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError("(syntax)", f"not valid TOML: {exc}", str(path)) from None
-    return config_from_dict(data, str(path))
+    hint = "run `picar-slam calibrate-car` to write one, or leave --config out for the defaults"
+    return config_from_dict(read_toml(path, missing_hint=hint), str(path))
+
+
+def car_config_schema() -> dict[str, object]:
+    """The JSON Schema of the car file (``car.toml``)."""
+    return json_schema(
+        CarConfig,
+        "picar-slam car file (car.toml)",
+        "The PiCar-V's bus, channels, pins, servo limits and calibration; every key is "
+        "optional (its default applies); unknown keys are refused.",
+    )
 
 
 def load_car_config(path: str | os.PathLike[str] | None = None) -> CarConfig:

@@ -2,7 +2,10 @@
 
 Every key has a default, so an empty file (or none) is a working simulated car on loopback.
 Unknown keys, wrong types and out-of-range values are refused with a :class:`ConfigError` that
-names the key, e.g. ``loop.period_s: must be > 0 (got -1)``.
+names the file and the key, e.g. ``picar.toml: loop.period_s: must be > 0 (got -1)``, through
+the one validator every config file uses (:mod:`common.config`). A key is one line in its
+section below: its type (with its range) and its default. ``picar-slam config schema`` prints
+the file's JSON Schema.
 
 Example::
 
@@ -26,110 +29,158 @@ Example::
 from __future__ import annotations
 
 import dataclasses
-import math
-import tomllib
-import types
-import typing
-from dataclasses import dataclass, field
+from dataclasses import field
 from pathlib import Path
-from typing import Any, Literal, get_args, get_origin
+from typing import Annotated, Any, Literal
 
+from annotated_types import Interval
+
+from common.config import (
+    Bool,
+    ConfigError,
+    Float,
+    Int,
+    NonNegativeFloat,
+    PositiveFloat,
+    PositiveInt,
+    Str,
+    TableOf,
+    config_dataclass,
+    json_schema,
+    validate,
+)
+from common.tomlfile import read_toml
 from server.retention import KEEP_MB, KEEP_RUNS
 
-
-class ConfigError(ValueError):
-    """A configuration file or value is wrong; the message names the key and what to do."""
-
+__all__ = ["ConfigError", "ServiceConfig", "load_config", "with_overrides"]
 
 MAX_BODY_BYTES = 64 * 1024  # of a request's body (a JSON action); the map upload has its own
+MIN_TOKEN_CHARS = 16
+Port = Annotated[Int, Interval(ge=1, le=65535)]
 
 
-@dataclass(frozen=True)
+@config_dataclass
 class ServiceSection:
-    host: str = "127.0.0.1"
-    port: int = 8000
-    viser_port: int = 8080
-    token: str | None = None
-    token_file: str = "~/.config/picar-slam/token"
-    auth_read: bool = False
-    open_browser: bool = False
-    allowed_hosts: tuple[str, ...] = ()  # Host names beyond the car's own (server/http_guard.py)
-    max_body_bytes: int = MAX_BODY_BYTES
+    host: Str = "127.0.0.1"
+    port: Port = 8000
+    viser_port: Port = 8080
+    token: Str | None = None
+    token_file: Str = "~/.config/picar-slam/token"
+    auth_read: Bool = False
+    open_browser: Bool = False
+    allowed_hosts: tuple[Str, ...] = ()  # Host names beyond the car's own (server/http_guard.py)
+    max_body_bytes: PositiveInt = MAX_BODY_BYTES
+
+    def __post_init__(self) -> None:
+        if self.port == self.viser_port:
+            raise ConfigError("viser_port", f"must differ from service.port (both {self.port})")
+        if self.token is not None and len(self.token) < MIN_TOKEN_CHARS:
+            raise ConfigError(
+                "token", f"use at least {MIN_TOKEN_CHARS} characters (or leave it unset)"
+            )
 
 
-@dataclass(frozen=True)
+@config_dataclass
 class CarSection:
     kind: Literal["auto", "sim", "picar"] = "auto"
-    config: str | None = None
-    world: str | None = None
-    camera_file: str | None = None
-    registry: str | None = None
+    config: Str | None = None
+    world: Str | None = None
+    camera_file: Str | None = None
+    registry: Str | None = None
     sensor: Literal["camera", "direct"] = "camera"
-    realtime: bool = True
-    seed: int = 0
+    realtime: Bool = True
+    seed: Int = 0
 
 
 PERCEPTION_SHARE = 0.4  # of the loop's period, the most the step's frames may take to process
 
 
-@dataclass(frozen=True)
+@config_dataclass
 class LoopSection:
     """``perception_share``: the fraction of ``period_s`` the vision pipeline may take per step
     (its budget, measured where it runs; frames are shed to keep within it)."""
 
-    period_s: float = 0.5
-    frames_per_step: int = 20
-    camera_stale_s: float = 2.0
-    overrun_streak: int = 5
+    period_s: PositiveFloat = 0.5
+    frames_per_step: PositiveInt = 20
+    camera_stale_s: PositiveFloat = 2.0
+    overrun_streak: PositiveInt = 5
     start_mode: Literal["idle", "circle"] = "idle"
     perception: Literal["process", "thread"] = "process"
-    perception_share: float = PERCEPTION_SHARE
+    perception_share: Annotated[Float, Interval(gt=0, le=1)] = PERCEPTION_SHARE
 
     @property
     def perception_budget_ms(self) -> float:
         return 1e3 * self.perception_share * self.period_s
 
 
-@dataclass(frozen=True)
+@config_dataclass
 class SlamSection:
-    gate_chi2: float = 13.8155
-    speed_sigma_frac: float = 0.1
-    speed_sigma_min: float = 0.01
-    steering_sigma: float = 0.05
-    initial_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    initial_sigma_xy: float = 0.001
-    initial_sigma_theta: float = 0.001
+    gate_chi2: PositiveFloat = 13.8155
+    speed_sigma_frac: NonNegativeFloat = 0.1
+    speed_sigma_min: PositiveFloat = 0.01
+    steering_sigma: PositiveFloat = 0.05
+    initial_pose: tuple[Float, Float, Float] = (0.0, 0.0, 0.0)
+    initial_sigma_xy: PositiveFloat = 0.001
+    initial_sigma_theta: PositiveFloat = 0.001
 
 
-@dataclass(frozen=True)
+@config_dataclass
 class NavigationSection:
     planner: Literal["voronoi", "visibility"] = "voronoi"
-    circle_speed: float = 0.15
-    circle_steering: float = 0.175
-    cruise_speed: float = 0.15
-    stand_radius: float | None = None
-    margin: float = 0.05
-    k_sigma: float = 2.0
-    arena: tuple[float, float, float, float] | None = None
-    guard_horizon_s: float = 0.6  # the guard predicts each command held this long (s), then braking
-    guard_k_sigma: float = 2.0  # the car's body grows by this many sigma of its position
+    circle_speed: Float = 0.15
+    circle_steering: Float = 0.175
+    cruise_speed: PositiveFloat = 0.15
+    stand_radius: NonNegativeFloat | None = None
+    margin: NonNegativeFloat = 0.05
+    k_sigma: NonNegativeFloat = 2.0
+    arena: tuple[Float, Float, Float, Float] | None = None
+    guard_horizon_s: PositiveFloat = 0.6  # the guard predicts each command held this long (s)
+    guard_k_sigma: NonNegativeFloat = 2.0  # the car's body grows by this many sigma of its position
+
+    def __post_init__(self) -> None:
+        a = self.arena
+        if a is not None and not (a[0] < a[2] and a[1] < a[3]):
+            raise ConfigError("arena", f"must be [xmin, ymin, xmax, ymax] with min < max (got {a})")
 
 
-@dataclass(frozen=True)
+@config_dataclass
 class RecordSection:
-    enabled: bool = True
-    directory: str = "runs"
-    frames: bool = False
-    keep_runs: int = KEEP_RUNS  # runs kept in directory, counting the new one (oldest go first)
-    keep_mb: float = KEEP_MB  # megabytes the old runs may take
+    enabled: Bool = True
+    directory: Str = "runs"
+    frames: Bool = False
+    keep_runs: PositiveInt = KEEP_RUNS  # runs kept in directory, counting the new one
+    keep_mb: NonNegativeFloat = KEEP_MB  # megabytes the old runs may take
 
 
-@dataclass(frozen=True)
+# [sensor] keys the loop sets from its own (frames per step, the period's share)
+SENSOR_KEYS_ELSEWHERE = {
+    "frames_per_step": "set it as loop.frames_per_step",
+    "budget_ms": "set it as loop.perception_share (of the period)",
+}
+
+
+def _sim_config() -> type:
+    from hardware.sim.config import SimConfig
+
+    return SimConfig
+
+
+def _sensor_config() -> type:
+    from vision.sensor import SensorConfig  # imports OpenCV: only when a config is checked
+
+    return SensorConfig
+
+
+SimTable = Annotated[dict[str, Any], TableOf(_sim_config, "sim")]
+SensorTable = Annotated[dict[str, Any], TableOf(_sensor_config, "sensor", SENSOR_KEYS_ELSEWHERE)]
+
+
+@config_dataclass
 class ServiceConfig:
     """All sections. ``sim`` is the simulated car's table (``hardware.sim.config.SimConfig``
     fields: noise, lag, camera fps, lens file, ...) and ``sensor`` the landmark sensor's
-    (``vision.sensor.SensorConfig``: decoder, refinement, fusion); both are checked by their
-    owners' own validation, with the key named."""
+    (``vision.sensor.SensorConfig``: decoder, refinement, fusion); both are checked as those
+    classes and kept as the tables given (their owners build them when the car starts)."""
 
     service: ServiceSection = field(default_factory=ServiceSection)
     car: CarSection = field(default_factory=CarSection)
@@ -137,159 +188,8 @@ class ServiceConfig:
     slam: SlamSection = field(default_factory=SlamSection)
     navigation: NavigationSection = field(default_factory=NavigationSection)
     record: RecordSection = field(default_factory=RecordSection)
-    sim: dict[str, Any] = field(default_factory=dict)
-    sensor: dict[str, Any] = field(default_factory=dict)
-
-    def __post_init__(self) -> None:
-        _check_ranges(self)
-
-
-_POSITIVE = {
-    "service.max_body_bytes",
-    "record.keep_runs",
-    "loop.period_s",
-    "loop.frames_per_step",
-    "loop.camera_stale_s",
-    "loop.overrun_streak",
-    "loop.perception_share",
-    "slam.gate_chi2",
-    "slam.initial_sigma_xy",
-    "slam.initial_sigma_theta",
-    "slam.steering_sigma",
-    "slam.speed_sigma_min",
-    "navigation.cruise_speed",
-    "navigation.guard_horizon_s",
-}
-_NON_NEGATIVE = {
-    "record.keep_mb",
-    "slam.speed_sigma_frac",
-    "navigation.margin",
-    "navigation.k_sigma",
-    "navigation.guard_k_sigma",
-}
-
-
-def _check_ranges(cfg: ServiceConfig) -> None:
-    for section in dataclasses.fields(cfg):
-        values = getattr(cfg, section.name)
-        if not dataclasses.is_dataclass(values):
-            continue
-        for f in dataclasses.fields(values):
-            key = f"{section.name}.{f.name}"
-            v = getattr(values, f.name)
-            if key in _POSITIVE and not v > 0:
-                raise ConfigError(f"{key}: must be > 0 (got {v!r})")
-            if key in _NON_NEGATIVE and not v >= 0:
-                raise ConfigError(f"{key}: must be >= 0 (got {v!r})")
-    for key in ("service.port", "service.viser_port"):
-        port = getattr(cfg.service, key.split(".")[1])
-        if not 1 <= port <= 65535:
-            raise ConfigError(f"{key}: must be a TCP port 1..65535 (got {port})")
-    if not cfg.loop.perception_share <= 1.0:
-        raise ConfigError(
-            f"loop.perception_share: must be at most 1 (got {cfg.loop.perception_share!r})"
-        )
-    if cfg.service.port == cfg.service.viser_port:
-        raise ConfigError("service.viser_port: must differ from service.port")
-    stand = cfg.navigation.stand_radius
-    if stand is not None and not stand >= 0:
-        raise ConfigError(f"navigation.stand_radius: must be >= 0 (got {stand!r})")
-    arena = cfg.navigation.arena
-    if arena is not None and not (arena[0] < arena[2] and arena[1] < arena[3]):
-        raise ConfigError(
-            f"navigation.arena: must be [xmin, ymin, xmax, ymax] with min < max (got {arena})"
-        )
-    if cfg.service.token is not None and len(cfg.service.token) < 16:
-        raise ConfigError("service.token: use at least 16 characters (or leave it unset)")
-
-
-def _coerce(value: Any, tp: Any, key: str) -> Any:
-    """Check ``value`` against the annotation ``tp``; return it converted where harmless."""
-    origin = get_origin(tp)
-    if origin in (types.UnionType, typing.Union):
-        args = get_args(tp)
-        if value is None and type(None) in args:
-            return None
-        errors = []
-        for a in args:
-            if a is type(None):
-                continue
-            try:
-                return _coerce(value, a, key)
-            except ConfigError as exc:
-                errors.append(str(exc))
-        raise ConfigError(errors[0] if errors else f"{key}: wrong type")
-    if origin is Literal:
-        allowed = get_args(tp)
-        if value not in allowed:
-            choices = ", ".join(repr(a) for a in allowed)
-            raise ConfigError(f"{key}: must be one of {choices} (got {value!r})")
-        return value
-    if origin is tuple and get_args(tp)[1:] == (Ellipsis,):
-        if not isinstance(value, list | tuple):
-            raise ConfigError(f"{key}: must be a list (got {value!r})")
-        return tuple(_coerce(v, get_args(tp)[0], f"{key}[{i}]") for i, v in enumerate(value))
-    if origin is tuple:
-        args = get_args(tp)
-        if not isinstance(value, list | tuple) or len(value) != len(args):
-            raise ConfigError(f"{key}: must be a list of {len(args)} numbers (got {value!r})")
-        return tuple(_coerce(v, a, f"{key}[{i}]") for i, (v, a) in enumerate(zip(value, args)))
-    if tp is bool:
-        if not isinstance(value, bool):
-            raise ConfigError(f"{key}: must be true or false (got {value!r})")
-        return value
-    if tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{key}: must be a whole number (got {value!r})")
-        return value
-    if tp is float:
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ConfigError(f"{key}: must be a number (got {value!r})")
-        if not math.isfinite(value):
-            raise ConfigError(f"{key}: must be a finite number (got {value!r})")
-        return float(value)
-    if tp is str:
-        if not isinstance(value, str):
-            raise ConfigError(f"{key}: must be a string (got {value!r})")
-        return value
-    raise ConfigError(f"{key}: unsupported setting type {tp!r}")  # pragma: no cover
-
-
-def _section(cls: type, data: Any, name: str) -> Any:
-    if not isinstance(data, dict):
-        raise ConfigError(f"{name}: must be a table ([{name}]), got {data!r}")
-    hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
-    for k in data:
-        if k not in names:
-            known = ", ".join(sorted(names))
-            raise ConfigError(f"{name}.{k}: unknown key (known keys: {known})")
-    kwargs = {k: _coerce(v, hints[k], f"{name}.{k}") for k, v in data.items()}
-    return cls(**kwargs)
-
-
-def _sim_table(value: Any) -> dict[str, Any]:
-    from hardware.sim.config import SimConfig
-
-    try:
-        SimConfig.from_mapping(value, where="sim")
-    except ValueError as exc:
-        raise ConfigError(str(exc)) from exc
-    return dict(value)
-
-
-def _sensor_table(value: Any) -> dict[str, Any]:
-    from vision.sensor import SensorConfig
-
-    if isinstance(value, dict) and "frames_per_step" in value:
-        raise ConfigError("sensor.frames_per_step: set it as loop.frames_per_step")
-    if isinstance(value, dict) and "budget_ms" in value:
-        raise ConfigError("sensor.budget_ms: set it as loop.perception_share (of the period)")
-    try:
-        SensorConfig.from_mapping(value)
-    except ValueError as exc:
-        raise ConfigError(f"sensor: {exc}") from exc
-    return dict(value)
+    sim: SimTable = field(default_factory=dict)
+    sensor: SensorTable = field(default_factory=dict)
 
 
 def sensor_settings(config: ServiceConfig, real_time: bool) -> dict[str, Any]:
@@ -305,23 +205,9 @@ def sensor_settings(config: ServiceConfig, real_time: bool) -> dict[str, Any]:
     }
 
 
-def config_from_mapping(data: dict[str, Any]) -> ServiceConfig:
-    """Build and validate a :class:`ServiceConfig` from parsed TOML."""
-    hints = typing.get_type_hints(ServiceConfig)
-    sections = {f.name for f in dataclasses.fields(ServiceConfig)}
-    kwargs: dict[str, Any] = {}
-    for name, value in data.items():
-        if name not in sections:
-            known = ", ".join(sorted(sections))
-            raise ConfigError(f"{name}: unknown section (known sections: {known})")
-        if name == "sim":
-            kwargs[name] = _sim_table(value)
-            continue
-        if name == "sensor":
-            kwargs[name] = _sensor_table(value)
-            continue
-        kwargs[name] = _section(hints[name], value, name)
-    return ServiceConfig(**kwargs)
+def config_from_mapping(data: dict[str, Any], source: str | None = None) -> ServiceConfig:
+    """Build and validate a :class:`ServiceConfig` from parsed TOML (``source``: the file)."""
+    return validate(ServiceConfig, data, source=source)
 
 
 def load_config(path: str | Path | None) -> ServiceConfig:
@@ -329,31 +215,7 @@ def load_config(path: str | Path | None) -> ServiceConfig:
     if path is None:
         return ServiceConfig()
     p = Path(path).expanduser()
-    try:
-        raw = p.read_bytes()
-    except OSError as exc:
-        raise ConfigError(f"cannot read config file {p}: {exc.strerror or exc}") from exc
-    try:
-        text = raw.decode("utf-8")
-    except UnicodeDecodeError as exc:
-        line = raw.count(b"\n", 0, exc.start) + 1
-        raise ConfigError(
-            f"{p}: not UTF-8 text (byte 0x{raw[exc.start]:02x} at line {line}); "
-            "save the file as UTF-8"
-        ) from exc
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{p}: not valid TOML: {exc}") from exc
-    except RecursionError:
-        raise ConfigError(
-            f"{p}: nested too deeply to read (arrays or tables inside one another "
-            "thousands of levels deep); a config file needs at most a few levels"
-        ) from None
-    try:
-        return config_from_mapping(data)
-    except ConfigError as exc:
-        raise ConfigError(f"{p}: {exc}") from exc
+    return config_from_mapping(read_toml(p), source=str(p))
 
 
 def with_overrides(cfg: ServiceConfig, **sections: dict[str, Any]) -> ServiceConfig:
@@ -364,6 +226,15 @@ def with_overrides(cfg: ServiceConfig, **sections: dict[str, Any]) -> ServiceCon
         data[f.name] = dataclasses.asdict(v) if dataclasses.is_dataclass(v) else dict(v)
     for name, values in sections.items():
         if name not in data:
-            raise ConfigError(f"{name}: unknown section")
+            raise ConfigError(name, f"unknown section (known sections: {', '.join(data)})")
         data[name].update(values)
     return config_from_mapping(data)
+
+
+def config_schema() -> dict[str, object]:
+    """The JSON Schema of the service config file (``picar.toml``)."""
+    return json_schema(
+        ServiceConfig,
+        "picar-slam service config (picar.toml)",
+        "Every key is optional (its default applies); unknown keys are refused.",
+    )

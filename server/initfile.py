@@ -11,8 +11,8 @@ import dataclasses
 import json
 from pathlib import Path
 
+from common.paths import CAMERA_FILES, CAR_FILE, TOKEN_FILE, config_dir, runs_dir
 from server.config import ServiceConfig
-from server.userfiles import CAMERA_FILES, CAR_FILE, config_dir, runs_dir
 
 TomlScalar = str | int | float | bool
 TomlValue = TomlScalar | tuple[TomlScalar, ...] | list[TomlScalar]
@@ -47,13 +47,14 @@ def toml_value(value: TomlValue) -> str:
 def template() -> str:
     """The commented config text (valid TOML: all of it loads as the defaults)."""
     shown = {
-        "service.token_file": str(config_dir() / "token"),
+        "service.token_file": str(config_dir() / TOKEN_FILE),
         "record.directory": str(runs_dir()),
     }
     lines = [
         "# picar-slam service config, written by `picar-slam init`; `picar-slam serve` reads",
         f"# it from {config_dir()}. Every key is at its default: uncomment one to change it.",
-        "# A wrong key or value is refused with a message naming it (see server/config.py).",
+        "# A wrong key or value is refused with a message naming it: `picar-slam config check`",
+        "# checks this file, `picar-slam config schema` prints its JSON Schema.",
     ]
     defaults = ServiceConfig()
     for section in dataclasses.fields(defaults):

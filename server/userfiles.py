@@ -4,47 +4,27 @@
 (``picar.toml``, written by ``picar-slam init``), the car file (``car.toml``), the camera file
 (``camera.json`` or ``camera.yaml``) and the API token; runs are recorded under
 ``$XDG_STATE_HOME/picar-slam/runs`` (default ``~/.local/state/picar-slam/runs``). A file named
-on the command line or in the config always wins over the one found here.
+on the command line or in the config always wins over the one found here. The directories
+themselves are :mod:`common.paths`' (the car and camera layers use them too).
 """
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
+from common.paths import (
+    CAMERA_FILES,
+    CAR_FILE,
+    CONFIG_FILE,
+    TOKEN_FILE,
+    config_base,
+    config_dir,
+    runs_dir,
+)
 from server.config import RecordSection, ServiceConfig, ServiceSection, load_config, with_overrides
 
-APP = "picar-slam"
-CONFIG_FILE = "picar.toml"
-CAR_FILE = "car.toml"
-CAMERA_FILES = ("camera.json", "camera.yaml")
-TOKEN_FILE = "token"
-RUNS = "runs"
-
-
-def _base(variable: str, fallback: str) -> Path:
-    """An XDG base directory: the variable when it holds an absolute path (the specification
-    says to ignore a relative one), else ``~/fallback``."""
-    value = os.environ.get(variable, "")
-    return Path(value) if value and Path(value).is_absolute() else Path.home() / fallback
-
-
-def config_base() -> Path:
-    """``$XDG_CONFIG_HOME`` or ``~/.config`` (systemd's user units live under it too)."""
-    return _base("XDG_CONFIG_HOME", ".config")
-
-
-def config_dir() -> Path:
-    return config_base() / APP
-
-
-def state_dir() -> Path:
-    return _base("XDG_STATE_HOME", ".local/state") / APP
-
-
-def runs_dir() -> Path:
-    return state_dir() / RUNS
+__all__ = ["CAMERA_FILES", "CAR_FILE", "Discovered", "config_base", "config_dir", "discover"]
 
 
 def config_path() -> Path:
@@ -53,8 +33,8 @@ def config_path() -> Path:
 
 
 def found_car_file() -> Path | None:
-    """``car.toml`` here, else the car layer's own default (``$PICAR_SLAM_CAR_CONFIG`` or
-    ``~/.config/picar-slam/car.toml``, where ``calibrate-car`` writes), when either exists."""
+    """``car.toml`` here, else the car layer's own default (``$PICAR_SLAM_CAR_CONFIG``, else
+    the same ``car.toml``: where ``calibrate-car`` writes), when either exists."""
     from hardware.config import default_config_path
 
     return next((p for p in (config_dir() / CAR_FILE, default_config_path()) if p.is_file()), None)

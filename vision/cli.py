@@ -8,6 +8,7 @@ import math
 import sys
 from pathlib import Path
 
+from common.paths import CAMERA_FILE, config_dir
 from slam.landmark_ids import DEFAULT_FAMILY, TagFamily
 
 log = logging.getLogger(__name__)
@@ -23,6 +24,11 @@ def _fail(message: str, code: int) -> int:
 
 def _warn(message: str) -> None:
     print(f"picar-slam: warning: {message}", file=sys.stderr)
+
+
+def default_camera_file() -> Path:
+    """Where ``calibrate`` writes and ``serve`` looks: ``$XDG_CONFIG_HOME/picar-slam``."""
+    return config_dir() / CAMERA_FILE
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
@@ -43,8 +49,9 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     cal.add_argument(
         "--out",
         type=Path,
-        default=Path("camera.json"),
-        help="camera file to write (.json, or .yaml for OpenCV YAML)",
+        default=default_camera_file(),
+        help="camera file to write (.json, or .yaml for OpenCV YAML); default: %(default)s, "
+        "where `picar-slam serve` finds it",
     )
     cal.add_argument("--min-boards", type=int, default=8, help="refuse below this (default 8)")
     cal.add_argument("--count", type=int, default=20, help="live: boards to capture")
@@ -156,6 +163,8 @@ def _calibrate(args: argparse.Namespace) -> int:
     if result.rms_px > 1.0:
         _warn("RMS above 1 px - blurred or bent board, or a wrong --board size?")
     try:
+        if args.out == default_camera_file():  # the config folder may not be there yet
+            args.out.parent.mkdir(parents=True, exist_ok=True)
         cam.save(
             args.out,
             extra={

@@ -13,6 +13,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from common.config import Float
+
 # Optical axes expressed in base_link when pan = tilt = 0: columns are optical x, y, z.
 R_BASE_OPTICAL0 = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 
@@ -35,10 +37,10 @@ class CameraMounting:
     above the ground. ``lens_offset`` is the optical centre's distance in front of the pivot.
     """
 
-    x: float = 0.10
-    y: float = 0.0
-    z: float = 0.12
-    lens_offset: float = 0.02
+    x: Float = 0.10  # Float: a config file's number (strictly: not a string, not a boolean)
+    y: Float = 0.0
+    z: Float = 0.12
+    lens_offset: Float = 0.02
 
     def rotation(self, pan: float = 0.0, tilt: float = 0.0) -> NDArray[np.float64]:
         """Rotation taking optical-frame vectors to base_link, for pan/tilt in radians."""

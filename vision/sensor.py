@@ -50,13 +50,26 @@ import logging
 import math
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field, fields
-from typing import Any, Protocol
+from dataclasses import dataclass, field
+from typing import Annotated, Any, Protocol
 
 import cv2
 import numpy as np
+from annotated_types import Interval
 from numpy.typing import NDArray
+from pydantic import BeforeValidator
 
+from common.config import (
+    Bool,
+    ConfigError,
+    Float,
+    PositiveFloat,
+    PositiveInt,
+    Str,
+    config_dataclass,
+    validate,
+)
+from common.config_errors import suggest
 from slam.landmark_ids import LandmarkIdError, TagFamily
 from vision.budget import StepBudget
 from vision.camera import CameraModel
@@ -69,7 +82,7 @@ from vision.decoders import (
     as_gray,
     make_decoder,
 )
-from vision.fusion import FusionConfig, NoiseModel, fuse_readings
+from vision.fusion import FusionConfig, fuse_readings
 from vision.markers import (
     DEFAULT_FAMILIES,
     Identified,
@@ -86,7 +99,6 @@ from vision.registry import LandmarkRegistry
 from vision.track import (
     Track,
     TrackConfig,
-    TrackConfigError,
     follow,
     redecode_region,
     region_of,
@@ -104,11 +116,15 @@ class FrameLike(Protocol):
     image: NDArray[np.uint8]
 
 
-class SensorConfigError(ValueError):
-    """A sensor setting is unusable; the message names the key."""
+SensorConfigError = ConfigError  # the one config error (common.config), by its old name
 
 
-@dataclass(frozen=True)
+def _one_or_many(value: object) -> object:
+    """``families = "qr"`` means ``("qr",)``."""
+    return (value,) if isinstance(value, str) else value
+
+
+@config_dataclass
 class SensorConfig:
     """Settings of the landmark sensor.
 
@@ -123,56 +139,36 @@ class SensorConfig:
     ``budget_ms``: the time one step's frames may take (None: no budget); frames are shed to
     keep within it, down to ``min_frames_per_step`` (and never below ``fusion.min_frames``):
     the fewest a robust fusion needs (its trend fit wants ``fusion.detrend_min_frames``, 5).
+
+    Types and ranges are checked by the config validator (:mod:`common.config`): a bad value
+    raises :class:`~common.config.ConfigError` naming the key.
     """
 
-    decoder: str = DEFAULT_DECODER
+    decoder: Str = DEFAULT_DECODER
     decoder_options: Mapping[str, Any] = field(default_factory=dict)
-    frames_per_step: int = 20
-    refine: bool = True
-    max_incidence_deg: float = 80.0
-    max_reprojection_px: float = 3.0
+    frames_per_step: PositiveInt = 20
+    refine: Bool = True
+    max_incidence_deg: Annotated[Float, Interval(gt=0, lt=90)] = 80.0
+    max_reprojection_px: PositiveFloat = 3.0
     fusion: FusionConfig = field(default_factory=FusionConfig)
-    families: tuple[str, ...] = tuple(f.value for f in DEFAULT_FAMILIES)
+    families: Annotated[tuple[Str, ...], BeforeValidator(_one_or_many)] = tuple(
+        f.value for f in DEFAULT_FAMILIES
+    )
     track: TrackConfig = field(default_factory=TrackConfig)
-    budget_ms: float | None = None
-    min_frames_per_step: int = MIN_FRAMES_PER_STEP
+    budget_ms: PositiveFloat | None = None
+    min_frames_per_step: PositiveInt = MIN_FRAMES_PER_STEP
 
     def __post_init__(self) -> None:
         try:
-            fams = check_families(
-                [self.families] if isinstance(self.families, str) else self.families
-            )
-        except (LandmarkIdError, TypeError) as exc:
-            raise SensorConfigError(f"key 'families': {exc}") from None
+            fams = check_families(self.families)
+        except LandmarkIdError as exc:
+            raise ConfigError("families", str(exc)) from None
         object.__setattr__(self, "families", tuple(f.value for f in fams))
         if self.decoder not in DECODER_NAMES:
-            raise SensorConfigError(
-                f"key 'decoder': {self.decoder!r} is not one of {', '.join(DECODER_NAMES)}"
-            )
-        if not (isinstance(self.frames_per_step, int) and self.frames_per_step >= 1):
-            raise SensorConfigError(
-                f"key 'frames_per_step': must be an integer >= 1, got {self.frames_per_step!r}"
-            )
-        if not 0.0 < self.max_incidence_deg < 90.0:
-            raise SensorConfigError(
-                f"key 'max_incidence_deg': must be in (0, 90), got {self.max_incidence_deg!r}"
-            )
-        if not self.max_reprojection_px > 0:
-            raise SensorConfigError(
-                f"key 'max_reprojection_px': must be > 0, got {self.max_reprojection_px!r}"
-            )
-        if self.budget_ms is not None and not (
-            isinstance(self.budget_ms, int | float)
-            and math.isfinite(self.budget_ms)
-            and self.budget_ms > 0
-        ):
-            raise SensorConfigError(
-                f"key 'budget_ms': must be a number of ms > 0 (or absent), got {self.budget_ms!r}"
-            )
-        if not (isinstance(self.min_frames_per_step, int) and self.min_frames_per_step >= 1):
-            raise SensorConfigError(
-                "key 'min_frames_per_step': must be an integer >= 1, "
-                f"got {self.min_frames_per_step!r}"
+            raise ConfigError(
+                "decoder",
+                f"{self.decoder!r} is not one of {', '.join(DECODER_NAMES)}"
+                + suggest(self.decoder, DECODER_NAMES),
             )
 
     @property
@@ -182,33 +178,9 @@ class SensorConfig:
 
     @classmethod
     def from_mapping(cls, data: Mapping[str, Any]) -> SensorConfig:
-        """From a config-file section; unknown keys and bad values raise SensorConfigError."""
-        if not isinstance(data, Mapping):
-            raise SensorConfigError("the sensor settings must be a mapping of keys to values")
-        known = {f.name for f in fields(cls)}
-        unknown = set(data) - known
-        if unknown:
-            raise SensorConfigError(f"unknown key(s) {sorted(unknown)}; known: {sorted(known)}")
-        kwargs = dict(data)
-        if "fusion" in kwargs and isinstance(kwargs["fusion"], Mapping):
-            fusion = dict(kwargs["fusion"])
-            try:
-                if isinstance(fusion.get("noise"), Mapping):  # a [fusion.noise] table
-                    fusion["noise"] = NoiseModel(**fusion["noise"])
-                kwargs["fusion"] = FusionConfig(**fusion)
-            except (TypeError, ValueError) as exc:
-                raise SensorConfigError(f"key 'fusion': {exc}") from exc
-        if "track" in kwargs and isinstance(kwargs["track"], Mapping):
-            try:
-                kwargs["track"] = TrackConfig(**kwargs["track"])
-            except TrackConfigError as exc:
-                raise SensorConfigError(str(exc)) from exc
-            except TypeError as exc:
-                raise SensorConfigError(f"key 'track': {exc}") from exc
-        try:
-            return cls(**kwargs)
-        except TypeError as exc:
-            raise SensorConfigError(str(exc)) from exc
+        """From a config-file section; unknown keys and bad values raise :class:`ConfigError`
+        naming the key."""
+        return validate(cls, data)
 
 
 @dataclass(frozen=True)

@@ -5,17 +5,29 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, field
-from typing import Any
+from dataclasses import field
+from typing import Annotated, Any
 
+from annotated_types import Interval
+
+from common.config import (
+    AllowInf,
+    Bool,
+    ConfigError,
+    Float,
+    NonNegativeFloat,
+    PositiveFloat,
+    PositiveInt,
+    Str,
+    config_dataclass,
+    validate,
+)
 from vision.mounting import CameraMounting
 
-
-def _is_number(v: Any) -> bool:
-    return isinstance(v, int | float) and not isinstance(v, bool)
+HALF_PI = math.pi / 2.0
 
 
-@dataclass(frozen=True)
+@config_dataclass
 class SimConfig:
     """The simulated car. SI units, radians. All noise is drawn from the car's seed.
 
@@ -44,68 +56,44 @@ class SimConfig:
     ``history_s``: how much true-pose history is kept for frames and ground truth.
     """
 
-    wheelbase: float = 0.14
-    max_speed: float = 0.3
-    max_steering: float = 0.6
-    car_radius: float = 0.15
-    steering_rate: float = 4.0
-    speed_time_constant: float = 0.15
-    speed_scale_error: float = 0.03
-    steering_offset: float = 0.01
-    speed_noise: float = 0.02
-    steering_noise: float = 0.005
-    physics_dt: float = 0.01
-    collisions: bool = True
+    wheelbase: PositiveFloat = 0.14
+    max_speed: PositiveFloat = 0.3
+    max_steering: Annotated[Float, Interval(gt=0, lt=HALF_PI)] = 0.6
+    car_radius: PositiveFloat = 0.15
+    steering_rate: Annotated[Float, AllowInf, Interval(gt=0)] = 4.0  # inf: instantly
+    speed_time_constant: NonNegativeFloat = 0.15
+    speed_scale_error: Annotated[Float, Interval(gt=-1)] = 0.03
+    steering_offset: Float = 0.01
+    speed_noise: NonNegativeFloat = 0.02
+    steering_noise: NonNegativeFloat = 0.005
+    physics_dt: PositiveFloat = 0.01
+    collisions: Bool = True
 
-    camera_fps: float = 40.0
-    camera_buffer: int = 40
-    camera_file: str | None = None
+    camera_fps: PositiveFloat = 40.0
+    camera_buffer: PositiveInt = 40
+    camera_file: Str | None = None
     mounting: CameraMounting = field(default_factory=CameraMounting)
-    blur_sigma: float = 0.6
-    image_noise_sigma: float = 3.0
-    background: bool = True
-    render_frames: bool = True
+    blur_sigma: NonNegativeFloat = 0.6
+    image_noise_sigma: NonNegativeFloat = 3.0
+    background: Bool = True
+    render_frames: Bool = True
 
-    pan_limit: float = math.pi / 2.0
-    tilt_min: float = -math.pi / 6.0
-    tilt_max: float = math.pi / 3.0
+    pan_limit: NonNegativeFloat = HALF_PI
+    tilt_min: Float = -math.pi / 6.0
+    tilt_max: Float = math.pi / 3.0
 
-    history_s: float = 30.0
+    history_s: PositiveFloat = 30.0
 
     def __post_init__(self) -> None:
-        positive = ("wheelbase", "max_speed", "max_steering", "car_radius", "physics_dt")
-        positive += ("camera_fps", "history_s")
-        nonneg = ("speed_time_constant", "speed_noise", "steering_noise", "blur_sigma")
-        nonneg += ("image_noise_sigma", "pan_limit")
-        finite = ("speed_scale_error", "steering_offset", "tilt_min", "tilt_max")
-        for names, ok, what in (
-            (positive, lambda v: v > 0.0, "a positive number"),
-            (nonneg, lambda v: v >= 0.0, "a finite number >= 0"),
-            (finite, lambda v: True, "a finite number"),
-        ):
-            for name in names:
-                v = getattr(self, name)
-                if not (_is_number(v) and math.isfinite(v) and ok(v)):
-                    raise ValueError(f"SimConfig.{name} must be {what}, got {v!r}")
-        if not (_is_number(self.steering_rate) and self.steering_rate > 0.0):
-            raise ValueError(
-                f"SimConfig.steering_rate must be > 0 (inf = instant), got {self.steering_rate!r}"
+        if abs(self.max_steering + abs(self.steering_offset)) >= HALF_PI:
+            raise ConfigError(
+                "steering_offset",
+                f"{self.steering_offset} rad is too large for max_steering "
+                f"{self.max_steering} rad: together they must stay below pi/2",
             )
-        if not (0.0 < self.max_steering < math.pi / 2.0):
-            raise ValueError(
-                f"SimConfig.max_steering must be in (0, pi/2) rad, got {self.max_steering!r}"
-            )
-        if not self.speed_scale_error > -1.0:
-            raise ValueError(
-                f"SimConfig.speed_scale_error must be > -1, got {self.speed_scale_error!r}"
-            )
-        if abs(self.max_steering + abs(self.steering_offset)) >= math.pi / 2.0:
-            raise ValueError("SimConfig.steering_offset too large for max_steering")
         if not self.tilt_min <= self.tilt_max:
-            raise ValueError("SimConfig.tilt_min must be <= tilt_max")
-        if not (isinstance(self.camera_buffer, int) and self.camera_buffer >= 1):
-            raise ValueError(
-                f"SimConfig.camera_buffer must be an integer >= 1, got {self.camera_buffer!r}"
+            raise ConfigError(
+                "tilt_min", f"must be <= tilt_max ({self.tilt_min} > {self.tilt_max})"
             )
 
     def noiseless(self) -> SimConfig:
@@ -122,33 +110,7 @@ class SimConfig:
 
     @classmethod
     def from_mapping(cls, data: Mapping[str, Any], where: str = "sim") -> SimConfig:
-        """From a config-file table (e.g. ``[car.sim]``): keys are the field names, ``mounting``
-        a table of ``x, y, z, lens_offset``. Unknown keys and bad values raise ``ValueError``
-        naming the key (``sim.steering_noise: ...``)."""
-        if not isinstance(data, Mapping):
-            raise ValueError(f"{where}: must be a table of SimConfig settings")
-        names = {f.name for f in dataclasses.fields(cls)}
-        kwargs: dict[str, Any] = {}
-        for key, value in data.items():
-            if key not in names:
-                raise ValueError(f"{where}.{key}: unknown key (known: {', '.join(sorted(names))})")
-            if key == "mounting":
-                if not isinstance(value, Mapping):
-                    raise ValueError(f"{where}.mounting: must be a table of x, y, z, lens_offset")
-                m_names = {f.name for f in dataclasses.fields(CameraMounting)}
-                bad = sorted(set(value) - m_names)
-                if bad:
-                    raise ValueError(f"{where}.mounting.{bad[0]}: unknown key")
-                for k, v in value.items():
-                    if not _is_number(v):
-                        raise ValueError(f"{where}.mounting.{k}: must be a number (m), got {v!r}")
-                value = CameraMounting(**{k: float(v) for k, v in value.items()})
-            kwargs[key] = value
-        try:
-            return cls(**kwargs)
-        except (TypeError, ValueError) as e:
-            msg = str(e)
-            for key in kwargs:
-                if f"SimConfig.{key} " in msg:
-                    raise ValueError(f"{where}.{key}: {msg}") from None
-            raise ValueError(f"{where}: {msg}") from None
+        """From a config-file table (e.g. ``[sim]``): keys are the field names, ``mounting``
+        a table of ``x, y, z, lens_offset``. Unknown keys and bad values raise
+        :class:`ConfigError` naming the key (``sim.steering_noise: ...``)."""
+        return validate(cls, data, prefix=where)

@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 
+from common.config import ConfigError
 from hardware.interfaces import Drive, DriveFault
 from hardware.sim.clock import SimClock
 from hardware.sim.config import SimConfig
@@ -215,11 +216,11 @@ def test_start_on_a_stand_is_refused() -> None:
 
 
 def test_bad_config_names_the_field() -> None:
-    with pytest.raises(ValueError, match="SimConfig.wheelbase"):
+    with pytest.raises(ConfigError, match=r"^SimConfig: wheelbase: must be > 0 \(got 0.0\)$"):
         SimConfig(wheelbase=0.0)
-    with pytest.raises(ValueError, match="SimConfig.max_steering"):
+    with pytest.raises(ConfigError, match=r"^SimConfig: max_steering: must be > 0 and < 1.5708"):
         SimConfig(max_steering=2.0)
-    with pytest.raises(ValueError, match="SimConfig.camera_buffer"):
+    with pytest.raises(ConfigError, match=r"^SimConfig: camera_buffer: must be >= 1 \(got 0\)"):
         SimConfig(camera_buffer=0)
 
 

@@ -87,7 +87,7 @@ def test_the_sim_table_is_checked_by_the_simulator(tmp_path: Path) -> None:
 def test_the_sensor_table_is_checked_by_the_sensor(tmp_path: Path) -> None:
     cfg = load_config(write(tmp_path, '[sensor]\ndecoder = "pyzbar"\n'))
     assert cfg.sensor == {"decoder": "pyzbar"}
-    with pytest.raises(ConfigError, match="sensor: .*decoder"):
+    with pytest.raises(ConfigError, match="sensor.decoder: .eyes. is not one of"):
         load_config(write(tmp_path, '[sensor]\ndecoder = "eyes"\n'))
     with pytest.raises(ConfigError, match="loop.frames_per_step"):
         load_config(write(tmp_path, "[sensor]\nframes_per_step = 3\n"))

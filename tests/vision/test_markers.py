@@ -115,9 +115,9 @@ def test_the_sensor_reads_both_families_in_one_frame() -> None:
 
 
 def test_bad_families_setting_names_the_key() -> None:
-    with pytest.raises(SensorConfigError, match="key 'families': unknown tag family 'aprltag'"):
+    with pytest.raises(SensorConfigError, match="families: unknown tag family 'aprltag'"):
         SensorConfig(families=("qr", "aprltag"))
-    with pytest.raises(SensorConfigError, match="key 'families': no tag family"):
+    with pytest.raises(SensorConfigError, match="families: no tag family"):
         SensorConfig(families=())
     cfg = SensorConfig.from_mapping({"families": ["apriltag36h11", "qr", "qr"]})
     assert cfg.families == ("apriltag36h11", "qr")

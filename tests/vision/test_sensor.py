@@ -152,7 +152,7 @@ def test_registry_size_is_used() -> None:
 
 
 def test_config_errors_name_the_key() -> None:
-    with pytest.raises(SensorConfigError, match="'decoder'"):
+    with pytest.raises(SensorConfigError, match="decoder: 'nope' is not one of zxing"):
         SensorConfig(decoder="nope")
     with pytest.raises(SensorConfigError, match="frames_per_step"):
         SensorConfig.from_mapping({"frames_per_step": 0})
@@ -165,7 +165,10 @@ def test_config_errors_name_the_key() -> None:
 def test_config_with_a_noise_table_builds_the_noise_model() -> None:
     cfg = SensorConfig.from_mapping({"fusion": {"noise": {"range_floor_m": 0.02}}})
     assert cfg.fusion.noise.range_var(1.0, 600.0, 0.1) > 0.02**2  # a NoiseModel, not a dict
-    with pytest.raises(SensorConfigError, match="'fusion'.*range_flor_m"):
+    with pytest.raises(
+        SensorConfigError,
+        match="fusion.noise.range_flor_m: unknown key; did you mean 'range_floor_m'",
+    ):
         SensorConfig.from_mapping({"fusion": {"noise": {"range_flor_m": 0.02}}})
 
 
