@@ -144,7 +144,7 @@ def validate(
     from common.config_errors import config_error
 
     try:
-        return cast("_T", _adapter(cls).validate_python(data))
+        return cast("_T", _adapter(cast(type, cls)).validate_python(data))
     except pydantic.ValidationError as exc:
         raise config_error(exc, cls, source=source, prefix=prefix) from None
 

@@ -86,7 +86,7 @@ def _unwrap(tp: object) -> object:
 def _element(tp: object, item: int | str) -> object | None:
     if not isinstance(item, int) or get_origin(tp) is not tuple:
         return None
-    args = get_args(tp)
+    args: tuple[object, ...] = get_args(tp)
     if args[1:] == (Ellipsis,):
         return args[0]
     return args[item] if item < len(args) else None

@@ -223,7 +223,8 @@ def with_overrides(cfg: ServiceConfig, **sections: dict[str, Any]) -> ServiceCon
     data: dict[str, Any] = {}
     for f in dataclasses.fields(cfg):
         v = getattr(cfg, f.name)
-        data[f.name] = dataclasses.asdict(v) if dataclasses.is_dataclass(v) else dict(v)
+        table = dataclasses.is_dataclass(v) and not isinstance(v, type)
+        data[f.name] = dataclasses.asdict(v) if table else dict(v)
     for name, values in sections.items():
         if name not in data:
             raise ConfigError(name, f"unknown section (known sections: {', '.join(data)})")

@@ -55,7 +55,7 @@ def _default_path(which: ConfigFile) -> Path:
     return config_path()
 
 
-def add_commands(sub: argparse._SubParsersAction) -> None:
+def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("config", help="the config files: their JSON Schema, or check one")
     actions = p.add_subparsers(dest="config_action", metavar="ACTION", required=True)
     files = [f.value for f in ConfigFile]

@@ -72,8 +72,8 @@ def discover(explicit: Path | None) -> Discovered:
     """The config at ``explicit`` (or the one in :func:`config_dir`, or defaults), with the car
     file, camera file, token file and runs folder filled in from the XDG directories where the
     config leaves them at their defaults."""
-    config_file = explicit if explicit is not None else config_path()
-    if explicit is None and not config_file.is_file():
+    config_file: Path | None = explicit if explicit is not None else config_path()
+    if explicit is None and not config_path().is_file():
         config_file = None
     cfg = load_config(config_file)
     car: dict[str, str] = {}

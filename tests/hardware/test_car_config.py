@@ -11,6 +11,7 @@ from hardware.config import (
     ConfigError,
     config_from_dict,
     config_to_dict,
+    default_config_path,
     dumps_config,
     load_car_config,
     load_config,
@@ -57,8 +58,8 @@ def test_geometry_and_mounting_for_the_estimator() -> None:
 @pytest.mark.parametrize(
     ("toml", "key", "words"),
     [
-        ("[steering]\nmax_angle = 0.5\n", "steering.max_angle", "unknown key"),
-        ("[stearing]\nchannel = 0\n", "stearing", "unknown section"),
+        ("[steering]\nmax_angle = 0.5\n", "steering.max_angle", "did you mean 'max_angle_rad'"),
+        ("[stearing]\nchannel = 0\n", "stearing", "unknown section [stearing]; did you mean"),
         ("[steering]\nmax_angle_rad = 0.9\n", "steering.max_angle_rad", "beyond the servo"),
         (
             "[steering]\nmin_deg = 70.0\nmax_angle_rad = 0.5\n",
@@ -130,3 +131,32 @@ def test_the_example_file_lists_every_key_with_its_default() -> None:
     expected = {name: set(table) for name, table in config_to_dict(CarConfig()).items()}
     assert {name: set(table) for name, table in data.items()} == expected
     assert load_config(path) == CarConfig()
+
+
+def test_the_default_car_file_is_in_the_xdg_config_dir(tmp_path, monkeypatch) -> None:
+    monkeypatch.delenv("PICAR_SLAM_CAR_CONFIG", raising=False)
+    monkeypatch.setenv("XDG_CONFIG_HOME", str(tmp_path / "cfg"))
+    assert default_config_path() == tmp_path / "cfg" / "picar-slam" / "car.toml"
+    monkeypatch.setenv("XDG_CONFIG_HOME", "relative/ignored")  # as the specification says
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    assert default_config_path() == tmp_path / "home" / ".config" / "picar-slam" / "car.toml"
+    monkeypatch.setenv("PICAR_SLAM_CAR_CONFIG", str(tmp_path / "mine.toml"))
+    assert default_config_path() == tmp_path / "mine.toml"
+
+
+@pytest.mark.parametrize(
+    ("content", "expected"),
+    [
+        (b"[speed]\n# caf\xe9\n", r"not UTF-8 text \(byte 0xe9 at line 2\)"),
+        (b"[speed]\nx = " + b"[" * 3000 + b"]" * 3000 + b"\n", "nested too deeply"),
+        (b"[speed]\nmps_per_unit = 0.005\nmps_per_unit = 0.006\n", "not valid TOML"),
+    ],
+    ids=["latin-1", "arrays-3000-deep", "key-twice"],
+)
+def test_an_unreadable_car_file_is_one_line_naming_it(tmp_path, content, expected) -> None:
+    path = tmp_path / "car.toml"
+    path.write_bytes(content)
+    with pytest.raises(ConfigError, match=expected) as info:
+        load_config(path)
+    message = str(info.value)
+    assert message.startswith(f"{path}: ") and "\n" not in message and len(message) < 300

@@ -239,3 +239,18 @@ def test_serve_with_a_missing_camera_file_names_it_on_stderr(
     assert main(["serve", "--config", str(cfg), "--no-record"]) == 2
     out, err = capsys.readouterr()
     assert "no-camera.json" in err and "Errno" not in err and "dashboard" not in out
+
+
+def test_calibrate_and_calibrate_car_write_where_serve_finds_the_files(home: Path) -> None:
+    from hardware.config import default_config_path
+    from server.cli import build_parser
+    from server.userfiles import found_camera_file, found_car_file
+
+    camera = build_parser().parse_args(["calibrate", "--images", "shots"]).out
+    assert camera == home / "cfg" / "picar-slam" / "camera.json"
+    camera.parent.mkdir(parents=True)
+    camera.write_text("{}")
+    assert found_camera_file() == camera
+    assert found_car_file() is None
+    default_config_path().write_text("")  # where calibrate-car writes by default
+    assert found_car_file() == home / "cfg" / "picar-slam" / "car.toml"

@@ -103,7 +103,10 @@ def test_lens_is_really_wide() -> None:
 
 
 def test_calibrate_command_writes_a_loadable_camera_file(
-    tmp_path: Path, views: list[tuple[str, np.ndarray]], capsys: pytest.CaptureFixture[str]
+    tmp_path: Path,
+    views: list[tuple[str, np.ndarray]],
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     from server.cli import main
 
@@ -131,6 +134,12 @@ def test_calibrate_command_writes_a_loadable_camera_file(
     assert "RMS reprojection error" in text and "empty.png" in text and "no board" in text
     cam = CameraModel.load(out)
     assert abs(cam.fx / TRUE.fx - 1) < 0.02
+    # no --out: into $XDG_CONFIG_HOME/picar-slam (made if missing), where serve looks for it
+    monkeypatch.setenv("XDG_CONFIG_HOME", str(tmp_path / "cfg"))
+    assert main(["calibrate", "--images", str(folder), "--board", "11x8", "--square-mm", "22"]) == 0
+    default = tmp_path / "cfg" / "picar-slam" / "camera.json"
+    assert f"camera file written: {default}" in capsys.readouterr().out
+    assert CameraModel.load(default).fx == cam.fx
     # a camera file that cannot be written: a message and exit code 1, not a traceback
     nowhere = tmp_path / "no-such-folder" / "camera.json"
     rc = main(["calibrate", "--images", str(folder), "--board", "11x8", "--out", str(nowhere)])
