@@ -38,9 +38,14 @@ from pydantic_core import CoreSchema, core_schema
 
 class ConfigError(ValueError):
     """A config file or value is wrong. ``key`` is the dotted key (None: the file as a whole),
-    ``problem`` what is wrong and what to do, ``source`` the file (or the class) it was in."""
+    ``problem`` what is wrong and what to do, ``source`` the file (or the class) it was in.
+    ``ConfigError("loop.x: must be > 0")``, one argument, is a whole message (no key)."""
 
-    def __init__(self, key: str | None, problem: str, source: str | None = None) -> None:
+    def __init__(
+        self, key: str | None, problem: str | None = None, source: str | None = None
+    ) -> None:
+        if problem is None:
+            key, problem = None, key or ""
         super().__init__(": ".join(p for p in (source, key, problem) if p))
         self.key = key
         self.problem = problem

@@ -52,8 +52,6 @@ from common.config import (
 from common.tomlfile import read_toml
 from server.retention import KEEP_MB, KEEP_RUNS
 
-__all__ = ["ConfigError", "ServiceConfig", "load_config", "with_overrides"]
-
 MAX_BODY_BYTES = 64 * 1024  # of a request's body (a JSON action); the map upload has its own
 MIN_TOKEN_CHARS = 16
 Port = Annotated[Int, Interval(ge=1, le=65535)]

@@ -24,7 +24,17 @@ from common.paths import (
 )
 from server.config import RecordSection, ServiceConfig, ServiceSection, load_config, with_overrides
 
-__all__ = ["CAMERA_FILES", "CAR_FILE", "Discovered", "config_base", "config_dir", "discover"]
+__all__ = [  # the directories and names are common.paths', re-exported for the server's modules
+    "CAMERA_FILES",
+    "CAR_FILE",
+    "Discovered",
+    "config_base",
+    "config_dir",
+    "config_path",
+    "discover",
+    "found_camera_file",
+    "found_car_file",
+]
 
 
 def config_path() -> Path:

@@ -132,6 +132,8 @@ def test_building_a_section_in_code_is_checked_the_same_way() -> None:
     with pytest.raises(ConfigError, match=r"^Section: count: 11: more than 10"):
         Section(count=11, enabled=False)
     assert isinstance(ConfigError(None, "x"), ValueError)
+    whole = ConfigError("loop.x: must be > 0")  # one argument: a whole message, no key
+    assert (str(whole), whole.key, whole.problem) == ("loop.x: must be > 0", None, str(whole))
 
 
 def test_one_config_error_class_on_every_floor() -> None:
