@@ -43,6 +43,19 @@ map files and the pending low-rank update would have to change with it. FEJ's kn
 is a poor first estimate (a landmark first seen from a badly predicted pose keeps Jacobians
 from that point); the consistency tests above include that case.
 
+Odometry calibration (``EkfSlam(..., calibration=prior)``, `slam.calibration`). The state can
+carry constant parameters of the odometry after the pose - the speed scale and the yaw-rate
+scale, for the car's bicycle model also the steering offset - with a Gaussian prior; the motion
+model is stepped with their estimate and its Jacobian with respect to them (``F_c``, so the
+robot block of F is ``[[F_x, F_c], [0, I]]``), and the readings, which do not depend on them,
+correct them through their correlation with the pose. Cost unchanged: O(N) per prediction,
+O(N^2) per reading. ``mean``, ``cov``, ``landmark_slot`` and snapshots keep the layout pose then
+landmarks (the calibration rows left out: the marginal); ``calibration`` is the parameters'
+estimate and ``full_mean``/``full_cov`` the whole internal state (pose, calibration,
+landmarks). The calibration states are invariant under the map frame's translation and
+rotation, so the unobservable directions and the consistent linearizations above are unchanged.
+Without calibration the filter is the textbook one of before, number for number.
+
 Public API, driven step by step::
 
     from slam.ekf import EkfSlam
@@ -80,8 +93,9 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.linalg import solve_triangular
 
+from slam.calibration import OdometryCalibration, OdometryParameter
 from slam.geometry import wrap_angle
-from slam.motion import MotionModel
+from slam.motion import CalibratedModel, MotionModel
 from slam.observe import inverse_observe, observe, observe_many
 from slam.snapshot import MapSnapshot
 
@@ -209,7 +223,9 @@ class EkfSlam:
     """EKF-SLAM over pose (x, y, theta) and 2D point landmarks identified by integer IDs.
 
     ``gate_chi2`` is the bound on a reading's squared Mahalanobis distance (None: no gating);
-    ``initial_capacity`` the number of landmarks the buffers hold before they first grow.
+    ``initial_capacity`` the number of landmarks the buffers hold before they first grow;
+    ``calibration`` the prior of odometry calibration states estimated with the pose (see
+    "Odometry calibration" in the module docstring; None: none, the textbook filter).
     """
 
     def __init__(
@@ -219,6 +235,7 @@ class EkfSlam:
         gate_chi2: float | None = DEFAULT_GATE_CHI2,
         initial_capacity: int = 16,
         linearization: Linearization = DEFAULT_LINEARIZATION,
+        calibration: OdometryCalibration | None = None,
     ) -> None:
         p = _finite_vector(pose, 3, "initial pose")
         C = _covariance(pose_cov, 3, "initial pose covariance")
@@ -228,17 +245,24 @@ class EkfSlam:
             raise ValueError("initial_capacity must be >= 0")
         self.gate_chi2 = None if gate_chi2 is None else float(gate_chi2)
         self.linearization = Linearization(linearization)
-        size = 3 + 2 * max(int(initial_capacity), 1)
+        self._cal: tuple[OdometryParameter, ...] = (
+            () if calibration is None else (calibration.parameters)
+        )
+        rb = self._rb = 3 + len(self._cal)  # the robot block: pose, then calibration states
+        size = rb + 2 * max(int(initial_capacity), 1)
         self._x = np.zeros(size)
         self._xl = np.zeros(size)  # first estimates: pose prediction of this step, landmarks
         self._P = np.zeros((size, size))
         self._Wp = np.zeros((size, PENDING_COLUMNS))  # pending low-rank terms of P
         self._r = 0
-        self._n = 3
+        self._n = rb
         self._x[:3] = p
         self._x[2] = wrap_angle(p[2])
         self._xl[:3] = self._x[:3]
         self._P[:3, :3] = C
+        if calibration is not None:
+            self._x[3:rb] = calibration.mean
+            self._P[3:rb, 3:rb] = calibration.cov
         self._ids: list[int] = []
         self._slots: dict[int, int] = {}
         self._stats = EkfStats()
@@ -255,13 +279,15 @@ class EkfSlam:
         gate_chi2: float | None = DEFAULT_GATE_CHI2,
         covariance: ArrayLike | None = None,
         linearization: Linearization = DEFAULT_LINEARIZATION,
+        calibration: OdometryCalibration | None = None,
     ) -> EkfSlam:
         """A filter that starts with a known map (e.g. a saved one).
 
         Without ``covariance`` the landmarks are independent of each other and of the pose
-        (block-diagonal P); with it (full (n, n), state order pose then landmarks) P is restored
-        exactly, except that its pose block is replaced by ``pose_cov`` and pose cross terms
-        are dropped when ``pose``/``pose_cov`` are a new start.
+        (block-diagonal P); with it (full (n, n), state order pose then landmarks, as
+        :attr:`cov`) P is restored exactly, except that its pose block is replaced by
+        ``pose_cov`` and pose cross terms are dropped when ``pose``/``pose_cov`` are a new
+        start. ``calibration``: the prior of the calibration states, independent of the map.
         """
         ids = [int(i) for i in landmark_ids]
         means = np.asarray(landmark_means, dtype=float).reshape(-1, 2)
@@ -278,21 +304,23 @@ class EkfSlam:
             gate_chi2=gate_chi2,
             initial_capacity=max(len(ids), 16),
             linearization=linearization,
+            calibration=calibration,
         )
-        n = 3 + 2 * len(ids)
+        rb = ekf._rb
+        n = rb + 2 * len(ids)
         ekf._reserve(n)
-        ekf._x[3:n] = means.reshape(-1)
-        ekf._xl[3:n] = means.reshape(-1)  # a loaded map's means are its first estimates
+        ekf._x[rb:n] = means.reshape(-1)
+        ekf._xl[rb:n] = means.reshape(-1)  # a loaded map's means are its first estimates
         if covariance is not None:
-            full = _covariance(covariance, n, "map covariance")
-            ekf._P[3:n, 3:n] = full[3:, 3:]
+            full = _covariance(covariance, 3 + 2 * len(ids), "map covariance")
+            ekf._P[rb:n, rb:n] = full[3:, 3:]
         else:
             for i in range(len(ids)):
-                s = 3 + 2 * i
+                s = rb + 2 * i
                 ekf._P[s : s + 2, s : s + 2] = _covariance(covs[i], 2, f"landmark {ids[i]} cov")
         ekf._n = n
         ekf._ids = ids
-        ekf._slots = {lid: 3 + 2 * i for i, lid in enumerate(ids)}
+        ekf._slots = {lid: rb + 2 * i for i, lid in enumerate(ids)}
         return ekf
 
     def copy(self) -> EkfSlam:
@@ -301,6 +329,8 @@ class EkfSlam:
         other = object.__new__(EkfSlam)
         other.gate_chi2 = self.gate_chi2
         other.linearization = self.linearization
+        other._cal = self._cal
+        other._rb = self._rb
         other._x = self._x.copy()
         other._xl = self._xl.copy()
         other._P = self._P.copy()
@@ -315,13 +345,27 @@ class EkfSlam:
     # ------------------------------------------------------------------ reading the estimate
     @property
     def dim(self) -> int:
-        """Size of the state vector (3 + 2 N)."""
-        return self._n
+        """Size of :attr:`mean`, pose and landmarks (3 + 2 N)."""
+        return 3 + 2 * len(self._ids)
 
     @property
     def capacity(self) -> int:
         """Number of landmarks the buffers hold before the next growth."""
-        return (self._x.shape[0] - 3) // 2
+        return (self._x.shape[0] - self._rb) // 2
+
+    @property
+    def calibration_parameters(self) -> tuple[OdometryParameter, ...]:
+        """The calibration states the filter estimates (empty: none)."""
+        return self._cal
+
+    @property
+    def calibration(self) -> OdometryCalibration | None:
+        """The estimate of the calibration states (mean, marginal covariance), or None."""
+        if not self._cal:
+            return None
+        self._flush()
+        rb = self._rb
+        return OdometryCalibration(self._cal, self._x[3:rb], self._P[3:rb, 3:rb])
 
     @property
     def n_landmarks(self) -> int:
@@ -341,12 +385,30 @@ class EkfSlam:
 
     @property
     def mean(self) -> FloatArray:
-        """The whole state vector (n,), a copy."""
-        return self._x[: self._n].copy()
+        """Pose and landmarks ``(x, y, theta, l1x, l1y, ...)`` (3 + 2N,), a copy; without the
+        calibration states (see :attr:`full_mean`)."""
+        if not self._cal:
+            return self._x[: self._n].copy()
+        return np.concatenate((self._x[:3], self._x[self._rb : self._n]))
 
     @property
     def cov(self) -> FloatArray:
-        """The whole covariance (n, n), a copy."""
+        """The covariance of :attr:`mean` (3 + 2N, 3 + 2N), a copy (the marginal of pose and
+        map when the filter calibrates: the calibration rows are left out)."""
+        self._flush()
+        if not self._cal:
+            return self._P[: self._n, : self._n].copy()
+        idx = np.r_[0:3, self._rb : self._n]
+        return self._P[np.ix_(idx, idx)]
+
+    @property
+    def full_mean(self) -> FloatArray:
+        """The whole state: pose, calibration states, landmarks (n,), a copy."""
+        return self._x[: self._n].copy()
+
+    @property
+    def full_cov(self) -> FloatArray:
+        """The covariance of :attr:`full_mean` (n, n), a copy."""
         self._flush()
         return self._P[: self._n, : self._n].copy()
 
@@ -366,6 +428,10 @@ class EkfSlam:
 
     def landmark_slot(self, landmark_id: int) -> int:
         """Index of the landmark's x in ``mean`` (its y follows); UnknownLandmarkError if absent."""
+        return self._slot(landmark_id) - len(self._cal)
+
+    def _slot(self, landmark_id: int) -> int:
+        """Index of the landmark's x in the internal state (after the calibration states)."""
         try:
             return self._slots[int(landmark_id)]
         except KeyError:
@@ -373,18 +439,18 @@ class EkfSlam:
 
     def landmark(self, landmark_id: int) -> tuple[FloatArray, FloatArray]:
         """``(xy (2,), cov (2, 2))`` of one landmark (copies)."""
-        s = self.landmark_slot(landmark_id)
+        s = self._slot(landmark_id)
         self._flush()
         return self._x[s : s + 2].copy(), self._P[s : s + 2, s : s + 2].copy()
 
     def landmark_means(self) -> FloatArray:
         """All landmark positions (N, 2) in the order added."""
-        return self._x[3 : self._n].reshape(-1, 2).copy()
+        return self._x[self._rb : self._n].reshape(-1, 2).copy()
 
     def landmark_covs(self) -> FloatArray:
         """All marginal landmark covariances (N, 2, 2) in the order added."""
         self._flush()
-        i = 3 + 2 * np.arange(len(self._ids))
+        i = self._rb + 2 * np.arange(len(self._ids))
         P = self._P
         out = np.empty((len(i), 2, 2))
         out[:, 0, 0] = P[i, i]
@@ -401,8 +467,9 @@ class EkfSlam:
             pose=self._x[:3],
             pose_cov=self._P[:3, :3],
             landmark_ids=tuple(self._ids),
-            landmark_means=self._x[3 : self._n].reshape(-1, 2),
+            landmark_means=self._x[self._rb : self._n].reshape(-1, 2),
             landmark_covs=self.landmark_covs(),
+            odometry=self.calibration,
         )
 
     def is_psd(self, tol: float = 1e-9) -> bool:
@@ -426,8 +493,9 @@ class EkfSlam:
         """Move the robot with ``model`` under control ``u`` (covariance ``U``) over ``dt``.
 
         ``pose_noise`` (optional 3x3) is extra process noise added directly to the pose.
-        O(N): only the robot's rows and columns of P change. ValueError on bad input, with the
-        state unchanged.
+        O(N): only the robot's rows and columns of P change. A calibrating filter steps the
+        model with its calibration estimate (``model.step_calibrated``), so the model must have
+        the filter's calibration parameters. ValueError on bad input, with the state unchanged.
         """
         try:
             k = int(model.control_dim)
@@ -440,7 +508,7 @@ class EkfSlam:
             if not (math.isfinite(dtf) and dtf >= 0.0):
                 raise ValueError(f"dt must be a finite number >= 0, got {dt!r}")
             Q = None if pose_noise is None else _covariance(pose_noise, 3, "pose_noise")
-            new, F_x, F_u = model.step(self._x[:3], uu, dtf)
+            new, F_x, F_u, F_c = self._step(model, uu, dtf)
             if not (np.isfinite(new).all() and np.isfinite(F_x).all()):
                 raise ValueError("motion model produced a non-finite pose; refused")
         except ValueError:
@@ -454,29 +522,55 @@ class EkfSlam:
             F_x[0, 2] -= self._x[1] - self._xl[1]
             F_x[1, 2] += self._x[0] - self._xl[0]
         self._xl[:3] = new
-        n = self._n
+        n, rb = self._n, self._rb
         P = self._P
+        F = F_x
+        if F_c is not None:  # the robot block (pose, calibration): [[F_x, F_c], [0, I]]
+            F = np.eye(rb)
+            F[:3, :3] = F_x
+            F[:3, 3:] = F_c
         # P = P0 - W W^T with pending W: F P F^T = F P0 F^T - (F W)(F W)^T on the robot rows,
         # so the same F is applied to P0 and to the robot rows of W.
-        Prr = F_x @ P[:3, :3] @ F_x.T + F_u @ UU @ F_u.T
+        Prr = F @ P[:rb, :rb] @ F.T
+        Prr[:3, :3] += F_u @ UU @ F_u.T
         if Q is not None:
-            Prr += Q
-        P[:3, :3] = 0.5 * (Prr + Prr.T)
-        if n > 3:
-            Prm = F_x @ P[:3, 3:n]
-            P[:3, 3:n] = Prm
-            P[3:n, :3] = Prm.T
+            Prr[:3, :3] += Q
+        P[:rb, :rb] = 0.5 * (Prr + Prr.T)
+        if n > rb:
+            Prm = F @ P[:rb, rb:n]
+            P[:rb, rb:n] = Prm
+            P[rb:n, :rb] = Prm.T
         if self._r:
-            self._Wp[:3, : self._r] = F_x @ self._Wp[:3, : self._r]
+            self._Wp[:rb, : self._r] = F @ self._Wp[:rb, : self._r]
         self._x[:3] = new
         self._stats.predictions += 1
+
+    def _step(
+        self, model: MotionModel, u: FloatArray, dt: float
+    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray | None]:
+        """``model``'s step from the current pose: ``(new, F_x, F_u, F_c)``, F_c None when the
+        filter does not calibrate; ValueError if the model lacks the filter's calibration."""
+        if not self._cal:
+            new, F_x, F_u = model.step(self._x[:3], u, dt)
+            return new, F_x, F_u, None
+        if not isinstance(model, CalibratedModel) or tuple(model.calibration) != self._cal:
+            have = (
+                [p.value for p in model.calibration] if isinstance(model, CalibratedModel) else []
+            )
+            raise ValueError(
+                f"the filter calibrates {[p.value for p in self._cal]}, the {model.name} model "
+                f"{have or 'nothing'}: build the filter with that model's calibration prior "
+                "(slam.calibration.prior(model.calibration))"
+            )
+        return model.step_calibrated(self._x[:3], u, dt, self._x[3 : self._rb])
 
     # ------------------------------------------------------------------ landmarks
     def _reserve(self, n_needed: int) -> None:
         size = self._x.shape[0]
         if n_needed <= size:
             return
-        new_size = 3 + 2 * max(2 * ((size - 3) // 2), (n_needed - 3 + 1) // 2)
+        rb = self._rb
+        new_size = rb + 2 * max(2 * ((size - rb) // 2), (n_needed - rb + 1) // 2)
         n = self._n
         x = np.zeros(new_size)
         x[:n] = self._x[:n]
@@ -554,7 +648,7 @@ class EkfSlam:
         Returns the :class:`Correction`; a gated reading changes nothing but is counted.
         UnknownLandmarkError if the ID is not in the map.
         """
-        s = self.landmark_slot(landmark_id)
+        s = self._slot(landmark_id)
         zz, RR, off = self._check_reading(z, R, sensor_offset)
         n = self._n
         x = self._x
@@ -607,7 +701,7 @@ class EkfSlam:
             r = 0
         self._Wp[:n, r : r + 2] = W
         self._r = r + 2
-        self._guard_pending((0, 1, 2, s, s + 1))
+        self._guard_pending((*self._robot_rows, s, s + 1))
         self._stats.accepted += 1
         return Correction(True, d2, y, lid)
 
@@ -671,7 +765,7 @@ class EkfSlam:
         k = len(ids)
         if k == 0:
             return []
-        slots = np.array([self.landmark_slot(i) for i in ids])
+        slots = np.array([self._slot(i) for i in ids])
         Z, RR, off = self._check_batch(k, zs, Rs, sensor_offsets)
         self._flush()
         n = self._n
@@ -728,7 +822,7 @@ class EkfSlam:
         x[:n] += W @ nu
         x[2] = wrap_angle(x[2])
         P -= W @ W.T  # numpy forms W W^T with syrk: bit-symmetric, so P stays symmetric
-        self._guard(tuple(np.concatenate(([0, 1, 2], cols[sel])).tolist()))
+        self._guard((*self._robot_rows, *cols[sel].tolist()))
         self._stats.accepted += n_ok
         return out
 
@@ -819,6 +913,11 @@ class EkfSlam:
         return np.ascontiguousarray(H[:, :, :3]), np.ascontiguousarray(H[:, :, 3:])
 
     # ------------------------------------------------------------------ pending updates, guard
+    @property
+    def _robot_rows(self) -> tuple[int, ...]:
+        """Indices of the robot block (pose and calibration states), touched by every update."""
+        return tuple(range(self._rb))
+
     def _flush(self) -> None:
         """Apply the pending rank-2 terms of sequential corrections: ``P -= W W^T``."""
         r = self._r

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from slam.calibration import OdometryCalibration
 from slam.ellipse import Ellipse, covariance_ellipse
 
 FloatArray = NDArray[np.float64]
@@ -28,7 +29,8 @@ class MapSnapshot:
 
     ``pose`` (3,) = (x, y, theta) in ``map``; ``pose_cov`` (3, 3); ``landmark_ids`` in the order
     the landmarks were added; ``landmark_means`` (N, 2) and ``landmark_covs`` (N, 2, 2) in the same
-    order (marginal covariances). Arrays are read-only copies.
+    order (marginal covariances); ``odometry`` the estimate of the filter's odometry
+    calibration states (None when it has none). Arrays are read-only copies.
     """
 
     stamp: float
@@ -37,6 +39,7 @@ class MapSnapshot:
     landmark_ids: tuple[int, ...]
     landmark_means: FloatArray
     landmark_covs: FloatArray
+    odometry: OdometryCalibration | None = None
 
     def __post_init__(self) -> None:
         n = len(self.landmark_ids)
