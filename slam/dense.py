@@ -3,7 +3,10 @@
 It builds the full-size Jacobians (F: n x n, H: 2 x n), multiplies full matrices and copies P
 when a landmark is added, exactly as a first implementation from the equations would. It uses
 the same motion and observation models as :class:`slam.ekf.EkfSlam`, so both give the same
-numbers (up to rounding) on the same inputs; it is O(N^3) per correction and step.
+numbers (up to rounding) on the same inputs; it is O(N^3) per correction and step. With a
+``calibration`` prior the state is (pose, calibration states, landmarks), as the whole internal
+state of an EkfSlam with the same prior (``full_mean``, ``full_cov``), and the prediction's F
+has the model's calibration Jacobian.
 """
 
 from __future__ import annotations
@@ -13,8 +16,9 @@ from collections.abc import Sequence
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from slam.calibration import OdometryCalibration
 from slam.geometry import wrap_angle
-from slam.motion import MotionModel
+from slam.motion import CalibratedModel, MotionModel
 from slam.observe import inverse_observe, observe
 
 FloatArray = NDArray[np.float64]
@@ -23,16 +27,31 @@ FloatArray = NDArray[np.float64]
 class DenseEkfSlam:
     """Dense reference filter: ``x`` (n,), ``P`` (n, n), ``slots`` {id: index of x}."""
 
-    def __init__(self, pose: ArrayLike, pose_cov: ArrayLike) -> None:
+    def __init__(
+        self, pose: ArrayLike, pose_cov: ArrayLike, calibration: OdometryCalibration | None = None
+    ) -> None:
         self.x = np.array(pose, dtype=float)
         self.P = np.array(pose_cov, dtype=float)
+        self.k = 0  # number of calibration states, after the pose
+        if calibration is not None:
+            self.k = len(calibration.parameters)
+            self.x = np.concatenate([self.x, calibration.mean])
+            P = np.zeros((3 + self.k, 3 + self.k))
+            P[:3, :3] = self.P
+            P[3:, 3:] = calibration.cov
+            self.P = P
         self.slots: dict[int, int] = {}
 
     def predict(self, model: MotionModel, u: ArrayLike, U: ArrayLike, dt: float) -> None:
         """x = f(x, u), P = F P F^T + G U G^T with full-size F and G."""
         n = self.x.size
-        new, F_x, F_u = model.step(self.x[:3], u, dt)
         F = np.eye(n)
+        if self.k:
+            assert isinstance(model, CalibratedModel)
+            new, F_x, F_u, F_c = model.step_calibrated(self.x[:3], u, dt, self.x[3 : 3 + self.k])
+            F[:3, 3 : 3 + self.k] = F_c
+        else:
+            new, F_x, F_u = model.step(self.x[:3], u, dt)
         F[:3, :3] = F_x
         G = np.zeros((n, F_u.shape[1]))
         G[:3] = F_u
