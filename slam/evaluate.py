@@ -41,6 +41,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from slam.align import aligned_rmse
+from slam.calibration import SCALES, prior
 from slam.ekf import DEFAULT_LINEARIZATION, EkfSlam, Linearization
 from slam.geometry import to_world, wrap_angle, yaw_to_xyzw
 from slam.motion import IncrementModel, UnicycleModel
@@ -131,6 +132,12 @@ class MrclamSetting:
     ``merge_predictions``: one prediction per reading time from pre-integrated odometry (see
     `Preintegration`); False predicts once per odometry sample with `UnicycleModel`
     (the same figures to 3 digits, about 5 times slower).
+    ``calibrate_odometry = True``: the filter also estimates a speed scale and a yaw-rate scale
+    of the conditioned odometry (`slam.calibration`, their priors are the library's: 1 +- 0.05
+    each). The values above are Dataset 6's means over all robots; each robot's wheels differ
+    from that mean, and only the filter, from that robot's own readings, can know by how much.
+    A scale that is right needs no correction and costs nothing; one that is wrong by a few
+    percent bends the whole map (a 3 % yaw-rate error is 0.19 rad per full turn).
     """
 
     # --- motion: the odometry is the commanded velocity
@@ -158,6 +165,7 @@ class MrclamSetting:
     initial_heading_std_rad: float = 0.01
     merge_predictions: bool = True
     linearization: Linearization = DEFAULT_LINEARIZATION
+    calibrate_odometry: bool = True
 
     @classmethod
     def plain(cls) -> MrclamSetting:
@@ -178,6 +186,7 @@ class MrclamSetting:
             bearing_noise_rad=0.02,
             correction_inflation=1.0,
             linearization=Linearization.STANDARD,
+            calibrate_odometry=False,
         )
 
     def replace(self, **changes: object) -> MrclamSetting:
@@ -303,7 +312,9 @@ class Preintegration:
     ``sw = yaw_noise_per_yaw_rate |omega| + yaw_noise_per_speed |v| + yaw_noise_floor``.
 
     `increment(i, j)` gives the SE(2) motion from grid time i to grid time j in the frame of the
-    pose at i, and its covariance; `poses_from(i, j, pose)` the poses on the grid from i to j
+    pose at i, and its covariance; `yaw_scale_jacobian(i, j)` the derivative of its (dx, dy) with
+    respect to a scale on every yaw rate in between (for the filter's yaw-rate scale state:
+    `slam.motion.IncrementModel`); `poses_from(i, j, pose)` the poses on the grid from i to j
     starting at ``pose``.
     """
 
@@ -344,6 +355,8 @@ class Preintegration:
         N = _shear(-X[1:]) @ RG
         Q = N @ self.U @ N.transpose(0, 2, 1)
         self.C = np.concatenate([np.zeros((1, 3, 3)), np.cumsum(Q, axis=0)])
+        # the same propagation for a yaw-rate scale k_w: d(omega_k) / d(k_w) = omega_k
+        self.D = np.concatenate([np.zeros((1, 3)), np.cumsum(N[:, :, 1] * w[:, None], axis=0)])
 
     def index(self, t: float) -> int:
         """Grid index of time ``t`` (which must be a grid time)."""
@@ -363,6 +376,13 @@ class Preintegration:
         T = np.array([[ca, sa, 0.0], [-sa, ca, 0.0], [0.0, 0.0, 1.0]])
         U = T @ cov_world @ T.T
         return u, 0.5 * (U + U.T)
+
+    def yaw_scale_jacobian(self, i: int, j: int) -> FloatArray:
+        """d(dx, dy) / d(k_w) of `increment` (i, j) at ``k_w = 1`` (2,), in frame i."""
+        ta = self.theta[i]
+        ca, sa = math.cos(ta), math.sin(ta)
+        d = _shear(self.X[j][None, :])[0] @ (self.D[j] - self.D[i])
+        return np.array([ca * d[0] + sa * d[1], -sa * d[0] + ca * d[1]])
 
     def poses_from(self, i: int, j: int, pose: ArrayLike) -> FloatArray:
         """Poses (j - i + 1, 3) at grid times i..j, moving from ``pose`` at grid time i."""
@@ -435,6 +455,8 @@ class RobotResult:
     landmarks: dict[int, FloatArray] = field(repr=False)
     nees: FloatArray = field(repr=False)
     refined: RobotResult | None = field(default=None, repr=False)
+    #: the filter's odometry calibration at the end, ``{name: {"value", "sigma"}}`` (or None)
+    odometry: dict[str, dict[str, float]] | None = None
 
     def as_dict(self) -> dict[str, float | int]:
         """The figures as a plain dict: ``robot`` and `RESULT_KEYS`."""
@@ -445,7 +467,13 @@ class RobotResult:
 
 
 def _new_filter(pose: FloatArray, cov: FloatArray, setting: MrclamSetting) -> EkfSlam:
-    return EkfSlam(pose, cov, gate_chi2=setting.gate_chi2, linearization=setting.linearization)
+    return EkfSlam(
+        pose,
+        cov,
+        gate_chi2=setting.gate_chi2,
+        linearization=setting.linearization,
+        calibration=prior(SCALES) if setting.calibrate_odometry else None,
+    )
 
 
 def _use_reading(
@@ -513,6 +541,7 @@ def run_robot(
     post_cov: list[FloatArray] = []
     used = gated = 0
     estimated: dict[int, FloatArray] = {}
+    odometry: dict[str, dict[str, float]] | None = None
 
     if not slam:
         poses = pre.poses_from(i_start, i_end, start_pose)
@@ -521,7 +550,6 @@ def run_robot(
     else:
         ekf = _new_filter(start_pose, start_cov, setting)
         unicycle = None if setting.merge_predictions else UnicycleModel()
-        increment_model = IncrementModel()
         R_of = _reading_covariance(setting)
         inflation = setting.correction_inflation**2
         i_prev = i_start
@@ -534,7 +562,8 @@ def run_robot(
             traj.append(pre.poses_from(i_prev, i_next, ekf.pose)[:-1])
             if unicycle is None:
                 u, U = pre.increment(i_prev, i_next)
-                ekf.predict(increment_model, u, U, float(pre.times[i_next] - pre.times[i_prev]))
+                model = IncrementModel(pre.yaw_scale_jacobian(i_prev, i_next))
+                ekf.predict(model, u, U, float(pre.times[i_next] - pre.times[i_prev]))
                 return
             for j in range(i_prev, i_next):
                 if pre.dt[j] > 0:
@@ -562,6 +591,8 @@ def run_robot(
         traj.append(ekf.pose[None, :])
         for lm_id in ekf.landmark_ids:
             estimated[int(lm_id)] = ekf.landmark(lm_id)[0]
+        calibration = ekf.calibration
+        odometry = None if calibration is None else calibration.as_dict()
 
     times = np.concatenate(traj_t)
     poses = np.concatenate(traj)
@@ -612,6 +643,7 @@ def run_robot(
         landmarks=estimated,
         nees=nees,
         refined=refined,
+        odometry=odometry,
     )
 
 

@@ -7,7 +7,9 @@ with ``--json`` exactly one JSON object ``{"robots": [{"robot": 1, "landmark_rms
 (a figure that does not exist, e.g. the map error of dead reckoning, is ``null``). With
 ``--refine`` every robot object and the mean also hold ``"refined": {the same keys}``: the
 batch smoother's figures over the same run (`slam.evaluate_refine`; ``seconds`` is the
-smoother's own time).
+smoother's own time). A filter that calibrates its odometry (the default setting) adds to each
+robot ``"odometry": {"speed_scale": {"value": .., "sigma": ..}, "yaw_rate_scale": {...}}``,
+its final estimate of the scales.
 """
 
 from __future__ import annotations
@@ -133,6 +135,8 @@ def results_json(results: list[RobotResult]) -> dict[str, object]:
     robots: list[dict[str, object]] = []
     for r in results:
         row: dict[str, object] = {k: _finite_or_none(v) for k, v in r.as_dict().items()}
+        if r.odometry is not None:
+            row["odometry"] = r.odometry
         if r.refined is not None:
             row["refined"] = {k: _finite_or_none(v) for k, v in r.refined.as_dict().items()}
         robots.append(row)
@@ -170,6 +174,12 @@ def write_table(stream: TextIO, results: list[RobotResult], args: argparse.Names
     for r in results:
         stream.write(row(str(r.robot), r.as_dict()))
     stream.write(row("mean", mean_result(results)))
+    for r in results:
+        if r.odometry is not None:
+            scales = ", ".join(
+                f"{k} {v['value']:.3f} +- {v['sigma']:.3f}" for k, v in r.odometry.items()
+            )
+            stream.write(f"robot {r.robot} odometry calibration: {scales}\n")
     refined = [r.refined for r in results if r.refined is not None]
     if refined:
         stream.write("refined (batch least-squares smoother over the same run):\n")

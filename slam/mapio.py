@@ -6,7 +6,13 @@ A file looks like::
      "pose": [x, y, theta], "pose_cov": [[...3x3...]],
      "landmarks": [{"id": 7, "family": "qr", "tag_id": 7, "x": 1.2, "y": -0.4,
                     "cov": [[sxx, sxy], [sxy, syy]]}, ...],
-     "covariance": null or the full (3 + 2N) x (3 + 2N) matrix, "metadata": {...}}
+     "covariance": null or the full (3 + 2N) x (3 + 2N) matrix, "metadata": {...},
+     "odometry": {"parameters": ["speed_scale", ...], "mean": [...], "cov": [[...]]}}
+
+``odometry`` (optional) is the filter's estimate of its odometry calibration
+(`slam.calibration`), written when the filter calibrates; a map without it (written before, or by
+a filter that does not calibrate) loads unchanged. ``covariance`` is that of pose and landmarks
+only (the calibration's correlations with them are not kept: a loaded map starts a new pose).
 
 A landmark's ``id`` is the filter's key; ``family`` and ``tag_id`` say which printed tag it is
 (``slam.landmark_ids``: an AprilTag 36h11 with ID 7 has the key 10007). They are written for
@@ -32,6 +38,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from slam.calibration import CalibrationError, OdometryCalibration, prior_for
 from slam.ekf import DEFAULT_GATE_CHI2, EkfSlam
 from slam.landmark_ids import LandmarkIdError, landmark_key, split_key
 from slam.snapshot import MapSnapshot
@@ -63,6 +70,7 @@ class SavedMap:
     landmark_covs: FloatArray
     covariance: FloatArray | None = None
     metadata: dict[str, Any] = field(default_factory=dict)
+    odometry: OdometryCalibration | None = None
 
     def snapshot(self) -> MapSnapshot:
         """The map as a :class:`MapSnapshot`."""
@@ -73,6 +81,7 @@ class SavedMap:
             self.landmark_ids,
             self.landmark_means,
             self.landmark_covs,
+            odometry=self.odometry,
         )
 
 
@@ -96,7 +105,7 @@ def map_document(
         snap, full = source, None
     else:
         raise TypeError(f"save_map needs an EkfSlam or a MapSnapshot, got {type(source).__name__}")
-    return {
+    doc: dict[str, Any] = {
         "format": MAP_FORMAT,
         "version": MAP_VERSION,
         "frame": "map",
@@ -116,6 +125,9 @@ def map_document(
         "covariance": None if full is None else full.tolist(),
         "metadata": dict(metadata or {}),
     }
+    if snap.odometry is not None:
+        doc["odometry"] = snap.odometry.document()
+    return doc
 
 
 def _family_fields(key: int) -> dict[str, Any]:
@@ -282,6 +294,7 @@ def map_from_document(doc: Any, where: str = "map") -> SavedMap:
     metadata = doc.get("metadata") or {}
     if not isinstance(metadata, dict):
         raise MapFileError(f"{where}: 'metadata' must be an object")
+    odometry = _odometry(doc.get("odometry"), where)
     return SavedMap(
         stamp=float(stamp),
         pose=pose,
@@ -291,7 +304,22 @@ def map_from_document(doc: Any, where: str = "map") -> SavedMap:
         landmark_covs=covs,
         covariance=full,
         metadata=metadata,
+        odometry=odometry,
     )
+
+
+def _odometry(value: Any, where: str) -> OdometryCalibration | None:
+    """The optional ``odometry`` calibration of a map document."""
+    if value is None:
+        return None
+    if not isinstance(value, dict):
+        raise MapFileError(f"{where}: 'odometry' must be an object with parameters, mean, cov")
+    try:
+        cal = OdometryCalibration.from_document(value)
+    except CalibrationError as exc:
+        raise MapFileError(f"{where}: 'odometry': {exc}") from None
+    _within(np.diag(cal.cov), MAX_VARIANCE, "odometry", "variances", where)
+    return cal
 
 
 def ekf_from_map(
@@ -299,11 +327,15 @@ def ekf_from_map(
     pose: ArrayLike | None = None,
     pose_cov: ArrayLike | None = None,
     gate_chi2: float | None = DEFAULT_GATE_CHI2,
+    calibration: OdometryCalibration | None = None,
 ) -> EkfSlam:
     """A new filter whose map is ``saved`` and whose pose is ``pose`` (default: the saved one).
 
     The landmark covariances (and, when the file has the full covariance, the correlations
     between landmarks) are kept; the new pose starts uncorrelated with the map.
+    ``calibration``: the prior of the new filter's odometry calibration (None: it calibrates
+    nothing); when the map holds an estimate of the same parameters, that estimate is the prior
+    instead, so the car's calibration carries over with its map.
     """
     p = saved.pose if pose is None else pose
     C = saved.pose_cov if pose_cov is None else pose_cov
@@ -316,4 +348,7 @@ def ekf_from_map(
         saved.landmark_covs,
         gate_chi2=gate_chi2,
         covariance=full,
+        calibration=None
+        if calibration is None
+        else prior_for(calibration.parameters, saved.odometry),
     )

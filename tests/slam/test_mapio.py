@@ -4,9 +4,18 @@ import math
 import numpy as np
 import pytest
 
+from slam.calibration import BICYCLE, SCALES, prior
 from slam.ekf import EkfSlam
-from slam.mapio import MAP_FORMAT, MapFileError, ekf_from_map, load_map, save_map
-from slam.motion import UnicycleModel
+from slam.mapio import (
+    MAP_FORMAT,
+    MapFileError,
+    ekf_from_map,
+    load_map,
+    map_document,
+    map_from_document,
+    save_map,
+)
+from slam.motion import BicycleModel, UnicycleModel
 
 R = np.diag([0.01, 0.001])
 
@@ -167,3 +176,51 @@ def test_an_old_map_without_families_loads_and_a_contradiction_is_refused(tmp_pa
     path.write_text(json.dumps(doc))
     with pytest.raises(MapFileError, match="unknown tag family 'aruco9x9'"):
         load_map(path)
+
+
+def _calibrating_ekf() -> EkfSlam:
+    ekf = EkfSlam((0.5, -0.2, 0.4), np.diag([0.01, 0.01, 0.003]), calibration=prior(BICYCLE))
+    for i, z in enumerate([(1.0, 0.2), (2.0, -0.5), (1.5, 1.1)]):
+        ekf.add_landmark(10 + i, z, R, (0.1, 0.0))
+    ekf.predict(BicycleModel(0.14), (0.3, 0.2), np.diag([1e-4, 1e-4]), 0.5)
+    ekf.correct(11, (1.8, -0.6), R, (0.1, 0.0))
+    return ekf
+
+
+def test_the_odometry_calibration_is_saved_and_carries_over(tmp_path) -> None:
+    ekf = _calibrating_ekf()
+    cal = ekf.calibration
+    assert cal is not None
+    save_map(tmp_path / "m.json", ekf, full_covariance=True)
+    saved = load_map(tmp_path / "m.json")
+    assert saved.odometry is not None and saved.odometry.parameters == BICYCLE
+    np.testing.assert_array_equal(saved.odometry.mean, cal.mean)
+    np.testing.assert_array_equal(saved.odometry.cov, cal.cov)
+    np.testing.assert_array_equal(saved.covariance, ekf.cov)  # pose and landmarks only
+    # a calibrating filter on the map starts from the saved calibration ...
+    new = ekf_from_map(saved, calibration=prior(BICYCLE))
+    np.testing.assert_array_equal(new.calibration.mean, cal.mean)  # type: ignore[union-attr]
+    np.testing.assert_array_equal(new.cov[3:, 3:], ekf.cov[3:, 3:])
+    # ... one of another model from its default prior, one that does not calibrate from none
+    other = ekf_from_map(saved, calibration=prior(SCALES))
+    np.testing.assert_array_equal(other.calibration.mean, [1.0, 1.0])  # type: ignore[union-attr]
+    assert ekf_from_map(saved).calibration is None
+    assert saved.snapshot().odometry == saved.odometry
+
+
+def test_a_map_without_odometry_loads_and_a_bad_one_is_refused(tmp_path) -> None:
+    doc = json.loads(json.dumps(map_document(_ekf(), full_covariance=True)))
+    assert "odometry" not in doc  # written by a filter that does not calibrate
+    old = map_from_document(doc)
+    assert old.odometry is None
+    new = ekf_from_map(old, calibration=prior(BICYCLE))
+    np.testing.assert_array_equal(new.calibration.mean, prior(BICYCLE).mean)  # type: ignore[union-attr]
+    doc["odometry"] = {"parameters": ["speed_scale"], "mean": [1.0], "cov": [[-1.0]]}
+    with pytest.raises(MapFileError, match="'odometry'.*positive definite"):
+        map_from_document(doc)
+    doc["odometry"] = {"parameters": ["wheel"], "mean": [1.0], "cov": [[1.0]]}
+    with pytest.raises(MapFileError, match="'odometry'.*speed_scale"):
+        map_from_document(doc)
+    doc["odometry"] = [1.0]
+    with pytest.raises(MapFileError, match="'odometry' must be an object"):
+        map_from_document(doc)
