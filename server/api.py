@@ -271,6 +271,7 @@ def state_out(s: LoopState, trail_points: int = 400) -> StateOut:
         truth=truth,
         surveyed={k: (float(v[0]), float(v[1])) for k, v in s.surveyed.items()},
         trail=trail.tolist(),  # plain floats in one call: 400 points, every state
+        odometry=s.odometry,
     )
 
 
@@ -468,7 +469,10 @@ def build_router() -> APIRouter:
             raise HTTPException(422, "send the map file (JSON, as saved by GET /api/map)")
         try:
             ekf = await asyncio.to_thread(
-                filter_from_json, raw, gate_chi2=svc.loop.settings.gate_chi2
+                filter_from_json,
+                raw,
+                svc.loop.settings.gate_chi2,
+                svc.loop.settings.core.filter_start.calibration,
             )
         except MapFileError as exc:
             raise HTTPException(422, str(exc)) from exc

@@ -99,6 +99,7 @@ class SlamSection:
     initial_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
     initial_sigma_xy: float = 0.001
     initial_sigma_theta: float = 0.001
+    calibrate_odometry: bool = True  # estimate speed scale, yaw-rate scale, steering offset
 
 
 @dataclass(frozen=True)

@@ -88,10 +88,13 @@ class CoreSettings:
     initial_sigma_theta: float = 0.001
     gate_chi2: float = 13.8155
     trail_length: int = 4000
+    calibrate_odometry: bool = True  # speed scale, yaw-rate scale, steering offset as states
 
     @property
     def filter_start(self) -> FilterStart:
-        return FilterStart(self.initial_sigma_xy, self.initial_sigma_theta, self.gate_chi2)
+        return FilterStart(
+            self.initial_sigma_xy, self.initial_sigma_theta, self.gate_chi2, self.calibrate_odometry
+        )
 
 
 # -- requests -----------------------------------------------------------------------------------
@@ -489,6 +492,7 @@ class RobotCore:
             surveyed=self.surveyed,
             message=self._message(),
             degraded=self.degraded,
+            odometry=None if snap.odometry is None else snap.odometry.as_dict(),
         )
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+from slam.calibration import OdometryCalibration
 from slam.ekf import EkfSlam
 from slam.mapio import MapFileError, ekf_from_map, map_document, parse_map
 
@@ -16,6 +17,11 @@ def map_json(ekf: EkfSlam) -> str:
     return json.dumps(doc, indent=1, allow_nan=False)
 
 
-def filter_from_json(data: bytes | str, gate_chi2: float) -> EkfSlam:
-    """A filter from the text of a map file; MapFileError says what is wrong with it."""
-    return ekf_from_map(parse_map(data, "the uploaded map"), gate_chi2=gate_chi2)
+def filter_from_json(
+    data: bytes | str, gate_chi2: float, calibration: OdometryCalibration | None = None
+) -> EkfSlam:
+    """A filter from the text of a map file; MapFileError says what is wrong with it.
+    ``calibration``: the prior of its odometry calibration (the map's own estimate wins when it
+    has one of the same parameters; None: the filter does not calibrate)."""
+    saved = parse_map(data, "the uploaded map")
+    return ekf_from_map(saved, gate_chi2=gate_chi2, calibration=calibration)

@@ -170,6 +170,8 @@ class StateOut(BaseModel):
     truth: TruthOut | None = None
     surveyed: dict[int, tuple[float, float]] = Field(default_factory=dict)
     trail: list[tuple[float, float]] = Field(default_factory=list)
+    # the odometry calibration the filter estimates: {name: {"value": .., "sigma": ..}}
+    odometry: dict[str, dict[str, float]] | None = None
 
 
 class StatusOut(BaseModel):

@@ -18,6 +18,7 @@ import numpy as np
 
 from server.mapfile import filter_from_json
 from server.state import LoopState
+from slam.calibration import BICYCLE, OdometryCalibration, prior
 from slam.ekf import Correction, EkfSlam
 from slam.motion import BicycleModel
 
@@ -45,26 +46,37 @@ def matrix2(m: Sequence[Sequence[float]] | np.ndarray) -> Matrix2:
 
 @dataclass(frozen=True)
 class FilterStart:
-    """How a new filter starts: independent position and heading uncertainty, the gate."""
+    """How a new filter starts: independent position and heading uncertainty, the gate, and
+    whether it calibrates the car's odometry (`slam.calibration`: speed scale, yaw-rate scale,
+    steering offset of the bicycle model)."""
 
     sigma_xy: float
     sigma_theta: float
     gate_chi2: float
+    calibrate: bool = False
+
+    @property
+    def calibration(self) -> OdometryCalibration | None:
+        """The prior of the calibration states (None: the filter does not calibrate)."""
+        return prior(BICYCLE) if self.calibrate else None
 
     def new(self, pose: Sequence[float] | np.ndarray) -> EkfSlam:
         """A new filter at ``pose`` (the loop's start and map reset; a replay's start)."""
         s = self
         cov = np.diag([s.sigma_xy**2, s.sigma_xy**2, s.sigma_theta**2])
-        return EkfSlam(np.asarray(pose, dtype=float), cov, gate_chi2=s.gate_chi2)
+        return EkfSlam(
+            np.asarray(pose, dtype=float), cov, gate_chi2=s.gate_chi2, calibration=s.calibration
+        )
 
     @classmethod
     def from_meta(cls, meta: Mapping[str, Any]) -> FilterStart:
-        """From a log's ``/meta`` message."""
+        """From a log's ``/meta`` message (a log from before calibration: none)."""
         try:
             return cls(
                 float(meta["initial_sigma_xy"]),
                 float(meta["initial_sigma_theta"]),
                 float(meta["gate_chi2"]),
+                bool(meta.get("calibrate_odometry", False)),
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise ValueError(f"the log's /meta lacks the filter's start ({exc})") from exc
@@ -189,7 +201,7 @@ def apply_record(
         return ekf, result
     if isinstance(record, Reset):
         return start.new(record.pose), None
-    return filter_from_json(record.map_text, gate_chi2=start.gate_chi2), None
+    return filter_from_json(record.map_text, start.gate_chi2, start.calibration), None
 
 
 @dataclass(frozen=True)

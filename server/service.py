@@ -276,6 +276,7 @@ def _build(config: ServiceConfig, car: Car, world: Any, token: str) -> Service:
             initial_sigma_xy=s.initial_sigma_xy,
             initial_sigma_theta=s.initial_sigma_theta,
             gate_chi2=s.gate_chi2,
+            calibrate_odometry=s.calibrate_odometry,
         ),
     )
     recorder = None
@@ -288,6 +289,7 @@ def _build(config: ServiceConfig, car: Car, world: Any, token: str) -> Service:
             "initial_sigma_xy": s.initial_sigma_xy,
             "initial_sigma_theta": s.initial_sigma_theta,
             "gate_chi2": s.gate_chi2,
+            "calibrate_odometry": s.calibrate_odometry,
             "wheelbase": geometry.wheelbase,
             "simulated": car.simulated,
             "config": {

@@ -68,6 +68,8 @@ class LoopState:
     surveyed: dict[int, NDArray[np.float64]] = field(default_factory=dict)
     message: str | None = None
     degraded: str | None = None  # why the loop runs below its configured work, if it does
+    # the filter's odometry calibration, {name: {"value", "sigma"}} (slam.calibration), or None
+    odometry: dict[str, dict[str, float]] | None = None
 
     @property
     def reference_landmarks(self) -> dict[int, NDArray[np.float64]]:

@@ -195,13 +195,22 @@ function drawChart(points) {
   g.fillText(`top ${max.toFixed(0)} ms · red: the ${period.toFixed(0)} ms period`, 4, 18);
 }
 
+// the odometry calibration the filter estimates (speed and yaw-rate scale, steering offset)
+function odometryLine(o) {
+  if (!o) return "";
+  const part = (key, label) => o[key] ? `${label} ×${fmt(o[key].value, 3)} ± ${fmt(o[key].sigma, 3)}` : null;
+  const off = o.steering_offset ? `steering ${fmt(deg(o.steering_offset.value), 2)}° ± ${fmt(deg(o.steering_offset.sigma), 2)}°` : null;
+  return "\nodometry: " + [part("speed_scale", "speed"), part("yaw_rate_scale", "yaw rate"), off].filter(Boolean).join(" · ");
+}
+
 function renderState(s) {
   const p = s.pose;
   const sx = Math.sqrt(p.cov[0][0]), sy = Math.sqrt(p.cov[1][1]), st = Math.sqrt(p.cov[2][2]);
   $("pose").textContent =
     `x ${fmt(p.x)} ± ${fmt(sx, 3)} m    y ${fmt(p.y)} ± ${fmt(sy, 3)} m\n` +
     `θ ${fmt(deg(p.theta), 1)}° ± ${fmt(deg(st), 1)}°\n` +
-    `command: speed ${fmt(s.command[0])} m/s, steering ${fmt(deg(s.command[1]), 1)}°`;
+    `command: speed ${fmt(s.command[0])} m/s, steering ${fmt(deg(s.command[1]), 1)}°` +
+    odometryLine(s.odometry);
   const body = $("landmarks").querySelector("tbody");
   body.replaceChildren();
   for (const lm of s.landmarks) {
