@@ -246,7 +246,7 @@ class EkfSlam:
         self.gate_chi2 = None if gate_chi2 is None else float(gate_chi2)
         self.linearization = Linearization(linearization)
         self._cal: tuple[OdometryParameter, ...] = (
-            () if calibration is None else (calibration.parameters)
+            () if calibration is None else calibration.parameters
         )
         rb = self._rb = 3 + len(self._cal)  # the robot block: pose, then calibration states
         size = rb + 2 * max(int(initial_capacity), 1)
@@ -399,7 +399,8 @@ class EkfSlam:
         if not self._cal:
             return self._P[: self._n, : self._n].copy()
         idx = np.r_[0:3, self._rb : self._n]
-        return self._P[np.ix_(idx, idx)]
+        out: FloatArray = self._P[np.ix_(idx, idx)]
+        return out
 
     @property
     def full_mean(self) -> FloatArray:

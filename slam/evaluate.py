@@ -132,12 +132,17 @@ class MrclamSetting:
     ``merge_predictions``: one prediction per reading time from pre-integrated odometry (see
     `Preintegration`); False predicts once per odometry sample with `UnicycleModel`
     (the same figures to 3 digits, about 5 times slower).
-    ``calibrate_odometry = True``: the filter also estimates a speed scale and a yaw-rate scale
-    of the conditioned odometry (`slam.calibration`, their priors are the library's: 1 +- 0.05
-    each). The values above are Dataset 6's means over all robots; each robot's wheels differ
-    from that mean, and only the filter, from that robot's own readings, can know by how much.
-    A scale that is right needs no correction and costs nothing; one that is wrong by a few
-    percent bends the whole map (a 3 % yaw-rate error is 0.19 rad per full turn).
+    ``calibrate_odometry = False``: with True the filter also estimates a speed scale and a
+    yaw-rate scale of the conditioned odometry (`slam.calibration`, the library's priors,
+    1 +- 0.05 each; ``eval mrclam --calibrate``). It finds what the ground truth says: per robot
+    the yaw-rate scale that best fits 10 s windows of Vicon heading is 0.92..0.97 and the
+    filter ends at 0.93..0.965 (+- 0.02), speed 0.97..0.99 against 0.96..0.99. But these robots'
+    yaw error is not a constant scale (above: the 0.398 rad/s turns are realised at 0.98..1.0,
+    medium ones at 0.87..0.95), so the one scale that fits the mean under-turns the large turns,
+    which dominate the heading; a fixed 0.94 worsens the maps as the estimated one does (mean
+    raw map error 0.446 / 0.437 m against 0.338 m). The states converge slowly, too (half of a
+    run to reach 0.95), long after the map's rotation is set. Off, then, until the model has a
+    command-dependent yaw-rate realisation; with it the pose NEES of every robot is in 0.65..4.9.
     """
 
     # --- motion: the odometry is the commanded velocity
@@ -165,7 +170,7 @@ class MrclamSetting:
     initial_heading_std_rad: float = 0.01
     merge_predictions: bool = True
     linearization: Linearization = DEFAULT_LINEARIZATION
-    calibrate_odometry: bool = True
+    calibrate_odometry: bool = False
 
     @classmethod
     def plain(cls) -> MrclamSetting:
@@ -186,7 +191,6 @@ class MrclamSetting:
             bearing_noise_rad=0.02,
             correction_inflation=1.0,
             linearization=Linearization.STANDARD,
-            calibrate_odometry=False,
         )
 
     def replace(self, **changes: object) -> MrclamSetting:

@@ -7,9 +7,9 @@ with ``--json`` exactly one JSON object ``{"robots": [{"robot": 1, "landmark_rms
 (a figure that does not exist, e.g. the map error of dead reckoning, is ``null``). With
 ``--refine`` every robot object and the mean also hold ``"refined": {the same keys}``: the
 batch smoother's figures over the same run (`slam.evaluate_refine`; ``seconds`` is the
-smoother's own time). A filter that calibrates its odometry (the default setting) adds to each
-robot ``"odometry": {"speed_scale": {"value": .., "sigma": ..}, "yaw_rate_scale": {...}}``,
-its final estimate of the scales.
+smoother's own time). With ``--calibrate`` the filter also estimates each robot's odometry
+scales, and each robot object holds ``"odometry": {"speed_scale": {"value": .., "sigma": ..},
+"yaw_rate_scale": {...}}``, their final estimate.
 """
 
 from __future__ import annotations
@@ -83,6 +83,12 @@ def add_eval_command(sub: argparse._SubParsersAction) -> None:
         help="also smooth each run offline (batch least squares) and score it under 'refined'",
     )
     m.add_argument(
+        "--calibrate",
+        action="store_true",
+        help="also estimate each robot's speed and yaw-rate scale in the filter and report them"
+        " under 'odometry' (see MrclamSetting.calibrate_odometry)",
+    )
+    m.add_argument(
         "--per-sample",
         action="store_true",
         help="predict once per odometry sample instead of once per reading time (slower)",
@@ -101,6 +107,8 @@ def _eval_mrclam(args: argparse.Namespace) -> int:
     setting = MrclamSetting.plain() if args.plain else MrclamSetting()
     if args.per_sample:
         setting = setting.replace(merge_predictions=False)
+    if args.calibrate:
+        setting = setting.replace(calibrate_odometry=True)
     try:
         dataset = load_dataset(args.dataset_dir, robots)
         results = evaluate_dataset(

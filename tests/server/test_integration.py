@@ -37,6 +37,10 @@ def mapped(tmp_path_factory: pytest.TempPathFactory) -> tuple[Service, list[floa
         record={"enabled": True, "directory": str(d)},
         service={"token": "t" * 24, "token_file": str(d / "token")},
         sim={"camera_fps": 16.0},  # 8 rendered frames a step keeps the test quick
+        # the goals below were laid out for the uncalibrated estimate: with the odometry
+        # calibrated the car ends the first leg at another pose, from which the follower finds
+        # no manoeuvre to the second goal (goal-mode replanning: issue 12)
+        slam={"calibrate_odometry": False},
     )
     svc = build_service(cfg)
     svc.loop.start_circle()

@@ -68,6 +68,25 @@ def test_preintegration_equals_chained_unicycle_steps() -> None:
     assert pre.poses_from(i, j, start)[-1] == pytest.approx(new, abs=1e-12)
 
 
+def test_preintegrated_yaw_scale_jacobian_matches_central_differences() -> None:
+    """d(dx, dy)/d(k_w) of an increment: the pre-integration with every yaw rate scaled."""
+    rng = np.random.default_rng(5)
+    controls = _random_controls(rng, 120)
+    setting = MrclamSetting()
+    pre = Preintegration(controls, [], setting)
+    eps = 1e-6
+
+    def increment(scale: float, i: int, j: int) -> np.ndarray:
+        c = Controls(controls.t, controls.v, controls.omega * scale)
+        return Preintegration(c, [], setting).increment(i, j)[0]
+
+    for i, j in [(0, pre.times.size - 1), (17, 90), (40, 41)]:
+        numeric = (increment(1 + eps, i, j) - increment(1 - eps, i, j)) / (2 * eps)
+        assert pre.yaw_scale_jacobian(i, j) == pytest.approx(numeric[:2], abs=1e-7)
+        # the turn scales with k_w exactly
+        assert numeric[2] == pytest.approx(pre.increment(i, j)[0][2], abs=1e-7)
+
+
 def test_increment_model_jacobians(num_jac) -> None:
     model = IncrementModel()
     pose, u = np.array([1.0, -2.0, 2.5]), np.array([0.3, -0.1, 0.7])
@@ -257,6 +276,30 @@ def test_eval_command_json_and_tum(
     assert np.allclose(np.linalg.norm(est[:, 4:], axis=1), 1.0)
     ate = math.sqrt(np.mean(np.sum((est[:, 1:3] - gt[:, 1:3]) ** 2, axis=1)))
     assert ate == pytest.approx(row["ate_m"], rel=1e-4)
+
+
+def test_eval_command_calibrate_reports_each_robots_odometry(
+    dataset6: MrclamDataset, capsys: pytest.CaptureFixture[str]
+) -> None:
+    mrclam = dataset6
+    parser = argparse.ArgumentParser(prog="picar-slam")
+    add_eval_command(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["eval", "mrclam", str(mrclam.root), "--robots", "3", "--json"])
+    assert args.func(args) == 0
+    (plain,) = json.loads(capsys.readouterr().out)["robots"]
+    assert "odometry" not in plain  # the default setting does not calibrate
+    args = parser.parse_args(
+        ["eval", "mrclam", str(mrclam.root), "--robots", "3", "--json", "--calibrate"]
+    )
+    assert args.func(args) == 0
+    (row,) = json.loads(capsys.readouterr().out)["robots"]
+    odo = row["odometry"]
+    assert set(odo) == {"speed_scale", "yaw_rate_scale"}
+    for v in odo.values():
+        assert set(v) == {"value", "sigma"} and 0.0 < v["sigma"] < 0.05  # below the prior's
+    # robot 3 over-reports its turns: Vicon says 0.92..0.95 (MrclamSetting.calibrate_odometry)
+    yaw = odo["yaw_rate_scale"]
+    assert abs(yaw["value"] - 0.935) < 3 * yaw["sigma"] + 0.015
 
 
 def test_refine_on_robot4_lowers_ate_with_honest_covariance(dataset6: MrclamDataset) -> None:
