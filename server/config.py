@@ -120,6 +120,7 @@ class SlamSection:
     initial_pose: tuple[Float, Float, Float] = (0.0, 0.0, 0.0)
     initial_sigma_xy: PositiveFloat = 0.001
     initial_sigma_theta: PositiveFloat = 0.001
+    calibrate_odometry: Bool = True  # estimate speed scale, yaw-rate scale, steering offset
 
 
 @config_dataclass

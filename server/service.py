@@ -279,6 +279,7 @@ def _build(config: ServiceConfig, car: Car, world: Any, token: str) -> Service:
             initial_sigma_xy=s.initial_sigma_xy,
             initial_sigma_theta=s.initial_sigma_theta,
             gate_chi2=s.gate_chi2,
+            calibrate_odometry=s.calibrate_odometry,
         ),
     )
     recorder = None
@@ -291,6 +292,7 @@ def _build(config: ServiceConfig, car: Car, world: Any, token: str) -> Service:
             "initial_sigma_xy": s.initial_sigma_xy,
             "initial_sigma_theta": s.initial_sigma_theta,
             "gate_chi2": s.gate_chi2,
+            "calibrate_odometry": s.calibrate_odometry,
             "wheelbase": geometry.wheelbase,
             "simulated": car.simulated,
             "config": {

@@ -7,7 +7,9 @@ with ``--json`` exactly one JSON object ``{"robots": [{"robot": 1, "landmark_rms
 (a figure that does not exist, e.g. the map error of dead reckoning, is ``null``). With
 ``--refine`` every robot object and the mean also hold ``"refined": {the same keys}``: the
 batch smoother's figures over the same run (`slam.evaluate_refine`; ``seconds`` is the
-smoother's own time).
+smoother's own time). With ``--calibrate`` the filter also estimates each robot's odometry
+scales, and each robot object holds ``"odometry": {"speed_scale": {"value": .., "sigma": ..},
+"yaw_rate_scale": {...}}``, their final estimate.
 """
 
 from __future__ import annotations
@@ -81,6 +83,12 @@ def add_eval_command(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -
         help="also smooth each run offline (batch least squares) and score it under 'refined'",
     )
     m.add_argument(
+        "--calibrate",
+        action="store_true",
+        help="also estimate each robot's speed and yaw-rate scale in the filter and report them"
+        " under 'odometry' (see MrclamSetting.calibrate_odometry)",
+    )
+    m.add_argument(
         "--per-sample",
         action="store_true",
         help="predict once per odometry sample instead of once per reading time (slower)",
@@ -99,6 +107,8 @@ def _eval_mrclam(args: argparse.Namespace) -> int:
     setting = MrclamSetting.plain() if args.plain else MrclamSetting()
     if args.per_sample:
         setting = setting.replace(merge_predictions=False)
+    if args.calibrate:
+        setting = setting.replace(calibrate_odometry=True)
     try:
         dataset = load_dataset(args.dataset_dir, robots)
         results = evaluate_dataset(
@@ -133,6 +143,8 @@ def results_json(results: list[RobotResult]) -> dict[str, object]:
     robots: list[dict[str, object]] = []
     for r in results:
         row: dict[str, object] = {k: _finite_or_none(v) for k, v in r.as_dict().items()}
+        if r.odometry is not None:
+            row["odometry"] = r.odometry
         if r.refined is not None:
             row["refined"] = {k: _finite_or_none(v) for k, v in r.refined.as_dict().items()}
         robots.append(row)
@@ -170,6 +182,12 @@ def write_table(stream: TextIO, results: list[RobotResult], args: argparse.Names
     for r in results:
         stream.write(row(str(r.robot), r.as_dict()))
     stream.write(row("mean", mean_result(results)))
+    for r in results:
+        if r.odometry is not None:
+            scales = ", ".join(
+                f"{k} {v['value']:.3f} +- {v['sigma']:.3f}" for k, v in r.odometry.items()
+            )
+            stream.write(f"robot {r.robot} odometry calibration: {scales}\n")
     refined = [r.refined for r in results if r.refined is not None]
     if refined:
         stream.write("refined (batch least-squares smoother over the same run):\n")
