@@ -24,7 +24,6 @@ describes it.
 from __future__ import annotations
 
 import dataclasses
-import functools
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Annotated, Any, TypeVar, cast, dataclass_transform
@@ -130,15 +129,10 @@ class TableOf:
 
     def schema(self) -> dict[str, Any]:
         """The table's JSON Schema (``$defs`` included), without the refused keys."""
-        described = _adapter(self.load()).json_schema()
+        described = TypeAdapter(self.load()).json_schema()
         for key in self.refused:
             described.get("properties", {}).pop(key, None)
         return described
-
-
-@functools.cache
-def _adapter(cls: type) -> TypeAdapter[Any]:
-    return TypeAdapter(cls)
 
 
 def validate(
@@ -149,7 +143,7 @@ def validate(
     from common.config_errors import config_error
 
     try:
-        return cast("_T", _adapter(cast(type, cls)).validate_python(data))
+        return TypeAdapter(cls).validate_python(data)
     except pydantic.ValidationError as exc:
         raise config_error(exc, cls, source=source, prefix=prefix) from None
 
@@ -157,7 +151,7 @@ def validate(
 def json_schema(cls: type, title: str, description: str) -> dict[str, Any]:
     """The JSON Schema (draft 2020-12) of a file whose top level is ``cls``, its
     :class:`TableOf` tables described as their classes."""
-    schema = _adapter(cls).json_schema()
+    schema = TypeAdapter(cls).json_schema()
     defs: dict[str, Any] = schema.pop("$defs", {})
     for name, info in getattr(cls, "__pydantic_fields__", {}).items():
         for table in (m for m in info.metadata if isinstance(m, TableOf)):
