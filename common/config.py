@@ -34,8 +34,10 @@ from annotated_types import Ge, Gt
 from pydantic import ConfigDict, GetCoreSchemaHandler, Strict, TypeAdapter
 from pydantic_core import CoreSchema, core_schema
 
+from common.errors import PicarSlamError
 
-class ConfigError(ValueError):
+
+class ConfigError(PicarSlamError, ValueError):
     """A config file or value is wrong. ``key`` is the dotted key (None: the file as a whole),
     ``problem`` what is wrong and what to do, ``source`` the file (or the class) it was in.
     ``ConfigError("loop.x: must be > 0")``, one argument, is a whole message (no key)."""

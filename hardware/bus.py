@@ -12,6 +12,8 @@ import threading
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
+from common.errors import PicarSlamError
+
 if TYPE_CHECKING:
     import smbus2
 
@@ -34,7 +36,7 @@ class I2CBus(Protocol):
     def close(self) -> None: ...
 
 
-class BusUnavailableError(OSError):
+class BusUnavailableError(PicarSlamError, OSError):
     """The I2C device file cannot be opened; the message says what to do."""
 
 

@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from common.errors import PicarSlamError
 from hardware import pca9685 as reg
 
 ALLCALL_ADDRESS = 0x70
@@ -39,7 +40,7 @@ TESTMODE = 0xFF
 LAST_LED_REGISTER = 0x45
 
 
-class DatasheetViolation(AssertionError):
+class DatasheetViolation(PicarSlamError, AssertionError):
     """The driver did something the PCA9685 datasheet forbids."""
 
 

@@ -14,6 +14,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 from numpy.typing import NDArray
 
+from common.errors import PicarSlamError
 from vision.mounting import CameraMounting
 
 
@@ -35,7 +36,7 @@ class DriveState:
     fault: str | None = None
 
 
-class DriveFault(RuntimeError):
+class DriveFault(PicarSlamError, RuntimeError):
     """The drive could not apply a command (I2C error, ...). The motors have been stopped.
 
     The message says what failed and what to check.

@@ -15,6 +15,8 @@ import logging
 from collections.abc import Iterable
 from typing import Any, Protocol, runtime_checkable
 
+from common.errors import PicarSlamError
+
 log = logging.getLogger(__name__)
 
 
@@ -31,7 +33,7 @@ class OutputPins(Protocol):
     def close(self) -> None: ...
 
 
-class PinsUnavailableError(RuntimeError):
+class PinsUnavailableError(PicarSlamError, RuntimeError):
     """The GPIO library or chip is missing; the message says what to do."""
 
 

@@ -7,6 +7,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from common.errors import PicarSlamError
+
 
 @dataclass(frozen=True)
 class Path:
@@ -28,7 +30,7 @@ class Path:
         return self.waypoints[:, :2]
 
 
-class NoPathError(Exception):
+class NoPathError(PicarSlamError):
     """No path exists; ``reason`` is a short code and the message says what to do."""
 
     def __init__(self, reason: str, message: str) -> None:

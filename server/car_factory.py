@@ -5,13 +5,14 @@ from __future__ import annotations
 import logging
 from typing import Any
 
+from common.errors import PicarSlamError
 from hardware.interfaces import Car
 from server.config import ServiceConfig
 
 log = logging.getLogger(__name__)
 
 
-class CarNotFoundError(RuntimeError):
+class CarNotFoundError(PicarSlamError, RuntimeError):
     """``car.kind = "picar"`` but no PiCar-V answered."""
 
 

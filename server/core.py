@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from common.errors import PicarSlamError
 from navigation.command import DriveCommand
 from navigation.guard import GuardAction, GuardVerdict, relative_covariances
 from navigation.path import NoPathError, Path
@@ -64,7 +65,7 @@ Control = tuple[float, float]  # (speed m/s, steering rad) as applied to the mot
 ControlHistory = Sequence[tuple[float, Control]]  # (clock time, control) at every change
 
 
-class LoopFaultError(RuntimeError):
+class LoopFaultError(PicarSlamError, RuntimeError):
     """An action that the fault state forbids (start while in fault)."""
 
 

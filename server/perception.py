@@ -22,6 +22,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from common.errors import PicarSlamError
 from hardware.interfaces import Camera
 from vision.budget import spread
 from vision.camera import CameraModel
@@ -45,7 +46,7 @@ _PR_SET_PDEATHSIG = 1  # prctl(2): the signal a child gets when its parent (thre
 FAULT_PREFIX = "perception: "  # how the faults and notices of the vision worker begin
 
 
-class PerceptionFault(RuntimeError):
+class PerceptionFault(PicarSlamError, RuntimeError):
     """The vision worker missed its deadline or died; the message is for the dashboard."""
 
 

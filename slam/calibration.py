@@ -24,6 +24,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from common.errors import PicarSlamError
+
 FloatArray = NDArray[np.float64]
 
 
@@ -59,7 +61,7 @@ _PRIOR: dict[OdometryParameter, tuple[float, float]] = {
 }
 
 
-class CalibrationError(ValueError):
+class CalibrationError(PicarSlamError, ValueError):
     """A calibration value or document is malformed (the message says what is wrong)."""
 
 

@@ -93,6 +93,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.linalg import solve_triangular
 
+from common.errors import PicarSlamError
 from slam.calibration import OdometryCalibration, OdometryParameter
 from slam.geometry import wrap_angle
 from slam.motion import CalibratedModel, MotionModel
@@ -131,14 +132,14 @@ DEFAULT_LINEARIZATION = Linearization.FIRST_ESTIMATES
 PENDING_COLUMNS = 128
 
 
-class UnknownLandmarkError(KeyError):
+class UnknownLandmarkError(PicarSlamError, KeyError):
     """A correction named a landmark ID that is not in the map (add it first)."""
 
     def __str__(self) -> str:  # KeyError would print the repr of the message
         return str(self.args[0]) if self.args else "unknown landmark"
 
 
-class DuplicateLandmarkError(ValueError):
+class DuplicateLandmarkError(PicarSlamError, ValueError):
     """``add_landmark`` was called for an ID that is already in the map."""
 
 

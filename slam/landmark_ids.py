@@ -17,6 +17,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from enum import StrEnum
 
+from common.errors import PicarSlamError
+
 
 class TagFamily(StrEnum):
     """The tag families the sensor reads (the value is the name used in files and the API)."""
@@ -33,7 +35,7 @@ MAX_TAG_ID = {TagFamily.QR: 9999, TagFamily.APRILTAG_36H11: 586}
 _FAMILY_OF_BLOCK = {b: f for f, b in _BLOCK.items()}
 
 
-class LandmarkIdError(ValueError):
+class LandmarkIdError(PicarSlamError, ValueError):
     """An unknown family name, an ID outside its family's range, or a key no family owns."""
 
 

@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from common.errors import PicarSlamError
 from slam.calibration import CalibrationError, OdometryCalibration, prior_for
 from slam.ekf import DEFAULT_GATE_CHI2, EkfSlam
 from slam.landmark_ids import LandmarkIdError, landmark_key, split_key
@@ -54,7 +55,7 @@ MAX_HEADING_RAD = 4.0 * math.pi
 MAX_VARIANCE = MAX_POSITION_M**2
 
 
-class MapFileError(ValueError):
+class MapFileError(PicarSlamError, ValueError):
     """A map file could not be read: the message names the file and what is wrong with it."""
 
 

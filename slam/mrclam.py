@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
+from common.errors import PicarSlamError
 from slam.geometry import wrap_angle
 
 FloatArray = NDArray[np.float64]
@@ -38,7 +39,7 @@ ROBOT_SUBJECTS = (1, 2, 3, 4, 5)
 """Subject numbers of the robots in every MRCLAM data set; higher subjects are landmarks."""
 
 
-class MrclamError(ValueError):
+class MrclamError(PicarSlamError, ValueError):
     """A data set directory or file is missing or malformed (the message says which and why)."""
 
 

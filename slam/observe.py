@@ -13,6 +13,7 @@ import math
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from common.errors import PicarSlamError
 from slam.geometry import wrap_angle
 
 FloatArray = NDArray[np.float64]
@@ -21,7 +22,7 @@ FloatArray = NDArray[np.float64]
 MIN_RANGE = 1e-9
 
 
-class DegenerateObservationError(ValueError):
+class DegenerateObservationError(PicarSlamError, ValueError):
     """The landmark coincides with the sensor, so its bearing is undefined."""
 
 

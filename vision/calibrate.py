@@ -22,6 +22,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from common.errors import PicarSlamError
 from vision.camera import CameraModel
 
 log = logging.getLogger(__name__)
@@ -33,7 +34,7 @@ OUTLIER_MIN_PX = 1.0  # ... if it is also above this
 COVERAGE_GRID = (8, 6)
 
 
-class CalibrationError(RuntimeError):
+class CalibrationError(PicarSlamError, RuntimeError):
     """Calibration cannot proceed (too few boards, mixed image sizes, no images...)."""
 
 

@@ -31,6 +31,8 @@ import cv2
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from common.errors import PicarSlamError
+
 log = logging.getLogger(__name__)
 
 FORMAT = "picar-slam-camera"
@@ -44,7 +46,7 @@ NEWTON_STEPS = 12
 NEWTON_TOL_PX = 1e-3
 
 
-class CameraFileError(ValueError):
+class CameraFileError(PicarSlamError, ValueError):
     """A camera file (or camera parameters) that cannot be used.
 
     ``key`` names the offending entry (``None`` when the file as a whole is unreadable).

@@ -32,6 +32,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from common.errors import PicarSlamError
 from slam.landmark_ids import TagFamily
 
 log = logging.getLogger(__name__)
@@ -40,7 +41,7 @@ DECODER_NAMES = ("zxing", "pyzbar", "opencv")
 DEFAULT_DECODER = "zxing"
 
 
-class DecoderError(ValueError):
+class DecoderError(PicarSlamError, ValueError):
     """A decoder was asked for by a name it does not know, or given an unusable image."""
 
 

@@ -54,13 +54,14 @@ import cv2
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from common.errors import PicarSlamError
 from slam.geometry import rot2, wrap_angle
 from vision.mounting import CameraMounting
 
 FloatArray = NDArray[np.float64]
 
 
-class PoseError(ValueError):
+class PoseError(PicarSlamError, ValueError):
     """The corners do not give a usable tag pose (degenerate, edge-on, behind the camera)."""
 
 

@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from common.errors import PicarSlamError
 from slam.landmark_ids import DEFAULT_FAMILY, LandmarkIdError, TagFamily, landmark_key, parse_family
 
 FORMAT = "picar-slam-landmarks"
@@ -40,7 +41,7 @@ VERSION = 1
 DEFAULT_SIZE_M = 0.10
 
 
-class RegistryFileError(ValueError):
+class RegistryFileError(PicarSlamError, ValueError):
     """A registry file or entry is unusable; the message names the file and the key."""
 
 

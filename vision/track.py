@@ -30,6 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from common.errors import PicarSlamError
 from slam.landmark_ids import TagFamily
 from vision.camera import CameraModel
 from vision.decoders import DecoderError, RawDetection
@@ -38,7 +39,7 @@ from vision.refine import RefinedCorners, refine_corners
 FloatArray = NDArray[np.float64]
 
 
-class TrackConfigError(ValueError):
+class TrackConfigError(PicarSlamError, ValueError):
     """A tracking setting is unusable; the message names the key."""
 
 

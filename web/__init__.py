@@ -7,11 +7,13 @@ from __future__ import annotations
 from importlib.resources import files
 from pathlib import Path
 
+from common.errors import PicarSlamError
+
 INDEX = "index.html"
 FILES = (INDEX, "app.js", "style.css")  # every file index.html loads (a test keeps them equal)
 
 
-class WebFilesMissingError(RuntimeError):
+class WebFilesMissingError(PicarSlamError, RuntimeError):
     """The installed package has no dashboard files (a broken or partial install)."""
 
 

@@ -68,6 +68,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from common.errors import PicarSlamError
 from slam.landmark_ids import DEFAULT_FAMILY, LandmarkIdError, TagFamily, landmark_key, parse_family
 
 WORLD_FORMAT = "picar-slam-world"
@@ -92,7 +93,7 @@ _LANDMARK_KEYS = {"id", "family", "x", "y", "facing", "facing_deg", "size_m", "h
 _START_KEYS = {"x", "y", "theta", "theta_deg"}
 
 
-class WorldFileError(ValueError):
+class WorldFileError(PicarSlamError, ValueError):
     """A world file or world value is invalid. ``key`` names the offending entry."""
 
     def __init__(self, key: str, message: str, source: str | None = None) -> None:
