@@ -24,7 +24,8 @@ Figures (keys of ``--json``):
 - ``landmarks_mapped``, ``landmark_error_mean_m`` (estimate to truth) at the end, from
   ``/api/state`` (which carries the simulator's truth);
 - ``laps``: the true heading's unwrapped turn / 2 pi (the estimate's when there is no truth), from
-  the ``/api/state`` answers of the API clients ordered by step; ``semi_major_lap1_m`` and
+  the ``/api/state`` answers of the API clients ordered by step (a lap as ``server/laps.py``
+  defines it, the dashboard's chart's); ``semi_major_lap1_m`` and
   ``semi_major_last_m``: the mean 95 % semi-major axis of the landmark ellipses in the first
   state at or past the end of lap 1 and of the last full lap (null when no lap was completed).
 
@@ -68,6 +69,8 @@ from service_load import (
     viewer_summary,
     wait_for_config,
 )
+
+from server.laps import LapCounter
 
 PI_CORE = ROOT.parent / "shared" / "tools" / "pi-core"
 SHARE_RE = re.compile(r"pi-core: .*gets ~1/(\d+) of the core")
@@ -114,22 +117,18 @@ class Laps:
 
 
 def laps_of(samples: list[MapSample]) -> Laps:
-    """Laps from the heading's unwrapped turn (samples ordered by step), and the mean semi-major
-    axis in the first sample at or past the end of lap 1 and of the last full lap."""
+    """Laps of the heading (samples ordered by step; server/laps.py's definition, the one the
+    dashboard charts), and the mean semi-major axis in the first sample at or past the end of
+    lap 1 and of the last full lap."""
     ordered = sorted({s.step: s for s in samples}.values(), key=lambda s: s.step)
-    if len(ordered) < 2:
-        return Laps(0.0, None, None)
-    turn = np.abs(np.unwrap([s.heading for s in ordered]) - ordered[0].heading)
-    laps = float(turn[-1] / (2 * math.pi))
-    full = int(laps)
-
-    def at_lap(k: int) -> float | None:
-        if not 1 <= k <= full:
-            return None
-        i = int(np.argmax(turn >= 2 * math.pi * k))
-        return ordered[i].semi_major_mean
-
-    return Laps(laps, at_lap(1), at_lap(full))
+    counter = LapCounter()
+    at_end: dict[int, float | None] = {}
+    for s in ordered:
+        lap = counter.add(s.heading)
+        if lap is not None:
+            at_end[lap] = s.semi_major_mean
+    full = counter.completed
+    return Laps(counter.laps, at_end.get(1), at_end.get(full) if full else None)
 
 
 def percentile(values: list[float], q: float) -> float | None:

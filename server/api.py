@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import logging
 import math
 import threading
@@ -49,6 +50,7 @@ from server.api_docs import (
 from server.auth import redact_access_log, token_matches
 from server.figure import map_png, map_svg
 from server.http_guard import Guard, GuardMiddleware, HostAllowList
+from server.laps import LapChart
 from server.loop import LoopFaultError
 from server.mapfile import MapFileError, filter_from_json
 from server.models import (
@@ -58,6 +60,8 @@ from server.models import (
     GoalIn,
     GoalRequest,
     LandmarkOut,
+    LapMarkOut,
+    LapsOut,
     PathOut,
     PlanOut,
     PoseOut,
@@ -271,7 +275,13 @@ def state_out(s: LoopState, trail_points: int = 400) -> StateOut:
         truth=truth,
         surveyed={k: (float(v[0]), float(v[1])) for k, v in s.surveyed.items()},
         trail=trail.tolist(),  # plain floats in one call: 400 points, every state
+        laps=_laps_out(s.laps),
     )
+
+
+def _laps_out(chart: LapChart) -> LapsOut:
+    marks = [LapMarkOut(**dataclasses.asdict(m)) for m in chart.marks]
+    return LapsOut(laps=chart.laps, marks=marks)
 
 
 def _goals(items: list[GoalIn]) -> list[GoalPose]:

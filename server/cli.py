@@ -21,7 +21,14 @@ from server.version import package_version
 # any subcommand imports numpy; an explicit setting in the environment wins.
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-COMMAND_MODULES = ("slam.cli", "vision.cli", "hardware.cli", "navigation.cli", "server.commands")
+COMMAND_MODULES = (
+    "slam.cli",
+    "vision.cli",
+    "hardware.cli",
+    "navigation.cli",
+    "server.commands",
+    "server.refine_command",
+)
 
 
 def build_parser() -> argparse.ArgumentParser:

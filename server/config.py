@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, get_args, get_origin
 
+from server.anchor import START_OBSERVE_S
 from server.retention import KEEP_MB, KEEP_RUNS
 
 
@@ -84,6 +85,9 @@ class LoopSection:
     start_mode: Literal["idle", "circle"] = "idle"
     perception: Literal["process", "thread"] = "process"
     perception_share: float = PERCEPTION_SHARE
+    # a drive starts with the car standing still until its first readings are fused, at most
+    # this long (s; 0: no hold) - the anchored start, server/anchor.py
+    start_observe_s: float = START_OBSERVE_S
 
     @property
     def perception_budget_ms(self) -> float:
@@ -162,6 +166,7 @@ _POSITIVE = {
 }
 _NON_NEGATIVE = {
     "record.keep_mb",
+    "loop.start_observe_s",
     "slam.speed_sigma_frac",
     "navigation.margin",
     "navigation.k_sigma",

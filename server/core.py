@@ -14,6 +14,11 @@ should do goes out as a :class:`StepResult`. The real-time shell (:mod:`server.l
   (``guard``) and, when it acts, its reason is the state's message;
 - :meth:`RobotCore.state` to publish.
 
+A drive (circle, route) on a map with no landmark yet starts with the anchored start's hold
+(:mod:`server.anchor`): the car stands still until a step fuses its first readings, or the drive
+is cancelled with what to do when nothing is seen in ``start_observe_s``. The laps of the heading and the map's mean 95 %
+semi-major axis at the end of each are published for the dashboard's chart (:mod:`server.laps`).
+
 Every filter call is a typed record (:mod:`server.records`) carried out by
 :func:`server.records.apply_record`; the step's records go out with its result for the recorder,
 and a replay of them reproduces the estimates exactly.
@@ -36,7 +41,9 @@ import numpy as np
 from navigation.command import DriveCommand
 from navigation.guard import GuardAction, GuardVerdict, relative_covariances
 from navigation.path import NoPathError, Path
+from server.anchor import START_OBSERVE_S, GateState, StartGate, start_gate
 from server.health import CoreHealth, PerceptionFigures
+from server.laps import LapChart, LapCounter, LapMark, mean_semi_major
 from server.navigator import STOP, MapView, Navigator
 from server.perception import Perceived
 from server.records import (
@@ -88,6 +95,7 @@ class CoreSettings:
     initial_sigma_theta: float = 0.001
     gate_chi2: float = 13.8155
     trail_length: int = 4000
+    start_observe_s: float = START_OBSERVE_S  # the anchored start's hold (server.anchor)
 
     @property
     def filter_start(self) -> FilterStart:
@@ -282,6 +290,10 @@ class RobotCore:
         self.t_last = float(t0)  # the time the estimate is at
         self._trail = Trail(settings.trail_length)
         self._records: list[FilterRecord] = []  # made since the last step's result
+        self._gate: StartGate | None = None  # the hold of the drive starting (server.anchor)
+        self._drive_message: str | None = None  # the message of the drive once it drives
+        self._laps = LapCounter()
+        self._lap_marks: list[LapMark] = []
 
     # -- requests ---------------------------------------------------------------------------
     def refuse_in_fault(self) -> None:
@@ -300,11 +312,11 @@ class RobotCore:
                 except NoPathError as exc:
                     self.message = f"circle refused: {exc}"
                     raise CircleRefusedError(self.message) from exc
-                self.message = "driving a circle"
+                self.begin_drive("driving a circle")
             case StartRoute(goals=goals, planner=planner, legs=legs):
                 self.refuse_in_fault()
                 nav.start_route(goals, planner, legs[0])
-                self.message = f"driving to goal 1 of {len(goals)}"
+                self.begin_drive(f"driving to goal 1 of {len(goals)}")
             case Stop(reason=reason):
                 nav.set_idle(reason)
                 self.message = reason
@@ -312,10 +324,12 @@ class RobotCore:
                 nav.set_idle("map reset")
                 pose = self.ekf.pose
                 self._carry_out(Reset((float(pose[0]), float(pose[1]), float(pose[2]))))
+                self._restart_laps()
                 self.message = "map reset"
             case LoadMap(map_text=text, message=message):
                 nav.set_idle(message)
                 self._carry_out(LoadRecord(text))
+                self._restart_laps()
                 self.message = message
             case ClearFault():
                 self.fault = None
@@ -325,6 +339,55 @@ class RobotCore:
                 nav.set_idle(f"fault: {reason}")
             case _:
                 raise TypeError(f"not a request of the core: {request!r}")
+
+    def begin_drive(self, message: str) -> None:
+        """A drive (the navigator's mode set) starts; on a map with no landmark yet, with the
+        anchored start's hold: the car stands still until a step fuses a reading
+        (:mod:`server.anchor`). ``message`` is the state's message once it drives."""
+        anchored = len(self.ekf.landmark_ids) > 0
+        self._gate = None if anchored else start_gate(self.settings.start_observe_s)
+        self._drive_message = message
+        self.message = message if self._gate is None else self._gate.waiting(self.t_last)
+
+    def _holding(self, now: float, fused: int) -> bool:
+        """Does the start's hold keep the car still this step? Ends the hold when a reading
+        was fused; cancels the drive, with what to do, when nothing was in time."""
+        gate = self._gate
+        if gate is None or self.navigator.mode == "idle":
+            self._gate = None
+            return False
+        verdict = gate.check(now, fused)
+        if verdict is GateState.HOLD:
+            self.message = gate.waiting(now)
+            self.guard_verdict = GuardVerdict(STOP, GuardAction.CLEAR)  # standing: clear
+            return True
+        self._gate = None
+        if verdict is GateState.GO:
+            waited = now - (gate.opened_at or now)
+            log.info("start: first readings fused after %.1f s standing; driving", waited)
+            self.message = self._drive_message
+            return False
+        self.message = gate.nothing_seen()
+        log.warning("start: %s", self.message)
+        self.navigator.set_idle(self.message)
+        return True
+
+    def _restart_laps(self) -> None:
+        """A new map: its laps count from here."""
+        self._laps = LapCounter()
+        self._lap_marks = []
+
+    def _count_lap(self, now: float) -> None:
+        """Count the step's heading; at a lap's end, mark the map's mean semi-major axis."""
+        lap = self._laps.add(float(self.ekf.pose[2]))
+        if lap is None:
+            return
+        snap = self.ekf.snapshot(now)
+        covs = np.asarray(snap.landmark_covs, dtype=float).reshape(-1, 2, 2)
+        # the step's number as its published state carries it (counted once it is done)
+        mark = LapMark(lap, self.steps + 1, now, mean_semi_major(covs), len(covs))
+        self._lap_marks.append(mark)
+        log.info("lap %d: mean 95 %% semi-major %s m", lap, mark.semi_major_mean_m)
 
     def _carry_out(self, record: FilterRecord) -> bool | None:
         """Apply a filter record and keep it for the step's result; the update's verdict
@@ -345,7 +408,9 @@ class RobotCore:
         entered: str | None = None
         command = STOP
         try:
+            fused = self.health.fused
             self._estimate(inputs.perceived, inputs.controls, now, figures)
+            fused = self.health.fused - fused
             s = self.settings
             fault, degraded = overrun_verdict(
                 inputs.overrun_streak, s.overrun_streak, s.period_s, figures
@@ -356,7 +421,8 @@ class RobotCore:
             if fault is not None and self.fault is None:
                 entered = fault
                 self.apply(EnterFault(fault))
-            command = self._command(now)
+            if not self._holding(now, fused):
+                command = self._command(now)
         except Exception as exc:  # any failure of a step stops the car, with the reason
             log.exception("step %d failed", self.steps)
             entered = f"{type(exc).__name__} in the control step: {exc}"
@@ -405,6 +471,7 @@ class RobotCore:
         self.t_last = now
         self.health.perceived(figures, perceived.frames_used, perceived.foreign_codes)
         self._trail.append(self.ekf.pose)
+        self._count_lap(now)
 
     def _predict(self, dt: float, u: Control) -> None:
         if dt <= 0.0:
@@ -489,6 +556,7 @@ class RobotCore:
             surveyed=self.surveyed,
             message=self._message(),
             degraded=self.degraded,
+            laps=LapChart(self._laps.laps, tuple(self._lap_marks)),
         )
 
 

@@ -135,6 +135,11 @@ class CoreHealth:
     last: PerceptionFigures = field(default_factory=PerceptionFigures)
     cpu_ms_recent: deque[float] = field(default_factory=deque)
 
+    @property
+    def fused(self) -> int:
+        """Readings fused so far: landmarks initialised and corrections accepted."""
+        return self.observations_new + self.observations_accepted
+
     def perceived(self, figures: PerceptionFigures, frames_used: int, foreign: int) -> None:
         self.frames_used += frames_used
         self.foreign_codes += foreign

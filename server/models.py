@@ -157,6 +157,24 @@ class TruthOut(BaseModel):
     landmarks: dict[int, tuple[float, float]]
 
 
+class LapMarkOut(BaseModel):
+    lap: int
+    step: int = Field(description="the step at which the lap ended")
+    stamp: float
+    semi_major_mean_m: float | None = Field(
+        description="mean 95 % semi-major axis of the landmark ellipses at the lap's end"
+    )
+    landmarks: int
+
+
+class LapsOut(BaseModel):
+    """Laps of the car's heading since the map started (server/laps.py), and the map's mean
+    95 % semi-major axis at the end of each."""
+
+    laps: float = 0.0
+    marks: list[LapMarkOut] = Field(default_factory=list)
+
+
 class StateOut(BaseModel):
     step: int
     stamp: float
@@ -170,6 +188,7 @@ class StateOut(BaseModel):
     truth: TruthOut | None = None
     surveyed: dict[int, tuple[float, float]] = Field(default_factory=dict)
     trail: list[tuple[float, float]] = Field(default_factory=list)
+    laps: LapsOut = Field(default_factory=LapsOut)
 
 
 class StatusOut(BaseModel):

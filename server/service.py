@@ -276,6 +276,7 @@ def _build(config: ServiceConfig, car: Car, world: Any, token: str) -> Service:
             initial_sigma_xy=s.initial_sigma_xy,
             initial_sigma_theta=s.initial_sigma_theta,
             gate_chi2=s.gate_chi2,
+            start_observe_s=config.loop.start_observe_s,
         ),
     )
     recorder = None

@@ -8,6 +8,8 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from server.laps import LapChart
+
 Mode = Literal["idle", "circle", "goal"]
 
 
@@ -68,6 +70,7 @@ class LoopState:
     surveyed: dict[int, NDArray[np.float64]] = field(default_factory=dict)
     message: str | None = None
     degraded: str | None = None  # why the loop runs below its configured work, if it does
+    laps: LapChart = field(default_factory=LapChart)  # laps since the map started (server.laps)
 
     @property
     def reference_landmarks(self) -> dict[int, NDArray[np.float64]]:

@@ -118,6 +118,21 @@ class SmootherResult:
     iterations: int
     success: bool
     seconds: float
+    # the Gauss-Newton information J^T W J at the solution (poses, then landmarks): for joint
+    # covariances beyond the marginals (e.g. of the last pose and the map, `joint_covariance`)
+    information: sp.csc_matrix | None = None
+
+
+def joint_covariance(information: sp.spmatrix, index: IntArray) -> FloatArray:
+    """The joint covariance of the variables ``index`` (into poses then landmarks, as the
+    information is laid out): those columns of its inverse, by one sparse LU."""
+    idx = np.asarray(index, dtype=np.int_).reshape(-1)
+    n = information.shape[0]
+    unit = np.zeros((n, idx.size))
+    unit[idx, np.arange(idx.size)] = 1.0
+    cols = splu(sp.csc_matrix(information)).solve(unit)
+    block = cols[idx]
+    return 0.5 * (block + block.T)
 
 
 def increments_from_controls(
@@ -483,4 +498,5 @@ def refine(problem: SmootherProblem, robust_scale: float = ROBUST_SCALE) -> Smoo
         iterations=sol.iterations,
         success=sol.converged,
         seconds=time.perf_counter() - started,
+        information=sol.info,
     )

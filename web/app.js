@@ -195,6 +195,35 @@ function drawChart(points) {
   g.fillText(`top ${max.toFixed(0)} ms · red: the ${period.toFixed(0)} ms period`, 4, 18);
 }
 
+// The map's convergence: the mean 95 % semi-major axis of the landmark ellipses at the end of
+// each lap (server/laps.py: a lap is a full turn of the car's heading), one bar per lap.
+function drawLapChart(laps) {
+  const c = $("lap-chart"), g = c.getContext("2d");
+  const W = c.width, H = c.height, top = 22, bottom = 18;
+  g.clearRect(0, 0, W, H);
+  const marks = (laps && laps.marks || []).filter((m) => m.semi_major_mean_m !== null);
+  const driven = laps ? laps.laps : 0;
+  if (!marks.length) {
+    $("lap-text").textContent = `Mean 95 % semi-major axis at the end of each lap: no lap ended yet (${fmt(driven, 2)} laps).`;
+    return;
+  }
+  const shown = marks.slice(-30);
+  const max = Math.max(...shown.map((m) => m.semi_major_mean_m));
+  const y = (v) => H - bottom - (v / max) * (H - top - bottom);
+  const bw = W / Math.max(shown.length, 10);
+  g.font = "16px system-ui, sans-serif";
+  shown.forEach((m, i) => {
+    g.fillStyle = "#2e7d32"; g.fillRect(i * bw + 2, y(m.semi_major_mean_m), bw - 4, H - bottom - y(m.semi_major_mean_m));
+    g.fillStyle = "#445"; g.fillText(String(m.lap), i * bw + 4, H - 2);
+  });
+  g.font = "20px system-ui, sans-serif";
+  g.fillText(`top ${(max * 100).toFixed(1)} cm · laps along the bottom`, 4, 18);
+  const first = marks[0], last = marks[marks.length - 1];
+  $("lap-text").textContent =
+    `Mean 95 % semi-major axis: lap ${first.lap} ${fmt(first.semi_major_mean_m * 100, 1)} cm → ` +
+    `lap ${last.lap} ${fmt(last.semi_major_mean_m * 100, 1)} cm (${fmt(driven, 2)} laps driven).`;
+}
+
 function renderState(s) {
   const p = s.pose;
   const sx = Math.sqrt(p.cov[0][0]), sy = Math.sqrt(p.cov[1][1]), st = Math.sqrt(p.cov[2][2]);
@@ -214,6 +243,7 @@ function renderState(s) {
   $("lm-count").textContent = `(${s.landmarks.length})`;
   $("lm-empty").hidden = s.landmarks.length > 0;
   $("landmarks").hidden = s.landmarks.length === 0;
+  drawLapChart(s.laps);
   const r = s.route;
   $("route").textContent = r
     ? `Route: goal ${r.leg + 1} of ${r.goals.length} · ${r.state}` +

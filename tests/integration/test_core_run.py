@@ -146,3 +146,19 @@ def test_the_records_replay_to_bitwise_the_same_estimates(run) -> None:
     assert max_pose == 0.0 and max_lm == 0.0
     ekf, _, _ = replay_records(core.start, initial, shell.log)
     assert np.array_equal(ekf.mean, core.ekf.mean) and np.array_equal(ekf.cov, core.ekf.cov)
+
+
+def test_the_lap_chart_marks_each_turn_of_the_heading_and_the_ellipses_shrink(run) -> None:
+    shell, st, _ = run
+    chart = st.laps
+    headings = np.unwrap(shell.core.trail()[:CIRCLE_STEPS, 2])  # (a route test drove on)
+    turned = abs(headings[-1] - headings[0]) / (2 * np.pi)
+    # the trail and the chart both start with the pose after the first step
+    assert chart.laps == pytest.approx(turned, abs=1e-9)
+    assert [m.lap for m in chart.marks] == list(range(1, int(chart.laps) + 1))
+    assert len(chart.marks) >= 4
+    steps = [m.step for m in chart.marks]
+    assert steps == sorted(steps) and all(m.landmarks == 8 for m in chart.marks[1:])
+    sizes = [m.semi_major_mean_m for m in chart.marks]
+    assert all(s is not None for s in sizes)
+    assert sizes[-1] < sizes[0], sizes

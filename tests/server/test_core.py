@@ -50,6 +50,8 @@ def make_core(**settings: object) -> RobotCore:
         follower=PathFollower(CarLimits(), FollowerConfig(control_period=0.5)),
         circle=CIRCLE,
     )
+    # the anchored start's hold is off unless asked for (tests/server/test_anchor.py)
+    settings = {"start_observe_s": 0.0, **settings}
     return RobotCore(nav, CoreSettings(**settings), WHEELBASE)  # type: ignore[arg-type]
 
 
