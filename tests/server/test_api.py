@@ -80,6 +80,22 @@ def test_state_reports_pose_landmarks_and_truth(h: Harness) -> None:
     assert state["step"] == h.steps
 
 
+def test_state_carries_the_laps_and_the_mean_semi_major_at_each_lap_end(h: Harness) -> None:
+    state = h.get("/api/state").json()
+    assert state["laps"] == {"laps": 0.0, "marks": []}
+    h.post("/api/start", json={"mode": "circle"})
+    for _ in range(12):  # 36 s: past the end of the first lap (about 33 s)
+        h.step(6)
+        state = h.get("/api/state").json()
+        if state["laps"]["marks"]:
+            break
+    laps = state["laps"]
+    assert laps["laps"] >= 1.0 and laps["marks"][0]["lap"] == 1
+    mark = laps["marks"][0]
+    assert mark["step"] <= state["step"] and mark["landmarks"] >= 1
+    assert 0.0 < mark["semi_major_mean_m"] < 1.0
+
+
 def test_dashboard_docs_and_openapi_are_served(h: Harness) -> None:
     page = h.get("/")
     assert page.status_code == 200 and 'id="viser"' in page.text and "app.js" in page.text

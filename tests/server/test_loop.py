@@ -227,7 +227,7 @@ def test_a_replaced_vision_worker_stops_the_car_says_so_and_drives_after_a_clear
 ) -> None:
     from server.perception import Perceived, PerceptionFault
 
-    svc = make(tmp_path)
+    svc = make(tmp_path, start_observe_s=0.0)  # a blind perception: no anchored start's hold
     loop = svc.loop
     answers: list[Perceived | str] = []
     deadlines: list[float | None] = []
