@@ -85,8 +85,8 @@ class LoopSection:
     start_mode: Literal["idle", "circle"] = "idle"
     perception: Literal["process", "thread"] = "process"
     perception_share: float = PERCEPTION_SHARE
-    # a drive starts with the car standing still until its first readings are fused, at most
-    # this long (s; 0: no hold) - the anchored start, server/anchor.py
+    # a new map's first drive waits, the car standing still, until its first readings are
+    # fused, at most this long (s; 0: no hold) - the anchored start, server/anchor.py
     start_observe_s: float = START_OBSERVE_S
 
     @property

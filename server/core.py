@@ -16,8 +16,9 @@ should do goes out as a :class:`StepResult`. The real-time shell (:mod:`server.l
 
 A drive (circle, route) on a map with no landmark yet starts with the anchored start's hold
 (:mod:`server.anchor`): the car stands still until a step fuses its first readings, or the drive
-is cancelled with what to do when nothing is seen in ``start_observe_s``. The laps of the heading and the map's mean 95 %
-semi-major axis at the end of each are published for the dashboard's chart (:mod:`server.laps`).
+is cancelled with what to do when nothing is seen in ``start_observe_s``. The laps of the
+heading and the map's mean 95 % semi-major axis at the end of each are published for the
+dashboard's chart (:mod:`server.laps`).
 
 Every filter call is a typed record (:mod:`server.records`) carried out by
 :func:`server.records.apply_record`; the step's records go out with its result for the recorder,
