@@ -18,6 +18,7 @@ from slam.refine import (
     _layout,
     _residuals,
     increments_from_controls,
+    joint_covariance,
     marginals,
     refine,
 )
@@ -101,6 +102,19 @@ def test_structured_marginals_equal_the_dense_inverse() -> None:
     for j in range(ly.n_lm):
         s = n3 + 2 * j
         np.testing.assert_allclose(lm[j], full[s : s + 2, s : s + 2], atol=1e-12)
+
+
+def test_joint_covariance_of_the_last_pose_and_the_map_is_the_dense_inverse_block() -> None:
+    problem, _, _ = _run(3, steps=12)
+    result = refine(problem)
+    assert result.information is not None
+    m, n = problem.n_nodes, problem.n_landmarks
+    idx = np.concatenate([3 * (m - 1) + np.arange(3), 3 * m + np.arange(2 * n)])
+    full = np.linalg.inv(result.information.toarray())
+    joint = joint_covariance(result.information, idx)
+    np.testing.assert_allclose(joint, full[np.ix_(idx, idx)], atol=1e-12)
+    np.testing.assert_allclose(joint[:3, :3], result.pose_covs[-1], atol=1e-12)
+    np.testing.assert_allclose(joint[3:5, 3:5], result.landmark_covs[0], atol=1e-12)
 
 
 def test_last_pose_marginal_equals_the_filter_when_nearly_linear() -> None:
