@@ -28,6 +28,7 @@ COMMAND_MODULES = (
     "navigation.cli",
     "server.commands",
     "server.config_commands",
+    "server.refine_command",
 )
 
 

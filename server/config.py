@@ -50,6 +50,7 @@ from common.config import (
     validate,
 )
 from common.tomlfile import read_toml
+from server.anchor import START_OBSERVE_S
 from server.retention import KEEP_MB, KEEP_RUNS
 
 MAX_BODY_BYTES = 64 * 1024  # of a request's body (a JSON action); the map upload has its own
@@ -105,6 +106,9 @@ class LoopSection:
     start_mode: Literal["idle", "circle"] = "idle"
     perception: Literal["process", "thread"] = "process"
     perception_share: Annotated[Float, Interval(gt=0, le=1)] = PERCEPTION_SHARE
+    # a new map's first drive waits, the car standing still, until its first readings are
+    # fused, at most this long (s; 0: no hold) - the anchored start, server/anchor.py
+    start_observe_s: NonNegativeFloat = START_OBSERVE_S
 
     @property
     def perception_budget_ms(self) -> float:

@@ -8,6 +8,8 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from server.laps import LapChart
+
 Mode = Literal["idle", "circle", "goal"]
 
 
@@ -70,6 +72,7 @@ class LoopState:
     degraded: str | None = None  # why the loop runs below its configured work, if it does
     # the filter's odometry calibration, {name: {"value", "sigma"}} (slam.calibration), or None
     odometry: dict[str, dict[str, float]] | None = None
+    laps: LapChart = field(default_factory=LapChart)  # laps since the map started (server.laps)
 
     @property
     def reference_landmarks(self) -> dict[int, NDArray[np.float64]]:
