@@ -121,6 +121,13 @@ class FollowerConfig:
             raise ValueError(f"follower config: time_limit must be > 0; got {self.time_limit!r}")
 
 
+def failure_code(reason: str | None) -> str:
+    """The code a failed status's reason starts with: ``"stalled"`` for ``"stalled: ..."``
+    (see the module doc for the codes; a reason given to :meth:`PathFollower.cancel` is its own
+    code)."""
+    return (reason or "").split(":", 1)[0].strip()
+
+
 @dataclass(frozen=True)
 class FollowStatus:
     """What :meth:`PathFollower.step` decided: the command to apply, the state, why it failed

@@ -304,7 +304,7 @@ class RobotCore:
             case StartRoute(goals=goals, planner=planner, legs=legs):
                 self.refuse_in_fault()
                 nav.start_route(goals, planner, legs[0])
-                self.message = f"driving to goal 1 of {len(goals)}"
+                self.message = nav.route_message()
             case Stop(reason=reason):
                 nav.set_idle(reason)
                 self.message = reason
@@ -322,7 +322,7 @@ class RobotCore:
                 self.message = "fault cleared"
             case EnterFault(reason=reason):
                 self.fault = reason
-                nav.set_idle(f"fault: {reason}")
+                nav.set_idle(f"Stopped by a fault: {reason}. Clear the fault, then start again.")
             case _:
                 raise TypeError(f"not a request of the core: {request!r}")
 
@@ -382,6 +382,8 @@ class RobotCore:
         self.guard_verdict = verdict
         if mode == "circle" and nav.mode == "idle":
             self.message = f"circle ended: {verdict.reason}"
+        if mode == "goal":  # where the route drives to, or how it ended
+            self.message = nav.route_message()
         return verdict.command
 
     def _estimate(

@@ -7,7 +7,13 @@ since), a new circle is picked from where the car is, and the circle ends when n
 
 A route is planned whole when it is set (so a bad goal is refused at once, with the reason); each
 leg is planned again from the car's pose when it starts, and the path is checked against the
-latest map every step and replanned when a landmark (or its grown uncertainty) blocks it.
+latest map every step and replanned when a landmark (or its grown uncertainty) blocks it. When
+the way turns out blocked while driving - the guard stops the car :data:`GUARD_STOPS_TO_REPLAN`
+steps in a row, or the follower gives up on a turn, a stall or the final manoeuvre
+(:data:`RETRY_CODES`) - the leg gets a new path from the current estimate, at most
+:data:`MAX_REPLANS` times (the route's planner and the other one in turn), and then ends. Every
+refusal and every end says, for the person at the dashboard, what happened and what to do
+(:mod:`server.goal_reasons`).
 """
 
 from __future__ import annotations
@@ -21,7 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from navigation.command import DriveCommand
-from navigation.follower import PathFollower
+from navigation.follower import PathFollower, failure_code
 from navigation.guard import (
     CarBody,
     GuardAction,
@@ -35,11 +41,16 @@ from navigation.guard import (
 from navigation.path import NoPathError, Path
 from navigation.planner import make_path, plan
 from navigation.world import ObstacleConfig, PlanningWorld, world_from_map
+from server.goal_reasons import Ending, blocker, ended, goal_name, other_planner, refusal
 from server.state import GoalPose, Mode, RouteProgress
 
 log = logging.getLogger(__name__)
 
 STOP = DriveCommand(0.0, 0.0)
+MAX_REPLANS = 3  # new paths one goal may take when its way is blocked, before it ends
+GUARD_STOPS_TO_REPLAN = 2  # steps in a row the guard stops a goal's command: a new path
+# the follower's failures a new path from where the car is may cure
+RETRY_CODES = frozenset({"blocked", "stalled", "no_maneuver", "no_progress"})
 
 
 @dataclass(frozen=True)
@@ -129,7 +140,11 @@ class Navigator:
         self.mode: Mode = "idle"
         self.route: RouteProgress | None = None
         self.path: Path | None = None
+        self.note: str | None = None  # what the route is doing, when more than driving on
         self._waypoint = 0
+        self._replans = 0  # new paths the current goal took
+        self._guard_stops = 0  # steps in a row the guard stopped the goal's command
+        self._replan_due: str | None = None  # the guard's reason, when a new path is due
 
     # -- planning -----------------------------------------------------------------------------
     def world(self, m: MapView) -> PlanningWorld:
@@ -176,8 +191,10 @@ class Navigator:
                 self.check_goal(g)
                 p = plan_from(world, start, goal_xy, planner, g.heading)
             except NoPathError as exc:
-                where = f"goal {i + 1} of {len(goals)}: " if len(goals) > 1 else ""
-                raise NoPathError(exc.reason, where + str(exc)) from exc
+                at = start[:2] if exc.reason == "start_in_obstacle" else goal_xy
+                why = refusal(exc.reason, goal_name(i, len(goals)), planner, world, m.ids, at)
+                log.info("goal %d refused (%s): %s", i + 1, exc.reason, exc)
+                raise NoPathError(exc.reason, why) from exc
             legs.append(p)
             heading = g.heading if g.heading is not None else float(p.waypoints[-1, 2])
             start = np.array([g.x, g.y, heading])
@@ -189,6 +206,7 @@ class Navigator:
             self.route = replace(self.route, state="cancelled", reason=reason)
         self.mode = "idle"
         self.path = None
+        self.note = None
 
     def start_circle(
         self, pose: NDArray[np.float64], pose_cov: NDArray[np.float64] | None, m: MapView
@@ -206,7 +224,21 @@ class Navigator:
     def start_route(self, goals: Sequence[GoalPose], planner: str, first_leg: Path) -> None:
         self.route = RouteProgress(tuple(goals), 0, planner, "driving")
         self.mode = "goal"
+        self._replans = 0
         self._begin_leg(first_leg)
+
+    def route_message(self) -> str | None:
+        """The route's line for the dashboard: where it drives to, or how it ended."""
+        r = self.route
+        if r is None:
+            return None
+        n = len(r.goals)
+        if r.state == "driving":
+            to = f"goal {r.leg + 1} of {n}" if n > 1 else "the goal"
+            return f"Driving to {to}" + (f" ({self.note})" if self.note else "")
+        if r.state == "reached":
+            return "Goal reached." if n == 1 else f"All {n} goals reached."
+        return r.reason
 
     def _remaining_clear(self, world: PlanningWorld, pose: NDArray[np.float64]) -> bool:
         """Is the path still ahead - from the car through the waypoint it drives to - clear?
@@ -225,6 +257,8 @@ class Navigator:
         assert self.route is not None
         self.path = path
         self._waypoint = 0
+        self._guard_stops = 0
+        self._replan_due = None
         self.follower.start(path, self.route.goals[self.route.leg].heading)
 
     def _replan_leg(self, pose: NDArray[np.float64], m: MapView) -> None:
@@ -239,6 +273,53 @@ class Navigator:
         self.route = replace(self.route, state="failed", reason=reason)
         self.mode = "idle"
         self.path = None
+        self.note = None
+
+    def _ending(
+        self, code: str, pose: NDArray[np.float64], world: PlanningWorld, m: MapView
+    ) -> str:
+        """The sentence for the current goal ending unreached with the follower's ``code``."""
+        assert self.route is not None
+        r = self.route
+        g = r.goals[r.leg]
+        err = None
+        if g.heading is not None:
+            err = abs(math.remainder(float(pose[2]) - g.heading, 2.0 * math.pi))
+        e = Ending(
+            goal_name(r.leg, len(r.goals)),
+            r.planner,
+            float(math.hypot(g.x - pose[0], g.y - pose[1])),
+            err,
+            blocker(world, m.ids, np.asarray(pose, dtype=float)[:2]),
+        )
+        return ended(code, e, self._replans)
+
+    def _try_replan(
+        self, pose: NDArray[np.float64], m: MapView, world: PlanningWorld, code: str, why: str
+    ) -> bool:
+        """A new path for the current goal from ``pose`` (the route's planner and the other in
+        turn); when the tries are used up or neither plans, the route ends (False)."""
+        assert self.route is not None
+        r = self.route
+        if self._replans >= MAX_REPLANS:
+            self._fail(self._ending(code, pose, world, m))
+            return False
+        self._replans += 1
+        other = other_planner(r.planner)
+        order = (r.planner, other) if self._replans % 2 == 1 else (other, r.planner)
+        g = r.goals[r.leg]
+        for planner in order:
+            try:
+                p = plan_from(world, pose, np.array([g.x, g.y]), planner, g.heading)
+            except NoPathError as exc:
+                log.info("new path by %s refused: %s", planner, exc)
+                continue
+            log.info("goal %d: new path %d by %s (%s)", r.leg + 1, self._replans, planner, why)
+            self._begin_leg(p)
+            self.note = f"new path {self._replans} of {MAX_REPLANS}: the way was blocked"
+            return True
+        self._fail(self._ending(code, pose, world, m))
+        return False
 
     # -- the step -----------------------------------------------------------------------------
     def step(self, pose: NDArray[np.float64], t: float, m: MapView) -> DriveCommand:
@@ -249,34 +330,69 @@ class Navigator:
             return STOP
         world = self.world(m)
         self.follower.clearance = world.point_clearance
-        if not self._remaining_clear(world, pose):
+        if self._replan_due is not None:  # the guard keeps stopping the car: a new path
+            why, self._replan_due = self._replan_due, None
+            if not self._try_replan(pose, m, world, "blocked", why):
+                return STOP
+        elif not self._remaining_clear(world, pose):
             try:
                 self._replan_leg(pose, m)
                 log.info("path blocked by the updated map: replanned leg %d", self.route.leg + 1)
             except NoPathError as exc:
-                self._fail(f"path blocked and no new path: {exc}")
+                log.info("no new path round the updated map: %s", exc)
+                self._fail_plan(exc, pose, world, m)
                 return STOP
         status = self.follower.step(pose, t)
+        if status.state == "failed":
+            code = failure_code(status.reason)
+            log.info("goal %d: %s", self.route.leg + 1, status.reason)
+            if code not in RETRY_CODES:
+                self._fail(self._ending(code, pose, world, m))
+                return STOP
+            if not self._try_replan(pose, m, world, code, status.reason or code):
+                return STOP
+            status = self.follower.step(pose, t)
+            if status.state == "failed":  # the new path fails at once: that is the end
+                self._fail(self._ending(failure_code(status.reason), pose, world, m))
+                return STOP
         self._waypoint = status.waypoint_index
+        assert self.path is not None
         remaining = float(math.hypot(*(self.path.waypoints[-1, :2] - pose[:2])))
         self.route = replace(self.route, distance_remaining_m=remaining)
-        if status.state == "failed":
-            self._fail(status.reason or "the follower gave up")
-            return STOP
         if status.state == "reached":
-            if self.route.leg + 1 >= len(self.route.goals):
-                self.route = replace(self.route, state="reached", distance_remaining_m=0.0)
-                self.mode = "idle"
-                self.path = None
-                return STOP
-            self.route = replace(self.route, leg=self.route.leg + 1)
-            try:
-                self._replan_leg(pose, m)
-            except NoPathError as exc:
-                self._fail(f"cannot plan goal {self.route.leg + 1}: {exc}")
-                return STOP
-            return self.follower.step(pose, t).command
+            return self._next_leg(pose, t, m, world)
         return status.command
+
+    def _next_leg(
+        self, pose: NDArray[np.float64], t: float, m: MapView, world: PlanningWorld
+    ) -> DriveCommand:
+        """The current goal is reached: the route ends, or the next leg starts from here."""
+        assert self.route is not None
+        self.note = None
+        if self.route.leg + 1 >= len(self.route.goals):
+            self.route = replace(self.route, state="reached", distance_remaining_m=0.0)
+            self.mode = "idle"
+            self.path = None
+            return STOP
+        self.route = replace(self.route, leg=self.route.leg + 1)
+        self._replans = 0
+        try:
+            self._replan_leg(pose, m)
+        except NoPathError as exc:
+            self._fail_plan(exc, pose, world, m)
+            return STOP
+        return self.follower.step(pose, t).command
+
+    def _fail_plan(
+        self, exc: NoPathError, pose: NDArray[np.float64], world: PlanningWorld, m: MapView
+    ) -> None:
+        """End the route because the current goal cannot be planned from ``pose`` any more."""
+        assert self.route is not None
+        r = self.route
+        g = r.goals[r.leg]
+        at = pose[:2] if exc.reason == "start_in_obstacle" else np.array([g.x, g.y])
+        name = goal_name(r.leg, len(r.goals))
+        self._fail(refusal(exc.reason, name, r.planner, world, m.ids, at))
 
     # -- the guard ----------------------------------------------------------------------------
     def guard(
@@ -291,6 +407,8 @@ class Navigator:
         stops the car, the circle ends (idle)."""
         scene = self.scene(m, pose_cov)
         verdict = guard_command(pose, command, scene, self.body, self.guard_config)
+        if self.mode == "goal":
+            self._guarded_goal(command, verdict)
         if self.mode != "circle" or verdict.action is GuardAction.CLEAR:
             return verdict
         try:
@@ -308,3 +426,16 @@ class Navigator:
             log.warning("circle ended by the guard: %s", verdict.reason)
             self.set_idle()
         return verdict
+
+    def _guarded_goal(self, command: DriveCommand, verdict: GuardVerdict) -> None:
+        """The follower learns the speed the guard let through (its ramps and simulations start
+        from it); a stop held :data:`GUARD_STOPS_TO_REPLAN` steps asks for a new path."""
+        if verdict.command.speed != command.speed:
+            self.follower.last_speed = verdict.command.speed
+        if verdict.action is not GuardAction.STOPPED:
+            self._guard_stops = 0
+            return
+        self._guard_stops += 1
+        if self._guard_stops >= GUARD_STOPS_TO_REPLAN:
+            self._guard_stops = 0
+            self._replan_due = verdict.reason or "the guard stopped the car"

@@ -164,7 +164,9 @@ def test_a_route_whose_goal_turns_out_blocked_fails_with_the_reason() -> None:
     r = core.step(still(reading(core, 9, (2.0, 0.0), 0.5)), 0.5)  # a stand on the goal
     assert r.state.mode == "idle" and r.command == DriveCommand(0.0, 0.0)
     assert r.state.route is not None and r.state.route.state == "failed"
-    assert "path blocked and no new path" in (r.state.route.reason or "")
+    reason = r.state.route.reason or ""
+    assert "too close to landmark 9's stand" in reason and "Pick a goal" in reason, reason
+    assert r.state.message == reason  # the Drive card says how the route ended
 
 
 def test_reset_forgets_the_map_keeps_the_pose_and_is_recorded() -> None:

@@ -54,7 +54,7 @@ def test_goal_outside_the_arena_is_refused_with_the_bounds() -> None:
     try:
         nav.plan_route(np.zeros(3), [GoalPose(5.0, 0.0)], "voronoi", empty)
     except Exception as exc:  # NoPathError
-        assert getattr(exc, "reason", "") == "outside_arena" and "x -3.00..3.00" in str(exc)
+        assert getattr(exc, "reason", "") == "outside_arena" and "x -2.85 to 2.85 m" in str(exc)
     else:
         raise AssertionError("a goal outside the arena was accepted")
 

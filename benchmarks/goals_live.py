@@ -1,0 +1,384 @@
+"""Goals in the live service on a Pi-class core: are they reached, and does anything touch a stand?
+
+Starts ``picar-slam serve --sim --circle --no-record`` (the simulated car with its lag and noise,
+the rendered camera and the real vision pipeline, collisions on) under ``../shared/tools/pi-core``
+(one core made about as slow as a Raspberry Pi 4 core; ``--share K`` gives pi-core's K), lets
+the circle form the map (every true landmark mapped, or ``--map-timeout`` s), stops, then sends
+``--goals`` seeded random goals one after another through ``POST /api/goal`` (every second one
+with a heading), each waited for until the route ends. A goal is drawn uniformly in the arena,
+away from the walls and the true stands, at least ``MIN_TRIP_M`` from the car, and kept only
+when ``POST /api/plan`` accepts it from where the car is (a reachable goal); the refusals of
+``/api/plan`` are kept too, to check their wording. ``--circle-runs`` times, evenly among the
+goals, the circle is started from where the last goal left the car (a random pose) and driven
+for ``--circle-s`` seconds.
+
+Figures (keys of ``--json``):
+
+- ``goals``: goals sent; ``reached``: of them, those whose route ended ``reached`` with the
+  simulator's true pose within 0.05 m of the goal and, for a goal with a heading, 10 deg of it;
+- ``contacts``: collisions of the simulated body with a stand or the wall (the service's
+  ``collision ...`` fault) while driving goals; ``circle_contacts`` the same in the circle runs;
+  each is cleared so the run goes on;
+- ``refused``: goals ``/api/goal`` refused (409), each reason kept;
+- ``median_s_to_goal``: median wall time from the goal request to ``reached`` (reached goals);
+- ``circle_runs``: circle runs started (a refused circle is no run; its reason is kept).
+
+Every refusal and every goal that ended otherwise must carry a reason for the person at the
+dashboard (:func:`server.goal_reasons.wording_problems` finds none of the developer's words in
+it); the table lists them.
+
+    .venv/bin/python benchmarks/goals_live.py [--goals 20] [--circle-runs 5] [--circle-s 60]
+        [--seed 1] [--share K] [--cpu N] [--json]
+
+Goals (issue 12): >= 19/20 goals reached, 0 contacts in goals and circle runs, every refusal
+with a user-facing reason; the whole run under 15 minutes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+from pi_class import PI_CORE, START_TIMEOUT_S, pi_core_share
+from service_load import TOKEN, start_service, stop_service
+
+from server.goal_reasons import wording_problems
+
+POSITION_TOL_M = 0.05
+HEADING_TOL_RAD = math.radians(10.0)
+MIN_TRIP_M = 0.4  # a goal at least this far from the car
+WALL_KEEP_M = 0.35  # goals drawn this far inside the walls
+STAND_KEEP_M = 0.5  # and this far from every true stand centre
+POLL_S = 0.5
+MAP_SEMI_MAJOR_M = 0.08  # the map has formed when every 95 % semi-major axis is below this
+DRAWS = 200  # candidate goals tried before giving up on one
+
+
+@dataclass(frozen=True)
+class GoalResult:
+    goal: tuple[float, float, float | None]
+    state: str
+    reason: str | None
+    seconds: float
+    true_error_m: float | None
+    true_heading_error_deg: float | None
+    reached: bool
+
+
+@dataclass
+class Run:
+    results: list[GoalResult] = field(default_factory=list)
+    refusals: list[str] = field(default_factory=list)  # /api/goal 409s
+    plan_refusals: list[str] = field(default_factory=list)  # /api/plan 409s while drawing
+    contacts: list[str] = field(default_factory=list)
+    circle_contacts: list[str] = field(default_factory=list)
+    circle_runs: int = 0
+    circle_refusals: list[str] = field(default_factory=list)
+    circle_ends: list[str] = field(default_factory=list)  # circles the guard ended early
+    map_formed_s: float | None = None
+    landmarks_mapped: int = 0
+
+
+class Client:
+    """The API as a user's script drives it (token in the header), with the collision check:
+    every answer from ``/api/status`` or ``/api/state`` that shows a collision fault is counted
+    (once) and cleared."""
+
+    def __init__(self, base: str) -> None:
+        self.http = httpx.Client(
+            base_url=base, timeout=30.0, headers={"Authorization": f"Bearer {TOKEN}"}
+        )
+        self.in_collision = False
+
+    def state(self, contacts: list[str]) -> dict[str, Any]:
+        s = dict(self.http.get("/api/state").json())
+        fault = s.get("fault")
+        if fault and "collision" in fault:
+            if not self.in_collision:
+                contacts.append(f"step {s['step']}: {fault}")
+            self.in_collision = True
+            self.http.post("/api/fault/clear")
+        elif fault:  # another fault (overruns): clear it so the run goes on, and say so
+            print(f"fault (not a contact), cleared: {fault}", file=sys.stderr)
+            self.http.post("/api/fault/clear")
+        else:
+            self.in_collision = False
+        return s
+
+
+def true_errors(
+    state: dict[str, Any], goal: tuple[float, float, float | None]
+) -> tuple[float, float]:
+    """Distance (m) and heading error (deg; 0 without a goal heading) of the true pose."""
+    x, y, th = state["truth"]["pose"]
+    d = math.hypot(x - goal[0], y - goal[1])
+    if goal[2] is None:
+        return d, 0.0
+    return d, abs(math.degrees(math.atan2(math.sin(th - goal[2]), math.cos(th - goal[2]))))
+
+
+def wait_for_map(c: Client, run: Run, timeout_s: float) -> None:
+    """Drive the circle until every true landmark is mapped with a small ellipse."""
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout_s:
+        s = c.state(run.contacts)
+        lms, truth = s["landmarks"], s["truth"]["landmarks"]
+        run.landmarks_mapped = len(lms)
+        if len(lms) >= len(truth) and all(
+            lm["ellipse"]["semi_major"] < MAP_SEMI_MAJOR_M for lm in lms
+        ):
+            run.map_formed_s = time.monotonic() - t0
+            return
+        time.sleep(2.0)
+
+
+def draw_goal(
+    c: Client, run: Run, rng: np.random.Generator, arena: list[float], with_heading: bool
+) -> tuple[float, float, float | None] | None:
+    """A random goal the planner accepts from where the car is (None after DRAWS tries)."""
+    s = c.state(run.contacts)
+    stands = np.array(list(s["truth"]["landmarks"].values()), dtype=float).reshape(-1, 2)
+    here = np.array([s["pose"]["x"], s["pose"]["y"]])
+    xmin, ymin, xmax, ymax = arena
+    for _ in range(DRAWS):
+        p = rng.uniform(
+            [xmin + WALL_KEEP_M, ymin + WALL_KEEP_M], [xmax - WALL_KEEP_M, ymax - WALL_KEEP_M]
+        )
+        heading = float(rng.uniform(-math.pi, math.pi)) if with_heading else None
+        if np.hypot(*(p - here)) < MIN_TRIP_M:
+            continue
+        if stands.size and np.min(np.hypot(*(stands - p).T)) < STAND_KEEP_M:
+            continue
+        goal = {"x": round(float(p[0]), 3), "y": round(float(p[1]), 3), "heading": heading}
+        r = c.http.post("/api/plan", json={"goals": [goal]})
+        if r.status_code == 200:
+            return goal["x"], goal["y"], heading
+        run.plan_refusals.append(str(r.json().get("detail")))
+    return None
+
+
+def drive_goal(
+    c: Client, run: Run, goal: tuple[float, float, float | None], timeout_s: float
+) -> None:
+    body = {"x": goal[0], "y": goal[1], "heading": goal[2]}
+    t0 = time.monotonic()
+    r = c.http.post("/api/goal", json=body)
+    if r.status_code != 200:
+        run.refusals.append(f"{r.status_code}: {r.json().get('detail')}")
+        run.results.append(GoalResult(goal, "refused", run.refusals[-1], 0.0, None, None, False))
+        return
+    s = c.state(run.contacts)
+    while time.monotonic() - t0 < timeout_s:
+        route = s.get("route") or {}
+        if s["mode"] != "goal" and route.get("state") != "driving":
+            break
+        time.sleep(POLL_S)
+        s = c.state(run.contacts)
+    else:
+        c.http.post("/api/stop")
+    seconds = time.monotonic() - t0
+    route = s.get("route") or {}
+    state = str(route.get("state", "none")) if s["mode"] != "goal" else "benchmark timeout"
+    d, dh = true_errors(s, goal)
+    ok = state == "reached" and d <= POSITION_TOL_M and dh <= math.degrees(HEADING_TOL_RAD)
+    reason = route.get("reason") or (s.get("fault") and f"fault: {s['fault']}")
+    run.results.append(GoalResult(goal, state, reason, seconds, d, dh, ok))
+
+
+def drive_circle(c: Client, run: Run, seconds: float) -> None:
+    r = c.http.post("/api/start", json={"mode": "circle"})
+    if r.status_code != 200:
+        run.circle_refusals.append(f"{r.status_code}: {r.json().get('detail')}")
+        return
+    run.circle_runs += 1
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < seconds:
+        time.sleep(POLL_S)
+        s = c.state(run.circle_contacts)
+        if s["mode"] != "circle" and not s.get("fault"):
+            status = c.http.get("/api/status").json()
+            run.circle_ends.append(f"after {time.monotonic() - t0:.0f} s: {status.get('message')}")
+            break
+    c.http.post("/api/stop")
+
+
+def circle_after(goals: int, runs: int) -> set[int]:
+    """After which goals (0-based) a circle run starts: evenly spread, the last after the last."""
+    return {round((k + 1) * goals / runs) - 1 for k in range(runs)} if runs else set()
+
+
+def drive(args: argparse.Namespace, base: str, arena: list[float]) -> Run:
+    run = Run()
+    c = Client(base)
+    wait_for_map(c, run, args.map_timeout)
+    c.http.post("/api/stop")
+    rng = np.random.default_rng(args.seed)
+    circles = circle_after(args.goals, args.circle_runs)
+    for i in range(args.goals):
+        goal = draw_goal(c, run, rng, arena, with_heading=i % 2 == 1)
+        if goal is None:
+            run.results.append(
+                GoalResult(
+                    (math.nan, math.nan, None), "no goal drawn", None, 0.0, None, None, False
+                )
+            )
+        else:
+            drive_goal(c, run, goal, args.goal_timeout)
+        r = run.results[-1]
+        print(
+            f"goal {i + 1}: {r.state} in {r.seconds:.0f} s, true error {r.true_error_m} m "
+            f"{r.true_heading_error_deg} deg; {r.reason}",
+            file=sys.stderr,
+        )
+        if i in circles:
+            drive_circle(c, run, args.circle_s)
+    return run
+
+
+def measure(args: argparse.Namespace) -> dict[str, Any]:
+    wrapper = [str(args.pi_core)] + (["--share", str(args.share)] if args.share else [])
+    wrapper += (["--cpu", str(args.cpu)] if args.cpu is not None else []) + ["--"]
+    t_start = time.monotonic()
+    with tempfile.TemporaryDirectory(prefix="picar-goals-live-") as d:
+        proc, port, log = start_service(Path(d), "camera", wrapper)
+        base = f"http://127.0.0.1:{port}"
+        try:
+            cfg = wait_config(base, proc, log)
+            share = pi_core_share(log.read_text())
+            run = drive(args, base, list(cfg["arena"]))
+            status = httpx.get(f"{base}/api/status", timeout=30.0).json()
+        finally:
+            stop_service(proc)
+    return summarise(args, run, share, status, time.monotonic() - t_start)
+
+
+def wait_config(base: str, proc: Any, log: Path) -> dict[str, Any]:
+    end = time.monotonic() + START_TIMEOUT_S
+    while True:
+        if proc.poll() is not None:
+            raise RuntimeError(f"the service exited:\n{log.read_text()[-3000:]}")
+        try:
+            return dict(httpx.get(f"{base}/api/config", timeout=2.0).json())
+        except httpx.HTTPError:
+            pass
+        if time.monotonic() > end:
+            raise RuntimeError(f"the service did not start within {START_TIMEOUT_S:.0f} s")
+        time.sleep(0.5)
+
+
+def summarise(
+    args: argparse.Namespace, run: Run, share: int | None, status: dict[str, Any], wall_s: float
+) -> dict[str, Any]:
+    times = [r.seconds for r in run.results if r.reached]
+    ended = [r.reason or "(no reason)" for r in run.results if r.state not in ("reached",)]
+    worded = run.refusals + run.plan_refusals + run.circle_refusals + ended + run.circle_ends
+    return {
+        "goals": len(run.results),
+        "reached": sum(r.reached for r in run.results),
+        "contacts": len(run.contacts),
+        "refused": len(run.refusals),
+        "median_s_to_goal": float(np.median(times)) if times else None,
+        "circle_runs": run.circle_runs,
+        "circle_contacts": len(run.circle_contacts),
+        # for the table only
+        "_share": share,
+        "_wall_s": wall_s,
+        "_map_formed_s": run.map_formed_s,
+        "_landmarks_mapped": run.landmarks_mapped,
+        "_results": run.results,
+        "_contact_list": run.contacts + run.circle_contacts,
+        "_worded": worded,
+        "_developer_worded": [w for w in worded if wording_problems(w)],
+        "_circle_refusals": run.circle_refusals,
+        "_circle_ends": run.circle_ends,
+        "_plan_refusals": len(run.plan_refusals),
+        "_overruns": status["health"].get("overruns"),
+        "_steps": status.get("step"),
+        "_loadavg": os.getloadavg(),
+    }
+
+
+def _f(v: float | None, fmt: str = ".3f") -> str:
+    return "-" if v is None else format(v, fmt)
+
+
+def table(r: dict[str, Any]) -> str:
+    ok = lambda good: "ok" if good else "MISSED"  # noqa: E731
+    g = r["goals"]
+    lines = [
+        f"Goals in the live service: the service got ~1/{r['_share']} of one core (pi-core); "
+        f"whole run {r['_wall_s'] / 60:.1f} min; map formed after "
+        f"{_f(r['_map_formed_s'], '.0f')} s of circling ({r['_landmarks_mapped']} landmarks)",
+        f"machine load average {r['_loadavg'][0]:.1f} / {r['_loadavg'][1]:.1f} (1 / 5 min), "
+        f"{os.cpu_count()} cores (shared: other work runs beside it); loop overruns "
+        f"{r['_overruns']} in {r['_steps']} steps",
+        "",
+        f"{'figure':<26}{'value':>10}  goal",
+        f"{'goals':<26}{g:>10d}",
+        f"{'reached (true pose)':<26}{r['reached']:>10d}  >= {g - g // 20}  "
+        f"{ok(r['reached'] >= g - g // 20)}",
+        f"{'contacts':<26}{r['contacts']:>10d}  0  {ok(r['contacts'] == 0)}",
+        f"{'refused':<26}{r['refused']:>10d}",
+        f"{'median s to goal':<26}{_f(r['median_s_to_goal'], '.1f'):>10}",
+        f"{'circle runs':<26}{r['circle_runs']:>10d}",
+        f"{'circle contacts':<26}{r['circle_contacts']:>10d}  0  {ok(r['circle_contacts'] == 0)}",
+        f"{'reasons for developers':<26}{len(r['_developer_worded']):>10d}  0  "
+        f"{ok(not r['_developer_worded'])}",
+        f"{'whole run [min]':<26}{r['_wall_s'] / 60:>10.1f}  < 15  {ok(r['_wall_s'] < 900)}",
+        "",
+        f"{'#':>3} {'goal x, y, heading':<26}{'end':<18}{'s':>6}{'true m':>8}{'deg':>6}",
+    ]
+    for i, x in enumerate(r["_results"], 1):
+        h = "-" if x.goal[2] is None else f"{math.degrees(x.goal[2]):.0f}"
+        where = f"{x.goal[0]:.2f}, {x.goal[1]:.2f}, {h}"
+        lines.append(
+            f"{i:>3} {where:<26}{x.state:<18}{x.seconds:>6.0f}{_f(x.true_error_m):>8}"
+            f"{_f(x.true_heading_error_deg, '.1f'):>6}" + ("" if x.reached else "  NOT REACHED")
+        )
+    lines += [f"contact: {c}" for c in r["_contact_list"]]
+    lines += [f"said: {w}" for w in r["_worded"]]
+    lines += [f"developer words in: {w} ({wording_problems(w)})" for w in r["_developer_worded"]]
+    lines.append(f"{r['_plan_refusals']} drawn goals refused by /api/plan (redrawn)")
+    return "\n".join(lines)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--goals", type=int, default=20, help="goals sent (default 20)")
+    ap.add_argument("--circle-runs", type=int, default=5, help="circle runs (default 5)")
+    ap.add_argument("--circle-s", type=float, default=60.0, help="seconds each circle runs")
+    ap.add_argument("--seed", type=int, default=1, help="seed of the random goals")
+    ap.add_argument("--map-timeout", type=float, default=240.0, help="s of circling at most")
+    ap.add_argument("--goal-timeout", type=float, default=120.0, help="s one goal may take")
+    ap.add_argument("--share", type=int, default=0, help="pi-core's K (default: its calibration)")
+    ap.add_argument("--cpu", type=int, default=None, help="the core pi-core pins to")
+    ap.add_argument("--pi-core", type=Path, default=PI_CORE, help="the pi-core tool")
+    ap.add_argument("--json", action="store_true", help="print one JSON object (table on stderr)")
+    args = ap.parse_args()
+    if not (0 <= args.goals <= 200 and 0 <= args.circle_runs <= args.goals):
+        ap.error("keep it bounded: goals 0..200, circle runs 0..goals (each starts after a goal)")
+    if not (0 < args.circle_s <= 600 and args.share >= 0):
+        ap.error("--circle-s must be in (0, 600] s and --share a whole number >= 0")
+    if not args.pi_core.is_file():
+        ap.error(f"pi-core not found at {args.pi_core}: give its path with --pi-core")
+    result = measure(args)
+    if args.json:
+        print(json.dumps({k: v for k, v in result.items() if not k.startswith("_")}))
+        print(table(result), file=sys.stderr)
+    else:
+        print(table(result))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
