@@ -62,6 +62,7 @@ STAND_KEEP_M = 0.5  # and this far from every true stand centre
 POLL_S = 0.5
 MAP_SEMI_MAJOR_M = 0.08  # the map has formed when every 95 % semi-major axis is below this
 DRAWS = 200  # candidate goals tried before giving up on one
+FAULT_RESENDS = 3  # a goal cut short by a fault that is no contact (overruns) is sent again
 
 
 @dataclass(frozen=True)
@@ -85,6 +86,8 @@ class Run:
     circle_runs: int = 0
     circle_refusals: list[str] = field(default_factory=list)
     circle_ends: list[str] = field(default_factory=list)  # circles the guard ended early
+    faults: list[str] = field(default_factory=list)  # faults that were no contact
+    resends: int = 0  # goals sent again after such a fault
     map_formed_s: float | None = None
     landmarks_mapped: int = 0
 
@@ -94,7 +97,8 @@ class Client:
     every answer from ``/api/status`` or ``/api/state`` that shows a collision fault is counted
     (once) and cleared."""
 
-    def __init__(self, base: str) -> None:
+    def __init__(self, base: str, faults: list[str]) -> None:
+        self.faults = faults
         self.http = httpx.Client(
             base_url=base, timeout=30.0, headers={"Authorization": f"Bearer {TOKEN}"}
         )
@@ -108,7 +112,8 @@ class Client:
                 contacts.append(f"step {s['step']}: {fault}")
             self.in_collision = True
             self.http.post("/api/fault/clear")
-        elif fault:  # another fault (overruns): clear it so the run goes on, and say so
+        elif fault:  # another fault (overruns, perception): cleared so the run goes on
+            self.faults.append(f"step {s['step']}: {fault}")
             print(f"fault (not a contact), cleared: {fault}", file=sys.stderr)
             self.http.post("/api/fault/clear")
         else:
@@ -132,6 +137,8 @@ def wait_for_map(c: Client, run: Run, timeout_s: float) -> None:
     t0 = time.monotonic()
     while time.monotonic() - t0 < timeout_s:
         s = c.state(run.contacts)
+        if s["mode"] == "idle" and not s.get("fault"):  # a fault stopped the circle: again
+            c.http.post("/api/start", json={"mode": "circle"})
         lms, truth = s["landmarks"], s["truth"]["landmarks"]
         run.landmarks_mapped = len(lms)
         if len(lms) >= len(truth) and all(
@@ -170,22 +177,22 @@ def draw_goal(
 def drive_goal(
     c: Client, run: Run, goal: tuple[float, float, float | None], timeout_s: float
 ) -> None:
+    """Send the goal and wait for its route to end (sent again after a fault not a contact)."""
     body = {"x": goal[0], "y": goal[1], "heading": goal[2]}
     t0 = time.monotonic()
-    r = c.http.post("/api/goal", json=body)
-    if r.status_code != 200:
-        run.refusals.append(f"{r.status_code}: {r.json().get('detail')}")
-        run.results.append(GoalResult(goal, "refused", run.refusals[-1], 0.0, None, None, False))
-        return
-    s = c.state(run.contacts)
-    while time.monotonic() - t0 < timeout_s:
-        route = s.get("route") or {}
-        if s["mode"] != "goal" and route.get("state") != "driving":
+    for attempt in range(FAULT_RESENDS + 1):
+        r = c.http.post("/api/goal", json=body)
+        if r.status_code != 200:
+            run.refusals.append(f"{r.status_code}: {r.json().get('detail')}")
+            run.results.append(
+                GoalResult(goal, "refused", run.refusals[-1], 0.0, None, None, False)
+            )
+            return
+        faults, contacts = len(run.faults), len(run.contacts)
+        s = wait_route(c, run, t0 + timeout_s)
+        if len(run.faults) == faults or len(run.contacts) > contacts or attempt == FAULT_RESENDS:
             break
-        time.sleep(POLL_S)
-        s = c.state(run.contacts)
-    else:
-        c.http.post("/api/stop")
+        run.resends += 1
     seconds = time.monotonic() - t0
     route = s.get("route") or {}
     state = str(route.get("state", "none")) if s["mode"] != "goal" else "benchmark timeout"
@@ -193,6 +200,19 @@ def drive_goal(
     ok = state == "reached" and d <= POSITION_TOL_M and dh <= math.degrees(HEADING_TOL_RAD)
     reason = route.get("reason") or (s.get("fault") and f"fault: {s['fault']}")
     run.results.append(GoalResult(goal, state, reason, seconds, d, dh, ok))
+
+
+def wait_route(c: Client, run: Run, until: float) -> dict[str, Any]:
+    """Poll the state until the route ends (stopped at ``until``); the last state."""
+    s = c.state(run.contacts)
+    while time.monotonic() < until:
+        route = s.get("route") or {}
+        if s["mode"] != "goal" and route.get("state") != "driving":
+            return s
+        time.sleep(POLL_S)
+        s = c.state(run.contacts)
+    c.http.post("/api/stop")
+    return s
 
 
 def drive_circle(c: Client, run: Run, seconds: float) -> None:
@@ -204,8 +224,11 @@ def drive_circle(c: Client, run: Run, seconds: float) -> None:
     t0 = time.monotonic()
     while time.monotonic() - t0 < seconds:
         time.sleep(POLL_S)
+        faults = len(run.faults)
         s = c.state(run.circle_contacts)
-        if s["mode"] != "circle" and not s.get("fault"):
+        if len(run.faults) > faults:  # cleared a fault (not a contact): drive on
+            c.http.post("/api/start", json={"mode": "circle"})
+        elif s["mode"] != "circle" and not s.get("fault"):
             status = c.http.get("/api/status").json()
             run.circle_ends.append(f"after {time.monotonic() - t0:.0f} s: {status.get('message')}")
             break
@@ -219,7 +242,7 @@ def circle_after(goals: int, runs: int) -> set[int]:
 
 def drive(args: argparse.Namespace, base: str, arena: list[float]) -> Run:
     run = Run()
-    c = Client(base)
+    c = Client(base, run.faults)
     wait_for_map(c, run, args.map_timeout)
     c.http.post("/api/stop")
     rng = np.random.default_rng(args.seed)
@@ -302,6 +325,8 @@ def summarise(
         "_circle_refusals": run.circle_refusals,
         "_circle_ends": run.circle_ends,
         "_plan_refusals": len(run.plan_refusals),
+        "_faults": run.faults,
+        "_resends": run.resends,
         "_overruns": status["health"].get("overruns"),
         "_steps": status.get("step"),
         "_loadavg": os.getloadavg(),
@@ -349,6 +374,11 @@ def table(r: dict[str, Any]) -> str:
     lines += [f"said: {w}" for w in r["_worded"]]
     lines += [f"developer words in: {w} ({wording_problems(w)})" for w in r["_developer_worded"]]
     lines.append(f"{r['_plan_refusals']} drawn goals refused by /api/plan (redrawn)")
+    lines.append(
+        f"{len(r['_faults'])} faults that were no contact (cleared), {r['_resends']} goals sent "
+        "again after one"
+    )
+    lines += [f"fault: {f}" for f in r["_faults"][:8]]
     return "\n".join(lines)
 
 

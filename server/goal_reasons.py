@@ -189,8 +189,12 @@ def ended(code: str, e: Ending, tries: int) -> str:
             f"{e.goal} abandoned: the car's position estimate is not valid. Reset the map, "
             "then send the goal again."
         )
-    what = obstacle or "the landmarks' stands"
+    if obstacle is None:
+        return (
+            f"{e.goal} not reached: the way is blocked{again}. Pick a goal in more open space, "
+            f"or try the {other_planner(e.planner)} planner."
+        )
     return (
-        f"{e.goal} not reached: the way is blocked by {what}{again}. Pick a goal further "
+        f"{e.goal} not reached: the way is blocked by {obstacle}{again}. Pick a goal further "
         f"from it, or try the {other_planner(e.planner)} planner."
     )

@@ -34,14 +34,17 @@ from navigation.guard import (
     GuardConfig,
     GuardScene,
     GuardVerdict,
+    body_centres,
     guard_command,
+    label,
     make_scene,
     pick_circle,
+    scene_clearance,
 )
 from navigation.path import NoPathError, Path
 from navigation.planner import make_path, plan
 from navigation.world import ObstacleConfig, PlanningWorld, world_from_map
-from server.goal_reasons import Ending, blocker, ended, goal_name, other_planner, refusal
+from server.goal_reasons import Blocker, Ending, blocker, ended, goal_name, other_planner, refusal
 from server.state import GoalPose, Mode, RouteProgress
 
 log = logging.getLogger(__name__)
@@ -145,6 +148,7 @@ class Navigator:
         self._replans = 0  # new paths the current goal took
         self._guard_stops = 0  # steps in a row the guard stopped the goal's command
         self._replan_due: str | None = None  # the guard's reason, when a new path is due
+        self._blocked_by: str | None = None  # what the guard last stopped the goal's car for
 
     # -- planning -----------------------------------------------------------------------------
     def world(self, m: MapView) -> PlanningWorld:
@@ -225,6 +229,7 @@ class Navigator:
         self.route = RouteProgress(tuple(goals), 0, planner, "driving")
         self.mode = "goal"
         self._replans = 0
+        self._blocked_by = None
         self._begin_leg(first_leg)
 
     def route_message(self) -> str | None:
@@ -285,12 +290,15 @@ class Navigator:
         err = None
         if g.heading is not None:
             err = abs(math.remainder(float(pose[2]) - g.heading, 2.0 * math.pi))
+        near = blocker(world, m.ids, np.asarray(pose, dtype=float)[:2])
+        if code == "blocked" and self._blocked_by is not None:  # the guard named it
+            near = Blocker(self._blocked_by, 0.0)
         e = Ending(
             goal_name(r.leg, len(r.goals)),
             r.planner,
             float(math.hypot(g.x - pose[0], g.y - pose[1])),
             err,
-            blocker(world, m.ids, np.asarray(pose, dtype=float)[:2]),
+            near,
         )
         return ended(code, e, self._replans)
 
@@ -376,6 +384,7 @@ class Navigator:
             return STOP
         self.route = replace(self.route, leg=self.route.leg + 1)
         self._replans = 0
+        self._blocked_by = None
         try:
             self._replan_leg(pose, m)
         except NoPathError as exc:
@@ -408,7 +417,7 @@ class Navigator:
         scene = self.scene(m, pose_cov)
         verdict = guard_command(pose, command, scene, self.body, self.guard_config)
         if self.mode == "goal":
-            self._guarded_goal(command, verdict)
+            self._guarded_goal(pose, command, verdict, scene)
         if self.mode != "circle" or verdict.action is GuardAction.CLEAR:
             return verdict
         try:
@@ -427,7 +436,13 @@ class Navigator:
             self.set_idle()
         return verdict
 
-    def _guarded_goal(self, command: DriveCommand, verdict: GuardVerdict) -> None:
+    def _guarded_goal(
+        self,
+        pose: NDArray[np.float64],
+        command: DriveCommand,
+        verdict: GuardVerdict,
+        scene: GuardScene,
+    ) -> None:
         """The follower learns the speed the guard let through (its ramps and simulations start
         from it); a stop held :data:`GUARD_STOPS_TO_REPLAN` steps asks for a new path."""
         if verdict.command.speed != command.speed:
@@ -435,6 +450,8 @@ class Navigator:
         if verdict.action is not GuardAction.STOPPED:
             self._guard_stops = 0
             return
+        body = body_centres(np.asarray(pose, dtype=float)[None, :3], self.body.offset)
+        self._blocked_by = label(scene, int(scene_clearance(scene, body)[1][0]))
         self._guard_stops += 1
         if self._guard_stops >= GUARD_STOPS_TO_REPLAN:
             self._guard_stops = 0

@@ -104,3 +104,80 @@ def test_a_path_with_negative_clearance_is_refused_with_what_to_do() -> None:
         raise AssertionError("a path through an obstacle was accepted")
     around = make_path(world, np.array([[-1.0, 0.6], [1.0, 0.6]]), "visibility")
     assert checked(world, around) is around
+
+
+def _drive_until_ended(
+    nav: Navigator, pose: np.ndarray, cov: np.ndarray, m: MapView, steps: int
+) -> list[str | None]:
+    """Step the navigator and its guard with the car held where it is (the guard stops it);
+    the notes it showed, step by step."""
+    notes = []
+    for k in range(steps):
+        cmd = nav.step(pose, 0.5 * k, m)
+        nav.guard(pose, cov, m, cmd)
+        notes.append(nav.note)
+        if nav.mode == "idle":
+            break
+    return notes
+
+
+def test_a_goal_the_guard_keeps_stopping_gets_new_paths_then_ends_saying_why() -> None:
+    from server.goal_reasons import wording_problems
+    from server.navigator import GUARD_STOPS_TO_REPLAN, MAX_REPLANS
+
+    nav = _navigator()
+    empty = MapView(np.zeros((0, 2)), np.zeros((0, 2, 2)))
+    pose = np.array([-2.0, 0.0, np.pi])  # facing the wall, the goal between it and the car
+    cov = np.diag([0.25, 0.25, 1e-4])  # 0.5 m sigma: the guard keeps 1 m more from the wall
+    goals = [GoalPose(-2.6, 0.0)]
+    nav.start_route(goals, "voronoi", nav.plan_route(pose, goals, "voronoi", empty)[0])
+    assert nav.route_message() == "Driving to the goal"
+    notes = _drive_until_ended(nav, pose, cov, empty, 60)
+    assert f"new path 1 of {MAX_REPLANS}: the way was blocked" in notes
+    assert f"new path {MAX_REPLANS} of {MAX_REPLANS}: the way was blocked" in notes
+    # each new path after the guard's stops, and the end after the last: bounded
+    assert len(notes) <= GUARD_STOPS_TO_REPLAN * (MAX_REPLANS + 1) + 1
+    assert nav.mode == "idle" and nav.path is None and nav.route is not None
+    reason = nav.route.reason or ""
+    assert nav.route.state == "failed" and reason.startswith("The goal not reached: the way")
+    assert "the arena wall" in reason and wording_problems(reason) == [], reason
+    assert nav.route_message() == reason  # the Drive card says how it ended, not "driving"
+
+
+def test_a_turn_that_does_not_fit_gets_a_new_path_and_other_ends_say_what_to_do() -> None:
+    from server.goal_reasons import wording_problems
+
+    nav = _navigator()
+    empty = MapView(np.zeros((0, 2)), np.zeros((0, 2, 2)))
+    pose = np.array([0.0, 0.0, 0.0])
+    goals = [GoalPose(1.0, 0.0), GoalPose(1.0, 1.0, 0.0)]
+    nav.start_route(goals, "visibility", nav.plan_route(pose, goals, "visibility", empty)[0])
+    first = nav.path
+    nav.follower.cancel("blocked: the path ahead turns tighter than the car can")
+    cmd = nav.step(pose, 0.0, empty)
+    assert nav.mode == "goal" and nav.path is not first and cmd.speed > 0.0  # a new path
+    assert nav.route_message() == "Driving to goal 1 of 2 (new path 1 of 3: the way was blocked)"
+    nav.follower.cancel("timeout: goal not reached in 60 s (0.30 m and 20 deg off)")
+    nav.step(pose, 0.5, empty)  # no new path cures a timeout: the route ends
+    assert nav.route is not None and nav.route.state == "failed"
+    reason = nav.route.reason or ""
+    assert reason.startswith("Goal 1 of 2 not reached in time (1.00 m off)"), reason
+    assert wording_problems(reason) == []
+
+
+def test_a_goal_near_a_stand_is_refused_naming_it_and_what_to_do() -> None:
+    from navigation.path import NoPathError
+    from server.goal_reasons import wording_problems
+
+    nav = _navigator()
+    stand = MapView(np.array([[0.0, 0.8]]), np.array([np.eye(2) * 1e-4]), (3,))
+    goals = [GoalPose(1.0, 0.0), GoalPose(0.0, 0.75)]
+    try:
+        nav.plan_route(np.zeros(3), goals, "visibility", stand)
+    except NoPathError as exc:
+        text = str(exc)
+        assert exc.reason == "goal_in_obstacle"
+        assert text.startswith("Goal 2 of 2 is too close to landmark 3's stand"), text
+        assert "Pick a goal at least" in text and wording_problems(text) == []
+    else:
+        raise AssertionError("a goal on a stand was accepted")
