@@ -3,7 +3,8 @@
 Starts ``picar-slam serve --sim --circle --no-record`` (the simulated car with its lag and noise,
 the rendered camera and the real vision pipeline, collisions on) under ``../shared/tools/pi-core``
 (one core made about as slow as a Raspberry Pi 4 core; ``--share K`` gives pi-core's K), lets
-the circle form the map (every true landmark mapped, or ``--map-timeout`` s), stops, then sends
+the circle form the map (every true landmark mapped, then 30 s more; at most ``--map-timeout`` s),
+stops, then sends
 ``--goals`` seeded random goals one after another through ``POST /api/goal`` (every second one
 with a heading), each waited for until the route ends. A goal is drawn uniformly in the arena,
 away from the walls and the true stands, at least ``MIN_TRIP_M`` from the car, and kept only
@@ -60,7 +61,7 @@ MIN_TRIP_M = 0.4  # a goal at least this far from the car
 WALL_KEEP_M = 0.35  # goals drawn this far inside the walls
 STAND_KEEP_M = 0.5  # and this far from every true stand centre
 POLL_S = 0.5
-MAP_SEMI_MAJOR_M = 0.08  # the map has formed when every 95 % semi-major axis is below this
+MAP_SETTLE_S = 30.0  # the map has formed: every true landmark mapped, then this much more circle
 DRAWS = 200  # candidate goals tried before giving up on one
 FAULT_RESENDS = 3  # a goal cut short by a fault that is no contact (overruns) is sent again
 
@@ -133,7 +134,7 @@ def true_errors(
 
 
 def wait_for_map(c: Client, run: Run, timeout_s: float) -> None:
-    """Drive the circle until every true landmark is mapped with a small ellipse."""
+    """Drive the circle until every true landmark is mapped, and ``MAP_SETTLE_S`` more."""
     t0 = time.monotonic()
     while time.monotonic() - t0 < timeout_s:
         s = c.state(run.contacts)
@@ -141,10 +142,9 @@ def wait_for_map(c: Client, run: Run, timeout_s: float) -> None:
             c.http.post("/api/start", json={"mode": "circle"})
         lms, truth = s["landmarks"], s["truth"]["landmarks"]
         run.landmarks_mapped = len(lms)
-        if len(lms) >= len(truth) and all(
-            lm["ellipse"]["semi_major"] < MAP_SEMI_MAJOR_M for lm in lms
-        ):
+        if run.map_formed_s is None and len(lms) >= len(truth):
             run.map_formed_s = time.monotonic() - t0
+        if run.map_formed_s is not None and time.monotonic() - t0 > run.map_formed_s + MAP_SETTLE_S:
             return
         time.sleep(2.0)
 
@@ -182,6 +182,9 @@ def drive_goal(
     t0 = time.monotonic()
     for attempt in range(FAULT_RESENDS + 1):
         r = c.http.post("/api/goal", json=body)
+        if r.status_code == 409 and "in fault" in str(r.json().get("detail")):
+            c.state(run.contacts)  # a fault came between the poll and the goal: cleared, again
+            r = c.http.post("/api/goal", json=body)
         if r.status_code != 200:
             run.refusals.append(f"{r.status_code}: {r.json().get('detail')}")
             run.results.append(
@@ -388,7 +391,7 @@ def main() -> int:
     ap.add_argument("--circle-runs", type=int, default=5, help="circle runs (default 5)")
     ap.add_argument("--circle-s", type=float, default=60.0, help="seconds each circle runs")
     ap.add_argument("--seed", type=int, default=1, help="seed of the random goals")
-    ap.add_argument("--map-timeout", type=float, default=240.0, help="s of circling at most")
+    ap.add_argument("--map-timeout", type=float, default=150.0, help="s of circling at most")
     ap.add_argument("--goal-timeout", type=float, default=120.0, help="s one goal may take")
     ap.add_argument("--share", type=int, default=0, help="pi-core's K (default: its calibration)")
     ap.add_argument("--cpu", type=int, default=None, help="the core pi-core pins to")

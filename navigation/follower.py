@@ -48,6 +48,7 @@ from navigation.maneuver import (
     ManeuverSettings,
     PathTracker,
     Polyline,
+    StraightMove,
     choose_maneuver,
     keeps_clear,
     simulate,
@@ -60,6 +61,11 @@ from slam.motion import BicycleModel
 log = logging.getLogger(__name__)
 
 FollowState = Literal["driving", "reached", "failed"]
+# straight moves (m, signed: back first) tried before a turn onto the path where none fits
+BACK_OUT_M = (-0.15, -0.3, 0.15, 0.3)
+Phase = KPointTurn | StraightMove | PathTracker
+# a turn onto the path worth simulating: its name, its phases, where to resume on the path
+TurnCandidate = tuple[str, Callable[[], list[Phase]], tuple[float, int] | None]
 
 
 @dataclass(frozen=True)
@@ -86,6 +92,9 @@ class FollowerConfig:
     gains: PolarGains = field(default_factory=PolarGains)
     tracking_gains: PolarGains = field(default_factory=PolarGains)
     clearance_allowance: float = 0.015
+    # how far into the margin a turn onto the path may go where no turn keeps the allowance above
+    # (the car left in a tight spot): below the planner's margin, so the body keeps clear
+    tight_allowance: float = 0.04
     guard_horizon: float = 2.0  # s of path tracking simulated ahead to check it keeps clear
     max_corner_turns: int = 8
     reverse_hysteresis: float = 0.35
@@ -110,11 +119,10 @@ class FollowerConfig:
                 raise ValueError(
                     f"follower config: {name} must be a positive number; got {value!r}"
                 )
-        if not 0.0 <= self.clearance_allowance < 0.1:
-            raise ValueError(
-                "follower config: clearance_allowance must be in [0, 0.1) m; "
-                f"got {self.clearance_allowance!r}"
-            )
+        for name in ("clearance_allowance", "tight_allowance"):
+            value = getattr(self, name)
+            if not 0.0 <= value < 0.1:
+                raise ValueError(f"follower config: {name} must be in [0, 0.1) m; got {value!r}")
         if self.final_approach < 0 or self.max_recoveries < 0:
             raise ValueError("follower config: final_approach and max_recoveries must be >= 0")
         if self.time_limit is not None and not self.time_limit > 0:
@@ -205,6 +213,7 @@ class PathFollower:
         self._resume: tuple[float, int] | None = None
         self._maneuver_ok_until: float | None = None
         self._guard_ok_until: float | None = None
+        self._allowance = c.clearance_allowance  # into the margin, for the turn being driven
         self._period = c.control_period
         self._t0: float | None = None
         self._last_t: float | None = None
@@ -300,6 +309,8 @@ class PathFollower:
     def _desired(self, p: NDArray[np.float64]) -> DriveCommand:
         if self._mode == "begin":
             self._begin(p)
+        if self._allowance > self.config.clearance_allowance and self._out_of_margin(p):
+            self._allowance = self.config.clearance_allowance  # out of the tight spot
         if self._mode == "align" and not self._maneuver_keeps_clear(p):
             # the car has drifted from the simulated turn (model error): choose again from here
             self._turn_onto_path(p, "the turn onto the path would now enter an obstacle")
@@ -366,6 +377,9 @@ class PathFollower:
         if error > self.config.align_threshold or not self._track_is_safe(p):
             self._turn_onto_path(p, "cannot turn onto the path here", start=True)
 
+    def _out_of_margin(self, p: NDArray[np.float64]) -> bool:
+        return self.clearance is None or float(self.clearance(p[None, :2])[0]) >= 0.0
+
     def _path_direction_ahead(self) -> float:
         """Direction from the car's place on the path to the point a lookahead further on."""
         assert self._tracker is not None
@@ -408,7 +422,7 @@ class PathFollower:
             last_speed=self.last_speed,
             model=self._model,
         )
-        ok = keeps_clear(traj, self.clearance, self.config.clearance_allowance)
+        ok = keeps_clear(traj, self.clearance, self._allowance)
         self._maneuver_ok_until = t + 0.25 * self.config.guard_horizon if ok else None
         return ok
 
@@ -433,7 +447,7 @@ class PathFollower:
             last_speed=last_speed,
             model=self._model,
         )
-        return keeps_clear(traj, self.clearance, self.config.clearance_allowance)
+        return keeps_clear(traj, self.clearance, self._allowance)
 
     def _turn_onto_path(self, p: NDArray[np.float64], why: str, *, start: bool = False) -> None:
         """Stop and turn onto the path (in place, or at the corner ahead), checked by
@@ -545,14 +559,65 @@ class PathFollower:
                 )
         return out
 
+    def _back_out_candidates(self, p: NDArray[np.float64]) -> list[TurnCandidate]:
+        """Turns onto the path after first driving straight back (or on) a little: the way out
+        of a spot too tight to turn in (the car left beside a stand)."""
+        assert self._tracker is not None
+        m = self.config.maneuver
+        period = self._prediction_dt()
+        s0 = self._tracker.s
+        h = self._line.direction(s0, s0 + 0.3)
+        out: list[TurnCandidate] = []
+        for d in BACK_OUT_M:
+            for f in (1, -1):
+
+                def make(d: float = d, f: int = f) -> list[Phase]:
+                    move = StraightMove(
+                        p, float(p[2]), d, self.limits, speed=m.speed, period=period
+                    )
+                    turn = KPointTurn(
+                        h,
+                        self.limits,
+                        speed=m.speed,
+                        max_arc=0.5 * m.max_arc,
+                        tolerance=self.config.align_tolerance,
+                        first=f,
+                        period=period,
+                    )
+                    return [move, turn]
+
+                out.append(("back out", make, None))
+        return out
+
     def _choose_turn(
         self, p: NDArray[np.float64]
     ) -> tuple[Maneuver, tuple[float, int] | None] | None:
         """The quickest turn onto the path that keeps clear, and after which tracking the path
-        keeps clear too (both simulated)."""
+        keeps clear too (both simulated); only when none does, the turns after backing out; and
+        when none of those either, all of them again with ``tight_allowance``."""
+        c = self.config
+        self._allowance = c.clearance_allowance
+        turns, outs = self._turn_candidates(), self._back_out_candidates(p)
+        choice = self._quickest_turn(p, turns) or self._quickest_turn(p, outs)
+        if choice is None and c.tight_allowance > c.clearance_allowance:
+            self._allowance = c.tight_allowance
+            choice = self._quickest_turn(p, turns + outs)
+            if choice is None:
+                self._allowance = c.clearance_allowance
+            else:
+                log.info(
+                    "a tight spot: turning onto the path %.3f m into the margin", self._allowance
+                )
+        return choice
+
+    def _quickest_turn(
+        self,
+        p: NDArray[np.float64],
+        candidates: list[TurnCandidate],
+    ) -> tuple[Maneuver, tuple[float, int] | None] | None:
         best: tuple[float, Maneuver, tuple[float, int] | None] | None = None
         dt = self._prediction_dt()
-        for name, make, resume in self._turn_candidates():
+        for name, make, resume in candidates:
             m = Maneuver(name, make())
             end, speed, finished, traj, t = simulate(
                 p,
@@ -565,7 +630,7 @@ class PathFollower:
             )
             if not finished or (best is not None and t >= best[0]):
                 continue
-            if not keeps_clear(traj, self.clearance, self.config.clearance_allowance):
+            if not keeps_clear(traj, self.clearance, self._allowance):
                 continue
             if self.clearance is not None and not self._tracking_keeps_clear(end, speed, resume):
                 continue

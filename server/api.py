@@ -282,7 +282,7 @@ async def _start_route(svc: Service, goals: list[GoalPose], planner: str | None)
     try:
         legs = await asyncio.to_thread(svc.loop.start_route, goals, planner)
     except NoPathError as exc:
-        raise HTTPException(status_code=409, detail=f"no path ({exc.reason}): {exc}") from exc
+        raise HTTPException(status_code=409, detail=str(exc)) from exc
     except LoopFaultError as exc:
         raise HTTPException(status_code=409, detail=str(exc)) from exc
     return PlanOut(
@@ -432,7 +432,7 @@ def build_router() -> APIRouter:
         try:
             legs = await asyncio.to_thread(svc.loop.plan_route, _goals(body.goals), body.planner)
         except NoPathError as exc:
-            raise HTTPException(409, f"no path ({exc.reason}): {exc}") from exc
+            raise HTTPException(409, str(exc)) from exc
         return PlanOut(legs=[_path_out(p) for p in legs], length_m=sum(p.length_m for p in legs))
 
     @r.get("/route", responses=READ, response_model=RouteOut | None, dependencies=read)

@@ -27,7 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from navigation.command import DriveCommand
-from navigation.follower import PathFollower, failure_code
+from navigation.follower import FollowerConfig, PathFollower, failure_code
 from navigation.guard import (
     CarBody,
     GuardAction,
@@ -54,6 +54,20 @@ MAX_REPLANS = 3  # new paths one goal may take when its way is blocked, before i
 GUARD_STOPS_TO_REPLAN = 2  # steps in a row the guard stops a goal's command: a new path
 # the follower's failures a new path from where the car is may cure
 RETRY_CODES = frozenset({"blocked", "stalled", "no_maneuver", "no_progress"})
+# where the follower stops: the dashboard promises the goal within 0.05 m and 10 deg of the
+# car's true pose, and the estimate itself is a few centimetres and degrees off
+ARRIVAL_TOLERANCE_M = 0.03
+ARRIVAL_TOLERANCE_RAD = math.radians(6.0)
+
+
+def follower_config(period_s: float, cruise_speed: float) -> FollowerConfig:
+    """The service's path follower settings for the loop's period and cruise speed."""
+    return FollowerConfig(
+        position_tolerance=ARRIVAL_TOLERANCE_M,
+        heading_tolerance=ARRIVAL_TOLERANCE_RAD,
+        control_period=period_s,
+        cruise_speed=cruise_speed,
+    )
 
 
 @dataclass(frozen=True)

@@ -19,7 +19,7 @@ import numpy as np
 from hardware.interfaces import Car
 from navigation.command import DriveCommand
 from navigation.controller import CarLimits
-from navigation.follower import FollowerConfig, PathFollower
+from navigation.follower import PathFollower
 from navigation.guard import CarBody, GuardConfig
 from navigation.path import NoPathError
 from navigation.world import ObstacleConfig
@@ -28,7 +28,7 @@ from server.car_factory import open_car
 from server.config import ServiceConfig, sensor_settings
 from server.core import CoreSettings
 from server.loop import ControlLoop, LoopFaultError, LoopSettings, Publisher
-from server.navigator import Navigator
+from server.navigator import Navigator, follower_config
 from server.offthread import OffThread
 from server.perception import CameraPerception, DirectPerception, Perception, SensorSetup
 from server.recorder import Recorder
@@ -235,11 +235,7 @@ def _build(config: ServiceConfig, car: Car, world: Any, token: str) -> Service:
         stand = float(getattr(world, "stand_radius", 0.10))
     limits = CarLimits.from_geometry(geometry)
     follower = PathFollower(
-        limits,
-        FollowerConfig(
-            control_period=config.loop.period_s,
-            cruise_speed=min(nav.cruise_speed, geometry.max_speed),
-        ),
+        limits, follower_config(config.loop.period_s, min(nav.cruise_speed, geometry.max_speed))
     )
     navigator = Navigator(
         bounds=bounds,

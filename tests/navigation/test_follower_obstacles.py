@@ -156,3 +156,38 @@ def test_a_corner_too_sharp_for_the_car_is_taken_by_stopping_and_turning():
     assert st.state == "reached", st.reason
     assert "align" in modes  # it stopped and turned
     assert worst >= -FollowerConfig().clearance_allowance
+
+
+def follow_out_of_a_wedge(config: FollowerConfig):
+    """The car left between two stands by a circle (seen in the live service: landmarks 4 and 5
+    of the default world, their discs grown by 6 cm of uncertainty), facing one of them, sent
+    to a goal across the arena."""
+    from navigation.world import Disc, PlanningWorld
+
+    stands = np.array([[-1.382, 0.744], [-1.662, -0.223]])
+    world = PlanningWorld((-1.78, -1.28, 1.78, 1.28), [Disc(c, 0.54) for c in stands])
+    start = np.array([-1.27, 0.2, math.radians(60.0)])
+    assert 0.0 < world.point_clearance(start[None, :2])[0] < 0.03
+    path = plan(world, start, np.array([0.5, 0.3]), "voronoi")
+    follower = PathFollower(LIMITS, config, clearance=world.point_clearance)
+    follower.start(path, 0.0)
+    model = BicycleModel(LIMITS.wheelbase)
+    pose, t, worst = start.copy(), 0.0, math.inf
+    while t < 90.0:
+        st = follower.step(pose, t)
+        if st.state != "driving":
+            break
+        for _ in range(SUBSTEPS):
+            pose = model.step(pose, (st.command.speed, st.command.steering), 0.5 / SUBSTEPS)[0]
+            worst = min(worst, float(world.point_clearance(pose[None, :2])[0]))
+        t += 0.5
+    return st, worst
+
+
+def test_a_car_wedged_between_two_stands_turns_out_a_little_into_the_margin():
+    tight = FollowerConfig(control_period=0.5)
+    st, worst = follow_out_of_a_wedge(tight)
+    assert st.state == "reached", st.reason
+    assert worst >= -tight.tight_allowance - 1e-6  # never deeper than allowed: the body clears
+    st, _ = follow_out_of_a_wedge(FollowerConfig(control_period=0.5, tight_allowance=0.0))
+    assert st.state == "failed" and st.reason.startswith("blocked"), st.reason
