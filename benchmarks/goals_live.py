@@ -3,10 +3,11 @@
 Starts ``picar-slam serve --sim --circle --no-record`` (the simulated car with its lag and noise,
 the rendered camera and the real vision pipeline, collisions on) under ``../shared/tools/pi-core``
 (one core made about as slow as a Raspberry Pi 4 core; ``--share K`` gives pi-core's K), lets
-the circle form the map (every true landmark mapped, then 30 s more; at most ``--map-timeout`` s),
-stops, then sends
-``--goals`` seeded random goals one after another through ``POST /api/goal`` (every second one
-with a heading), each waited for until the route ends. A goal is drawn uniformly in the arena,
+the circle form the map (every true landmark mapped, then 30 s more; at most ``--map-timeout``
+s), stops, then sends ``--goals`` seeded random goals one after another through ``POST
+/api/goal`` (every second one with a heading), each waited for until the route ends (a goal cut
+short by a fault that is no contact - the loop's overruns, a perception worker replaced - is
+cleared and sent again, up to ``FAULT_RESENDS`` times). A goal is drawn uniformly in the arena,
 away from the walls and the true stands, at least ``MIN_TRIP_M`` from the car, and kept only
 when ``POST /api/plan`` accepts it from where the car is (a reachable goal); the refusals of
 ``/api/plan`` are kept too, to check their wording. ``--circle-runs`` times, evenly among the
@@ -23,6 +24,9 @@ Figures (keys of ``--json``):
 - ``refused``: goals ``/api/goal`` refused (409), each reason kept;
 - ``median_s_to_goal``: median wall time from the goal request to ``reached`` (reached goals);
 - ``circle_runs``: circle runs started (a refused circle is no run; its reason is kept).
+
+The table gives each goal's true errors and the estimate's own error there (``est m``): a goal
+the car reached by its estimate but missed in truth is the estimator's miss, not the driver's.
 
 Every refusal and every goal that ended otherwise must carry a reason for the person at the
 dashboard (:func:`server.goal_reasons.wording_problems` finds none of the developer's words in
@@ -75,6 +79,7 @@ class GoalResult:
     true_error_m: float | None
     true_heading_error_deg: float | None
     reached: bool
+    estimate_error_m: float | None = None  # the estimate's distance from the truth at the end
 
 
 @dataclass
@@ -202,7 +207,8 @@ def drive_goal(
     d, dh = true_errors(s, goal)
     ok = state == "reached" and d <= POSITION_TOL_M and dh <= math.degrees(HEADING_TOL_RAD)
     reason = route.get("reason") or (s.get("fault") and f"fault: {s['fault']}")
-    run.results.append(GoalResult(goal, state, reason, seconds, d, dh, ok))
+    est = math.hypot(s["pose"]["x"] - s["truth"]["pose"][0], s["pose"]["y"] - s["truth"]["pose"][1])
+    run.results.append(GoalResult(goal, state, reason, seconds, d, dh, ok, est))
 
 
 def wait_route(c: Client, run: Run, until: float) -> dict[str, Any]:
@@ -364,14 +370,16 @@ def table(r: dict[str, Any]) -> str:
         f"{ok(not r['_developer_worded'])}",
         f"{'whole run [min]':<26}{r['_wall_s'] / 60:>10.1f}  < 15  {ok(r['_wall_s'] < 900)}",
         "",
-        f"{'#':>3} {'goal x, y, heading':<26}{'end':<18}{'s':>6}{'true m':>8}{'deg':>6}",
+        f"{'#':>3} {'goal x, y, heading':<26}{'end':<18}{'s':>6}{'true m':>8}{'deg':>6}"
+        f"{'est m':>8}",
     ]
     for i, x in enumerate(r["_results"], 1):
         h = "-" if x.goal[2] is None else f"{math.degrees(x.goal[2]):.0f}"
         where = f"{x.goal[0]:.2f}, {x.goal[1]:.2f}, {h}"
         lines.append(
             f"{i:>3} {where:<26}{x.state:<18}{x.seconds:>6.0f}{_f(x.true_error_m):>8}"
-            f"{_f(x.true_heading_error_deg, '.1f'):>6}" + ("" if x.reached else "  NOT REACHED")
+            f"{_f(x.true_heading_error_deg, '.1f'):>6}{_f(x.estimate_error_m):>8}"
+            + ("" if x.reached else "  NOT REACHED")
         )
     lines += [f"contact: {c}" for c in r["_contact_list"]]
     lines += [f"said: {w}" for w in r["_worded"]]

@@ -381,7 +381,7 @@ class RobotCore:
             log.info("guard: %s", verdict.reason or "clear")
         self.guard_verdict = verdict
         if mode == "circle" and nav.mode == "idle":
-            self.message = f"circle ended: {verdict.reason}"
+            self.message = nav.circle_end
         if mode == "goal":  # where the route drives to, or how it ended
             self.message = nav.route_message()
         return verdict.command

@@ -198,3 +198,11 @@ def ended(code: str, e: Ending, tries: int) -> str:
         f"{e.goal} not reached: the way is blocked by {obstacle}{again}. Pick a goal further "
         f"from it, or try the {other_planner(e.planner)} planner."
     )
+
+
+def circle_ended(what: str) -> str:
+    """The sentence for a circle the guard ended: ``what`` stood in the way of every circle."""
+    return (
+        f"The circle ended: {what} is in the way, and no circle from here keeps clear of it. "
+        "Send a goal in open space (near the middle of the arena), then start the circle again."
+    )

@@ -44,7 +44,16 @@ from navigation.guard import (
 from navigation.path import NoPathError, Path
 from navigation.planner import make_path, plan
 from navigation.world import ObstacleConfig, PlanningWorld, world_from_map
-from server.goal_reasons import Blocker, Ending, blocker, ended, goal_name, other_planner, refusal
+from server.goal_reasons import (
+    Blocker,
+    Ending,
+    blocker,
+    circle_ended,
+    ended,
+    goal_name,
+    other_planner,
+    refusal,
+)
 from server.state import GoalPose, Mode, RouteProgress
 
 log = logging.getLogger(__name__)
@@ -158,6 +167,7 @@ class Navigator:
         self.route: RouteProgress | None = None
         self.path: Path | None = None
         self.note: str | None = None  # what the route is doing, when more than driving on
+        self.circle_end: str | None = None  # why the guard ended the last circle
         self._waypoint = 0
         self._replans = 0  # new paths the current goal took
         self._guard_stops = 0  # steps in a row the guard stopped the goal's command
@@ -448,7 +458,13 @@ class Navigator:
         if verdict.action is GuardAction.STOPPED:
             log.warning("circle ended by the guard: %s", verdict.reason)
             self.set_idle()
+            self.circle_end = circle_ended(self._nearest(pose, scene))
         return verdict
+
+    def _nearest(self, pose: NDArray[np.float64], scene: GuardScene) -> str:
+        """What is nearest the car's body in the guard's scene (the stand, wall or obstacle)."""
+        body = body_centres(np.asarray(pose, dtype=float)[None, :3], self.body.offset)
+        return label(scene, int(scene_clearance(scene, body)[1][0]))
 
     def _guarded_goal(
         self,
@@ -464,8 +480,7 @@ class Navigator:
         if verdict.action is not GuardAction.STOPPED:
             self._guard_stops = 0
             return
-        body = body_centres(np.asarray(pose, dtype=float)[None, :3], self.body.offset)
-        self._blocked_by = label(scene, int(scene_clearance(scene, body)[1][0]))
+        self._blocked_by = self._nearest(pose, scene)
         self._guard_stops += 1
         if self._guard_stops >= GUARD_STOPS_TO_REPLAN:
             self._guard_stops = 0

@@ -181,3 +181,22 @@ def test_a_goal_near_a_stand_is_refused_naming_it_and_what_to_do() -> None:
         assert "Pick a goal at least" in text and wording_problems(text) == []
     else:
         raise AssertionError("a goal on a stand was accepted")
+
+
+def test_a_circle_the_map_closes_in_on_ends_with_a_sentence_for_the_dashboard() -> None:
+    from server.goal_reasons import wording_problems
+
+    nav = _navigator()
+    empty = MapView(np.zeros((0, 2)), np.zeros((0, 2, 2)))
+    pose, cov = np.zeros(3), np.eye(3) * 1e-6
+    nav.start_circle(pose, cov, empty)
+    ring = MapView(
+        np.array([[0.27, 0.0], [0.0, 0.55], [0.0, -0.55], [-0.55, 0.0]]),
+        np.tile(np.eye(2) * 1e-4, (4, 1, 1)),
+        (1, 2, 3, 4),
+    )
+    v = nav.guard(pose, cov, ring, nav.step(pose, 0.0, ring))
+    assert v.action.value == "stopped" and nav.mode == "idle"
+    text = nav.circle_end or ""
+    assert text.startswith("The circle ended: landmark 1's stand is in the way"), text
+    assert wording_problems(text) == []
