@@ -45,6 +45,7 @@ import argparse
 import json
 import math
 import os
+import signal
 import sys
 import tempfile
 import time
@@ -68,6 +69,8 @@ POLL_S = 0.5
 MAP_SETTLE_S = 30.0  # the map has formed: every true landmark mapped, then this much more circle
 DRAWS = 200  # candidate goals tried before giving up on one
 FAULT_RESENDS = 3  # a goal cut short by a fault that is no contact (overruns) is sent again
+FAULT_WAIT_S = 90.0  # how long a fault may last before the next request is sent all the same
+NOT_READY = "not ready yet"  # a perception fault that cannot be cleared yet
 
 
 @dataclass(frozen=True)
@@ -99,32 +102,35 @@ class Run:
 
 
 class Client:
-    """The API as a user's script drives it (token in the header), with the collision check:
-    every answer from ``/api/status`` or ``/api/state`` that shows a collision fault is counted
-    (once) and cleared."""
+    """The API as a user's script drives it (token in the header), with the fault check: every
+    ``/api/state`` answer that shows a fault is looked at - a collision is counted in the
+    contacts given, any other fault in ``faults`` (once each time one comes), and cleared as
+    the fault says (not while it says its vision worker is "not ready yet")."""
 
     def __init__(self, base: str, faults: list[str]) -> None:
         self.faults = faults
         self.http = httpx.Client(
             base_url=base, timeout=30.0, headers={"Authorization": f"Bearer {TOKEN}"}
         )
-        self.in_collision = False
+        self.in_fault = False
 
     def state(self, contacts: list[str]) -> dict[str, Any]:
         s = dict(self.http.get("/api/state").json())
         fault = s.get("fault")
-        if fault and "collision" in fault:
-            if not self.in_collision:
-                contacts.append(f"step {s['step']}: {fault}")
-            self.in_collision = True
+        if fault and not self.in_fault:
+            seen = contacts if "collision" in fault else self.faults
+            seen.append(f"step {s['step']}: {fault}")
+            print(f"fault at step {s['step']}: {fault}", file=sys.stderr)
+        self.in_fault = bool(fault)
+        if fault and NOT_READY not in fault:
             self.http.post("/api/fault/clear")
-        elif fault:  # another fault (overruns, perception): cleared so the run goes on
-            self.faults.append(f"step {s['step']}: {fault}")
-            print(f"fault (not a contact), cleared: {fault}", file=sys.stderr)
-            self.http.post("/api/fault/clear")
-        else:
-            self.in_collision = False
         return s
+
+    def wait_no_fault(self, contacts: list[str], timeout_s: float = FAULT_WAIT_S) -> None:
+        """Until the service shows no fault (cleared as soon as it may be)."""
+        end = time.monotonic() + timeout_s
+        while self.state(contacts).get("fault") and time.monotonic() < end:
+            time.sleep(POLL_S)
 
 
 def true_errors(
@@ -186,9 +192,10 @@ def drive_goal(
     body = {"x": goal[0], "y": goal[1], "heading": goal[2]}
     t0 = time.monotonic()
     for attempt in range(FAULT_RESENDS + 1):
+        c.wait_no_fault(run.contacts)
         r = c.http.post("/api/goal", json=body)
         if r.status_code == 409 and "in fault" in str(r.json().get("detail")):
-            c.state(run.contacts)  # a fault came between the poll and the goal: cleared, again
+            c.wait_no_fault(run.contacts)  # a fault came between the poll and the goal: again
             r = c.http.post("/api/goal", json=body)
         if r.status_code != 200:
             run.refusals.append(f"{r.status_code}: {r.json().get('detail')}")
@@ -225,17 +232,21 @@ def wait_route(c: Client, run: Run, until: float) -> dict[str, Any]:
 
 
 def drive_circle(c: Client, run: Run, seconds: float) -> None:
+    c.wait_no_fault(run.circle_contacts)
     r = c.http.post("/api/start", json={"mode": "circle"})
     if r.status_code != 200:
         run.circle_refusals.append(f"{r.status_code}: {r.json().get('detail')}")
         return
     run.circle_runs += 1
     t0 = time.monotonic()
+    faulted = False
     while time.monotonic() - t0 < seconds:
         time.sleep(POLL_S)
         faults = len(run.faults)
         s = c.state(run.circle_contacts)
-        if len(run.faults) > faults:  # cleared a fault (not a contact): drive on
+        faulted = faulted or len(run.faults) > faults
+        if faulted and not s.get("fault"):  # a fault (not a contact) was cleared: drive on
+            faulted = False
             c.http.post("/api/start", json={"mode": "circle"})
         elif s["mode"] != "circle" and not s.get("fault"):
             status = c.http.get("/api/status").json()
@@ -412,6 +423,8 @@ def main() -> int:
         ap.error("--circle-s must be in (0, 600] s and --share a whole number >= 0")
     if not args.pi_core.is_file():
         ap.error(f"pi-core not found at {args.pi_core}: give its path with --pi-core")
+    # a TERM ends the run as Ctrl-C does: the service is stopped on the way out
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     result = measure(args)
     if args.json:
         print(json.dumps({k: v for k, v in result.items() if not k.startswith("_")}))

@@ -384,8 +384,7 @@ class Navigator:
             if not self._try_replan(pose, m, world, code, status.reason or code):
                 return STOP
             status = self.follower.step(pose, t)
-            if status.state == "failed":  # the new path fails at once: that is the end
-                self._fail(self._ending(failure_code(status.reason), pose, world, m))
+            if status.state == "failed":  # the new path fails at once: another next step
                 return STOP
         self._waypoint = status.waypoint_index
         assert self.path is not None
