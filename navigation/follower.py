@@ -7,7 +7,11 @@
   at each. With a ``clearance`` function (the planning world) it simulates ``guard_horizon``
   seconds of tracking ahead; if that would enter an obstacle (a corner sharper than the turning
   radius, the car off the path) it stops and turns onto the path instead (``align``: a k-point
-  turn in place, or after driving to the corner), each option simulated and checked.
+  turn in place, or after driving to the corner), each option simulated and checked; where none
+  fits (the car left beside a stand), after first driving straight back or on a little
+  (:data:`BACK_OUT_M`), and where none of those fits either, the same turns allowed
+  ``tight_allowance`` into the obstacles' margin (less than the planner's margin: the body
+  keeps clear of the stand itself) until the car is out of the margin.
 - ``align``: also at the start, when the car faces away from the path.
 - ``final`` / ``maneuver``: over the last ``final_approach`` metres it runs the polar law to the
   goal pose itself (the last waypoint with the goal heading) - or, when the simulated law would

@@ -69,13 +69,15 @@ ARRIVAL_TOLERANCE_M = 0.03
 ARRIVAL_TOLERANCE_RAD = math.radians(6.0)
 
 
-def follower_config(period_s: float, cruise_speed: float) -> FollowerConfig:
-    """The service's path follower settings for the loop's period and cruise speed."""
+def follower_config(period_s: float, cruise_speed: float, margin: float) -> FollowerConfig:
+    """The service's path follower settings for the loop's period, the cruise speed and the
+    planner's ``margin`` (m; a turn out of a tight spot may use most of it, never all)."""
     return FollowerConfig(
         position_tolerance=ARRIVAL_TOLERANCE_M,
         heading_tolerance=ARRIVAL_TOLERANCE_RAD,
         control_period=period_s,
         cruise_speed=cruise_speed,
+        tight_allowance=min(FollowerConfig.tight_allowance, 0.8 * margin),
     )
 
 

@@ -235,7 +235,10 @@ def _build(config: ServiceConfig, car: Car, world: Any, token: str) -> Service:
         stand = float(getattr(world, "stand_radius", 0.10))
     limits = CarLimits.from_geometry(geometry)
     follower = PathFollower(
-        limits, follower_config(config.loop.period_s, min(nav.cruise_speed, geometry.max_speed))
+        limits,
+        follower_config(
+            config.loop.period_s, min(nav.cruise_speed, geometry.max_speed), nav.margin
+        ),
     )
     navigator = Navigator(
         bounds=bounds,

@@ -49,7 +49,7 @@ class Run:
                 margin=nav.margin,
                 k_sigma=nav.k_sigma,
             ),
-            follower=PathFollower(limits, follower_config(PERIOD, nav.cruise_speed)),
+            follower=PathFollower(limits, follower_config(PERIOD, nav.cruise_speed, nav.margin)),
             circle=DriveCommand(nav.circle_speed, nav.circle_steering),
             body=CarBody(g.radius, g.wheelbase / 2, limits.wheelbase, limits.max_steering),
         )
