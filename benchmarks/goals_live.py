@@ -396,9 +396,10 @@ def table(r: dict[str, Any]) -> str:
     lines += [f"said: {w}" for w in r["_worded"]]
     lines += [f"developer words in: {w} ({wording_problems(w)})" for w in r["_developer_worded"]]
     lines.append(f"{r['_plan_refusals']} drawn goals refused by /api/plan (redrawn)")
+    cut = sum(1 for x in r["_results"] if (x.reason or "").startswith("Stopped by a fault"))
     lines.append(
         f"{len(r['_faults'])} faults that were no contact (cleared), {r['_resends']} goals sent "
-        "again after one"
+        f"again after one, {cut} goals still cut short by one after {FAULT_RESENDS} sends"
     )
     lines += [f"fault: {f}" for f in r["_faults"][:8]]
     return "\n".join(lines)
