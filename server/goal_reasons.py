@@ -116,7 +116,8 @@ def refusal(
     xmin, ymin, xmax, ymax = world.bounds
     if code == "outside_arena":
         return (
-            f"{goal} is outside the area the car can reach (x {xmin:.2f} to {xmax:.2f} m, "
+            f"{goal} at ({at[0]:.2f}, {at[1]:.2f}) m is outside the area the car can reach "
+            f"(x {xmin:.2f} to {xmax:.2f} m, "
             f"y {ymin:.2f} to {ymax:.2f} m: the arena less half the car's width). "
             "Pick a goal inside it."
         )

@@ -283,28 +283,29 @@ def test_plan_only_answers_a_path_and_does_not_move(h: Harness) -> None:
     assert h.get("/api/status").json()["mode"] == "idle"
     assert h.get("/api/route").json() is None
     r = h.post("/api/plan", json={"goals": [{"x": 9.0, "y": 0.0}]}, auth=False)
-    assert r.status_code == 409 and "outside the arena" in r.json()["detail"]
+    assert r.status_code == 409 and "outside the area the car can reach" in r.json()["detail"]
 
 
 def test_goal_outside_the_arena_is_refused_with_the_reason(h: Harness) -> None:
     r = h.post("/api/goal", json={"x": 3.0, "y": 0.0})
     assert r.status_code == 409
     detail = r.json()["detail"]
-    assert "outside the arena" in detail and "-2.00..2.00" in detail
+    # the region the API enforces: the arena less the car's size (the form's limits)
+    assert "outside the area the car can reach" in detail and "x -1.78 to 1.78 m" in detail
     r = h.post("/api/route", json={"goals": [{"x": 0.0, "y": 0.5}, {"x": 0.0, "y": -7.0}]})
-    assert r.status_code == 409 and "(0.00, -7.00) m is outside the arena" in r.json()["detail"]
+    assert r.status_code == 409 and "(0.00, -7.00) m is outside the area" in r.json()["detail"]
     assert h.get("/api/status").json()["mode"] == "idle"  # nothing was started
 
 
 def test_a_route_goal_outside_the_arena_is_named_by_its_place(h: Harness) -> None:
     r = h.post("/api/route", json={"goals": [{"x": 0.0, "y": 0.5}, {"x": 0.0, "y": -7.0}]})
-    assert r.status_code == 409 and "goal 2 of 2" in r.json()["detail"]
+    assert r.status_code == 409 and "Goal 2 of 2" in r.json()["detail"]
 
 
 def test_a_goal_near_the_arena_edge_does_not_drive_into_it(h: Harness) -> None:
     r = h.post("/api/goal", json={"x": 1.84, "y": -0.3})
     if r.status_code == 409:  # refused: too close to the edge for the car's body
-        assert "outside the region" in r.json()["detail"]
+        assert "outside the area the car can reach" in r.json()["detail"]
         return
     assert r.status_code == 200, r.text
     for _ in range(120):
@@ -320,7 +321,7 @@ def test_goal_on_a_mapped_landmark_stand_is_refused(h: Harness) -> None:
     lm = state["landmarks"][0]
     r = h.post("/api/goal", json={"x": lm["x"], "y": lm["y"]})
     assert r.status_code == 409, r.text
-    assert "no path" in r.json()["detail"]
+    assert f"too close to landmark {lm['id']}'s stand" in r.json()["detail"], r.text
 
 
 def test_map_reset_forgets_landmarks_and_keeps_the_pose(h: Harness) -> None:
