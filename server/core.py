@@ -321,7 +321,7 @@ class RobotCore:
             case StartRoute(goals=goals, planner=planner, legs=legs):
                 self.refuse_in_fault()
                 nav.start_route(goals, planner, legs[0])
-                self.begin_drive(f"driving to goal 1 of {len(goals)}")
+                self.begin_drive(nav.route_message() or "Driving to the goal")
             case Stop(reason=reason):
                 nav.set_idle(reason)
                 self.message = reason
@@ -341,7 +341,7 @@ class RobotCore:
                 self.message = "fault cleared"
             case EnterFault(reason=reason):
                 self.fault = reason
-                nav.set_idle(f"fault: {reason}")
+                nav.set_idle(f"Stopped by a fault: {reason}. Clear the fault, then start again.")
             case _:
                 raise TypeError(f"not a request of the core: {request!r}")
 
@@ -452,7 +452,9 @@ class RobotCore:
             log.info("guard: %s", verdict.reason or "clear")
         self.guard_verdict = verdict
         if mode == "circle" and nav.mode == "idle":
-            self.message = f"circle ended: {verdict.reason}"
+            self.message = nav.circle_end
+        if mode == "goal":  # where the route drives to, or how it ended
+            self.message = nav.route_message()
         return verdict.command
 
     def _estimate(
