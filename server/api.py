@@ -50,14 +50,18 @@ from server.auth import redact_access_log, token_matches
 from server.figure import map_png, map_svg
 from server.http_guard import Guard, GuardMiddleware, HostAllowList
 from server.loop import LoopFaultError
+from server.manual import COMMAND_LIFETIME_S, SEND_PERIOD_S
 from server.mapfile import MapFileError, filter_from_json
 from server.models import (
     Ack,
     ConfigOut,
+    DriveOut,
+    DriveRequest,
     Ellipse,
     GoalIn,
     GoalRequest,
     LandmarkOut,
+    ManualOut,
     PathOut,
     PlanOut,
     PoseOut,
@@ -320,6 +324,13 @@ def build_router() -> APIRouter:
             default_planner=svc.config.navigation.planner,
             simulated=svc.car.simulated,
             camera=svc.camera_model is not None,
+            goal_area=list(svc.navigator.goal_area),
+            manual=ManualOut(
+                max_speed=svc.manual.max_speed,
+                max_steering=svc.manual.max_steering,
+                lifetime_s=COMMAND_LIFETIME_S,
+                send_period_s=SEND_PERIOD_S,
+            ),
         )
 
     @r.get("/map", dependencies=read, responses=READ)
@@ -412,6 +423,30 @@ def build_router() -> APIRouter:
         """The emergency stop: needs no token and is always accepted, also in fault."""
         _service(request).loop.stop("stopped from the API")
         return Ack(message="stopped: motors off")
+
+    @r.post(
+        "/drive",
+        response_model=DriveOut,
+        dependencies=act,
+        responses=ACT | {409: error_response("the car is in fault")},
+    )
+    def drive(request: Request, body: DriveRequest) -> DriveOut:
+        """Manual drive with a normalised stick. The command drives for ``lifetime_s`` (0.4 s,
+        the dead-man rule) unless a newer one replaces it; then the car stops. Send it about
+        every 0.1 s while driving; the collision guard may slow, bend or stop it."""
+        svc = _service(request)
+        command = svc.manual.command(body.throttle, body.steering)
+        try:
+            verdict = svc.loop.drive(command)
+        except LoopFaultError as exc:
+            raise HTTPException(409, str(exc)) from exc
+        return DriveOut(
+            speed=verdict.command.speed,
+            steering=verdict.command.steering,
+            guard=verdict.action,
+            reason=verdict.reason,
+            lifetime_s=COMMAND_LIFETIME_S,
+        )
 
     @r.post("/goal", response_model=PlanOut, dependencies=act, responses=refused)
     async def goal(request: Request, body: GoalRequest) -> PlanOut:

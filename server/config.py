@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, get_args, get_origin
 
+from server.manual import MANUAL_MAX_SPEED
 from server.retention import KEEP_MB, KEEP_RUNS
 
 
@@ -113,6 +114,7 @@ class NavigationSection:
     arena: tuple[float, float, float, float] | None = None
     guard_horizon_s: float = 0.6  # the guard predicts each command held this long (s), then braking
     guard_k_sigma: float = 2.0  # the car's body grows by this many sigma of its position
+    manual_max_speed: float = MANUAL_MAX_SPEED  # m/s, manual drive's full stick (either way)
 
 
 @dataclass(frozen=True)
@@ -159,6 +161,7 @@ _POSITIVE = {
     "slam.speed_sigma_min",
     "navigation.cruise_speed",
     "navigation.guard_horizon_s",
+    "navigation.manual_max_speed",
 }
 _NON_NEGATIVE = {
     "record.keep_mb",

@@ -1,7 +1,7 @@
 """The robot's core: estimation and the mode machine as plain, synchronous Python.
 
-:class:`RobotCore` owns the EKF, the navigator (idle / circle / route), the trail, the fault
-latch and the estimation health. It never starts a thread, takes a lock, reads a clock or does
+:class:`RobotCore` owns the EKF, the navigator (idle / circle / route / manual), the trail, the
+fault latch and the estimation health. It never starts a thread, takes a lock, reads a clock or does
 I/O: time comes in as arguments, the applied control comes in as its history, and what the car
 should do goes out as a :class:`StepResult`. The real-time shell (:mod:`server.loop`) calls
 
@@ -13,6 +13,13 @@ should do goes out as a :class:`StepResult`. The real-time shell (:mod:`server.l
   (:meth:`server.navigator.Navigator.guard`); the guard's verdict is published in the health
   (``guard``) and, when it acts, its reason is the state's message;
 - :meth:`RobotCore.state` to publish.
+
+Manual drive (:mod:`server.manual`): a :class:`ManualDrive` request puts the core in the
+``manual`` mode with its command, which lives :data:`server.manual.COMMAND_LIFETIME_S` from the
+time it came in; a newer one replaces it, and once it has expired (the dead-man rule) the car
+stops and the core goes idle, at the next step or when the shell asks (:meth:`expire_manual`).
+Between steps the shell drives a new command at once through :meth:`manual_verdict`: the same
+guard, from the pose dead-reckoned to the command's time with the control applied since.
 
 Every filter call is a typed record (:mod:`server.records`) carried out by
 :func:`server.records.apply_record`; the step's records go out with its result for the recorder,
@@ -37,6 +44,7 @@ from navigation.command import DriveCommand
 from navigation.guard import GuardAction, GuardVerdict, relative_covariances
 from navigation.path import NoPathError, Path
 from server.health import CoreHealth, PerceptionFigures
+from server.manual import DEAD_MAN_STOP, ManualCommand
 from server.navigator import STOP, MapView, Navigator
 from server.perception import Perceived
 from server.records import (
@@ -51,6 +59,7 @@ from server.records import (
 )
 from server.records import Load as LoadRecord
 from server.state import GoalPose, LandmarkEstimate, LoopState, Truth
+from slam.motion import BicycleModel
 from slam.snapshot import MapSnapshot
 from vision.observation import Observation
 
@@ -141,7 +150,18 @@ class EnterFault:
     reason: str
 
 
-Request = StartCircle | StartRoute | Stop | ResetMap | LoadMap | ClearFault | EnterFault
+@dataclass(frozen=True)
+class ManualDrive:
+    """Drive by hand: ``command`` (within the manual limits) from clock time ``issued_at``, for
+    the dead-man lifetime (:mod:`server.manual`)."""
+
+    command: DriveCommand
+    issued_at: float
+
+
+Request = (
+    StartCircle | StartRoute | Stop | ResetMap | LoadMap | ClearFault | EnterFault | ManualDrive
+)
 
 
 # -- a step's inputs and result -----------------------------------------------------------------
@@ -278,6 +298,7 @@ class RobotCore:
         self.fault: str | None = None
         self.message: str | None = None
         self.guard_verdict = GuardVerdict(STOP, GuardAction.CLEAR)  # the last step's
+        self.manual: ManualCommand | None = None  # the manual command in force (manual mode)
         self.steps = 0
         self.t_last = float(t0)  # the time the estimate is at
         self._trail = Trail(settings.trail_length)
@@ -323,6 +344,11 @@ class RobotCore:
             case EnterFault(reason=reason):
                 self.fault = reason
                 nav.set_idle(f"fault: {reason}")
+            case ManualDrive(command=command, issued_at=issued_at):
+                self.refuse_in_fault()
+                nav.start_manual()
+                self.manual = ManualCommand(command, issued_at)
+                self.message = "manual drive"
             case _:
                 raise TypeError(f"not a request of the core: {request!r}")
 
@@ -375,7 +401,10 @@ class RobotCore:
         snap = self.ekf.snapshot(now)
         view = map_view(snap, self.ekf.cov)
         mode = nav.mode
-        command = nav.step(snap.pose, now, view)
+        if mode == "manual":
+            command = STOP if self.expire_manual(now) else self._manual_command()
+        else:
+            command = nav.step(snap.pose, now, view)
         verdict = nav.guard(snap.pose, snap.pose_cov, view, command)
         if verdict.action is not self.guard_verdict.action:
             log.info("guard: %s", verdict.reason or "clear")
@@ -383,6 +412,37 @@ class RobotCore:
         if mode == "circle" and nav.mode == "idle":
             self.message = f"circle ended: {verdict.reason}"
         return verdict.command
+
+    # -- manual drive -----------------------------------------------------------------------
+    def _manual_command(self) -> DriveCommand:
+        return STOP if self.manual is None else self.manual.command
+
+    def expire_manual(self, now: float) -> bool:
+        """The dead-man rule: in manual mode with no live command at ``now``, go idle (the
+        shell stops the motors) and say why; True when it did."""
+        live = self.manual is not None and self.manual.live(now)
+        if self.navigator.mode != "manual" or live:
+            return False
+        self.navigator.set_idle(DEAD_MAN_STOP)
+        self.manual = None
+        self.message = DEAD_MAN_STOP
+        return True
+
+    def manual_verdict(self, now: float, controls: ControlHistory) -> GuardVerdict:
+        """The guard's verdict on the manual command in force, from the pose dead-reckoned
+        from the estimate's time to ``now`` with the applied ``controls`` (the shell drives it at
+        once, between steps); STOP outside manual mode. Kept as the guard's latest verdict."""
+        if self.navigator.mode != "manual" or self.expire_manual(now):
+            return GuardVerdict(STOP, GuardAction.CLEAR)
+        snap = self.ekf.snapshot(now)
+        model = BicycleModel(self.wheelbase)
+        pose = snap.pose
+        for dt, u in control_pieces(controls, self.t_last, now):
+            pose = model.move(pose, u, dt)
+        view = map_view(snap, self.ekf.cov)
+        verdict = self.navigator.guard(pose, snap.pose_cov, view, self._manual_command())
+        self.guard_verdict = verdict
+        return verdict
 
     def _estimate(
         self,

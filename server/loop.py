@@ -32,6 +32,8 @@ from typing import Protocol
 import numpy as np
 
 from hardware.interfaces import Car, DriveFault
+from navigation.command import DriveCommand
+from navigation.guard import GuardVerdict
 from navigation.path import Path
 from server.core import (
     ClearFault,
@@ -40,6 +42,7 @@ from server.core import (
     EnterFault,
     LoadMap,
     LoopFaultError,
+    ManualDrive,
     Request,
     ResetMap,
     RobotCore,
@@ -50,6 +53,7 @@ from server.core import (
     Stop,
 )
 from server.health import LoopHealth, StepTiming
+from server.manual import DeadManTimer
 from server.mapfile import map_json
 from server.navigator import Navigator
 from server.perception import FAULT_PREFIX, Perceived, Perception, PerceptionFault
@@ -126,6 +130,7 @@ class ControlLoop:
         self._drive_lock = threading.Lock()
         self._stop_epoch = 0
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="picar-step")
+        self._dead_man = DeadManTimer(self._manual_expired)
         self._running = False
         t0 = car.clock.now()
         self.core = RobotCore(
@@ -169,9 +174,45 @@ class ControlLoop:
         """Stop the motors now and go idle. Always accepted, also in fault."""
         self._stop_motors()
         self._request(Stop(reason or "stopped"))
+        self._stop_motors()  # a manual command driven between the two is stopped too
 
     def start_circle(self) -> None:
         self._request(StartCircle())
+
+    def drive(self, command: DriveCommand) -> GuardVerdict:
+        """Manual drive: ``command`` (within the manual limits) drives the car at once, through
+        the collision guard, for the dead-man lifetime; a newer one replaces it, and the car
+        stops when none comes (:mod:`server.manual`). LoopFaultError in fault. Answers the
+        guard's verdict (the command the motors got)."""
+        now = self.car.clock.now()
+        with self._lock:
+            entering = self.navigator.mode != "manual"
+            self.core.apply(ManualDrive(command, now))
+            with self._drive_lock:
+                controls = tuple(self._controls)
+            verdict = self.core.manual_verdict(now, controls)
+            try:
+                with self._drive_lock:
+                    self._stop_epoch += 1  # a step computed before this command keeps off it
+                    u = verdict.command
+                    state = self.car.drive.apply(u.speed, u.steering)
+                    self._set_applied((state.speed, state.steering))
+            except DriveFault as exc:
+                self.health.drive_faults += 1
+                self._enter_fault(f"drive: {exc}")
+                raise LoopFaultError(f"drive: {exc} (the motors are stopped)") from exc
+        self._dead_man.arm()
+        if entering:
+            self._republish()
+        return verdict
+
+    def _manual_expired(self) -> None:
+        """The dead-man timer: the car stops when its manual command expired (car's clock)."""
+        with self._lock:
+            if not self.core.expire_manual(self.car.clock.now()):
+                return
+            self._stop_motors()
+        self._republish()
 
     def plan_route(self, goals: Sequence[GoalPose], planner: str | None) -> list[Path]:
         """Plan a route from the current estimate without starting it (NoPathError if none).
@@ -343,8 +384,10 @@ class ControlLoop:
 
     def _actuate(self, speed: float, steering: float, epoch: int) -> Control:
         with self._drive_lock:
-            if epoch != self._stop_epoch or self.core.fault is not None:
-                return (0.0, 0.0)  # a stop came in while this step computed: obey the stop
+            if self.core.fault is not None:
+                return (0.0, 0.0)
+            if epoch != self._stop_epoch:  # a stop or a manual command came in while this
+                return self._applied  # step computed: it stands (what the motors have)
             if self.navigator.mode == "idle":
                 if self._applied != (0.0, 0.0):
                     self.car.drive.stop()
@@ -451,6 +494,7 @@ class ControlLoop:
     def shutdown(self) -> None:
         """End :meth:`run` after the current step; the motors are stopped."""
         self._running = False
+        self._dead_man.close()
         self.stop("service stopping")
         self._executor.shutdown(wait=True, cancel_futures=True)
         self.perception.close()

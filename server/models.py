@@ -7,6 +7,8 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, JsonValue, computed_field, field_validator
 
+from navigation.guard import GuardAction
+from server.manual import STICK_LIMIT
 from slam.landmark_ids import LandmarkIdError, split_key
 
 Planner = Literal["voronoi", "visibility"]
@@ -86,6 +88,35 @@ class StartRequest(Strict):
     goal: GoalIn | None = None
     route: list[GoalIn] | None = Field(default=None, min_length=1, max_length=50)
     planner: Planner | None = None
+
+
+class DriveRequest(Strict):
+    """Manual drive: a normalised stick. The command lives 0.4 s (the dead-man rule): send it
+    again about every 0.1 s while driving; the car stops when no newer one came."""
+
+    throttle: float = Field(
+        strict=True,
+        ge=-STICK_LIMIT,
+        le=STICK_LIMIT,
+        description="-1..1: +1 drives forward at navigation.manual_max_speed, -1 backwards, "
+        "0 stops",
+    )
+    steering: float = Field(
+        strict=True,
+        ge=-STICK_LIMIT,
+        le=STICK_LIMIT,
+        description="-1..1: +1 the car's full steering to the left, -1 to the right",
+    )
+
+
+class DriveOut(BaseModel):
+    """What the motors got: the stick's command after the collision guard."""
+
+    speed: float = Field(description="m/s, forward positive")
+    steering: float = Field(description="radians, left positive")
+    guard: GuardAction = Field(description="what the collision guard did to the command")
+    reason: str | None = Field(default=None, description="why the guard acted, if it did")
+    lifetime_s: float = Field(description="how long this command drives unless a newer comes")
 
 
 class PathOut(BaseModel):
@@ -183,6 +214,15 @@ class StatusOut(BaseModel):
     health: dict[str, object]
 
 
+class ManualOut(BaseModel):
+    """Manual drive's limits and its dead-man rule."""
+
+    max_speed: float = Field(description="m/s at full throttle (either way)")
+    max_steering: float = Field(description="radians at full steering")
+    lifetime_s: float = Field(description="how long a command drives unless a newer one comes")
+    send_period_s: float = Field(description="how often the dashboard resends a held stick")
+
+
 class ConfigOut(BaseModel):
     viser_port: int
     arena: list[float] = Field(
@@ -195,6 +235,13 @@ class ConfigOut(BaseModel):
     default_planner: str
     simulated: bool
     camera: bool
+    goal_area: list[float] = Field(
+        min_length=4,
+        max_length=4,
+        description="[xmin, ymin, xmax, ymax], metres: where a goal may lie (the arena less "
+        "the car's body at each wall), as POST /api/goal and /api/route enforce",
+    )
+    manual: ManualOut
 
 
 class Ack(BaseModel):

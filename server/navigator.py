@@ -1,5 +1,6 @@
-"""What the car is doing: idle, driving a circle, or following a route of goals - and the
-collision guard under all of them (:meth:`Navigator.guard`, :mod:`navigation.guard`).
+"""What the car is doing: idle, driving a circle, following a route of goals or driven by hand
+(manual: the command comes from :mod:`server.manual`) - and the collision guard under all of
+them (:meth:`Navigator.guard`, :mod:`navigation.guard`).
 
 A circle is picked when it starts, from the car's pose and the map, so that its whole lap keeps
 clear (or it is refused with the reason); when the guard has to act on it later (a landmark mapped
@@ -153,14 +154,24 @@ class Navigator:
             self.guard_config.k_sigma,
         )
 
+    @property
+    def goal_area(self) -> tuple[float, float, float, float]:
+        """Where a goal may lie (xmin, ymin, xmax, ymax): the arena less the car's radius at each
+        wall - the planner's own bounds (:func:`navigation.world.world_from_map`); what
+        :meth:`check_goal` enforces and ``/api/config`` serves to the dashboard's form."""
+        empty = MapView(np.zeros((0, 2)), np.zeros((0, 2, 2)))
+        xmin, ymin, xmax, ymax = (float(b) for b in self.world(empty).bounds)
+        return xmin, ymin, xmax, ymax
+
     def check_goal(self, goal: GoalPose) -> None:
-        """Refuse a goal outside the arena with a message (before planning)."""
-        xmin, ymin, xmax, ymax = self.bounds
-        if not (xmin < goal.x < xmax and ymin < goal.y < ymax):
+        """Refuse a goal outside :attr:`goal_area` with a message (before planning)."""
+        xmin, ymin, xmax, ymax = self.goal_area
+        if not (xmin <= goal.x <= xmax and ymin <= goal.y <= ymax):
             raise NoPathError(
                 "outside_arena",
-                f"goal ({goal.x:.2f}, {goal.y:.2f}) m is outside the arena "
-                f"x {xmin:.2f}..{xmax:.2f}, y {ymin:.2f}..{ymax:.2f}",
+                f"goal ({goal.x:.2f}, {goal.y:.2f}) m is outside the arena: a goal must lie "
+                f"within x {xmin:.2f}..{xmax:.2f}, y {ymin:.2f}..{ymax:.2f} m (the car's body "
+                "keeps off the walls); pick a goal inside",
             )
 
     def plan_route(
@@ -202,6 +213,12 @@ class Navigator:
         self.mode = "circle"
         self.circle_command = chosen
         return chosen
+
+    def start_manual(self) -> None:
+        """Manual drive (:mod:`server.manual`): a route being driven is cancelled."""
+        if self.mode != "manual":
+            self.set_idle("manual drive took over")
+            self.mode = "manual"
 
     def start_route(self, goals: Sequence[GoalPose], planner: str, first_leg: Path) -> None:
         self.route = RouteProgress(tuple(goals), 0, planner, "driving")

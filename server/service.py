@@ -28,6 +28,7 @@ from server.car_factory import open_car
 from server.config import ServiceConfig, sensor_settings
 from server.core import CoreSettings
 from server.loop import ControlLoop, LoopFaultError, LoopSettings, Publisher
+from server.manual import ManualLimits
 from server.navigator import Navigator
 from server.offthread import OffThread
 from server.perception import CameraPerception, DirectPerception, Perception, SensorSetup
@@ -54,6 +55,7 @@ class Service:
     bounds: tuple[float, float, float, float]
     token: str
     camera_model: CameraModel | None
+    manual: ManualLimits  # manual drive's full stick: speed (car's top at most), steering
     recorder: Recorder | None = None
     viser_server: Any = None
     view: Any = None
@@ -316,6 +318,7 @@ def _build(config: ServiceConfig, car: Car, world: Any, token: str) -> Service:
         bounds=bounds,  # type: ignore[arg-type]
         token=token,
         camera_model=camera_model,
+        manual=ManualLimits(min(nav.manual_max_speed, limits.max_speed), limits.max_steering),
         recorder=recorder,
     )
 

@@ -8,7 +8,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
-Mode = Literal["idle", "circle", "goal"]
+Mode = Literal["idle", "circle", "goal", "manual"]
 
 
 @dataclass(frozen=True)

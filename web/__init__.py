@@ -1,6 +1,7 @@
 """The dashboard's static files, shipped as package data (``index.html``, ``app.js``,
-``style.css``) so that a wheel serves the same dashboard as a checkout. :func:`web_dir` finds
-them with :mod:`importlib.resources` and refuses when an install lacks them."""
+``drive.js``, ``style.css``) so that a wheel serves the same dashboard as a checkout.
+:func:`web_dir` finds them with :mod:`importlib.resources` and refuses when an install lacks
+them."""
 
 from __future__ import annotations
 
@@ -8,7 +9,8 @@ from importlib.resources import files
 from pathlib import Path
 
 INDEX = "index.html"
-FILES = (INDEX, "app.js", "style.css")  # every file index.html loads (a test keeps them equal)
+# every file index.html loads (a test keeps them equal)
+FILES = (INDEX, "app.js", "drive.js", "style.css")
 
 
 class WebFilesMissingError(RuntimeError):

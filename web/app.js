@@ -50,7 +50,7 @@ async function api(method, path, body) {
   return data;
 }
 
-async function act(method, path, body, ok) {
+async function act(method, path, body, ok, refused = null) {
   try {
     const data = await api(method, path, body);
     notice(ok ? ok(data) : (data && data.message) || "done");
@@ -58,6 +58,7 @@ async function act(method, path, body, ok) {
     return data;
   } catch (e) {
     notice(e.message, true);
+    if (refused) refused(e.message);
     return null;
   }
 }
@@ -88,12 +89,19 @@ $("clear-fault").onclick = () => act("POST", "/api/fault/clear");
 $("start-circle").onclick = () => act("POST", "/api/start", { mode: "circle" });
 $("cancel-route").onclick = () => act("DELETE", "/api/route");
 $("map-reset").onclick = () => { if (confirm("Forget all landmarks?")) act("POST", "/api/map/reset"); };
+// A goal or route the API refuses: its reason stays under the form (the notice goes after 10 s)
+// until the next goal is accepted.
+async function goalAct(path, body, ok) {
+  const el = $("goal-refusal");
+  el.hidden = true;
+  return act("POST", path, body, ok, (why) => { el.textContent = "Refused: " + why; el.hidden = false; });
+}
 $("goal-form").onsubmit = (ev) => {
   ev.preventDefault();
   const g = formGoalOrComplain();
   if (!g) return;
-  act("POST", "/api/goal", { ...g, planner: $("planner").value },
-      (d) => `Planned ${fmt(d.length_m)} m (${d.legs[0].planner}); driving to (${fmt(g.x)}, ${fmt(g.y)}) m.`);
+  goalAct("/api/goal", { ...g, planner: $("planner").value },
+          (d) => `Planned ${fmt(d.length_m)} m (${d.legs[0].planner}); driving to (${fmt(g.x)}, ${fmt(g.y)}) m.`);
 };
 function renderRouteDraft() {
   $("route-n").textContent = route.length;
@@ -109,8 +117,8 @@ $("add-waypoint").onclick = () => {
 };
 $("clear-route").onclick = () => { route = []; renderRouteDraft(); };
 $("go-route").onclick = async () => {
-  const r = await act("POST", "/api/route", { goals: route, planner: $("planner").value },
-                      (d) => `Route of ${d.legs.length} legs, ${fmt(d.length_m)} m; driving.`);
+  const r = await goalAct("/api/route", { goals: route, planner: $("planner").value },
+                          (d) => `Route of ${d.legs.length} legs, ${fmt(d.length_m)} m; driving.`);
   if (r) { route = []; renderRouteDraft(); }
 };
 $("map-load").onchange = async (ev) => {
@@ -154,7 +162,7 @@ function renderDegraded(reason, fault) {
 
 function renderStatus(s) {
   const mode = s.fault ? "fault" : s.mode;
-  $("mode").textContent = { idle: "idle", circle: "driving circle", goal: "driving to goal", fault: "FAULT" }[mode] || mode;
+  $("mode").textContent = { idle: "idle", circle: "driving circle", goal: "driving to goal", manual: "manual drive", fault: "FAULT" }[mode] || mode;
   $("mode").className = "badge mode-" + mode;
   $("sim").hidden = !s.simulated;
   $("fault").hidden = !s.fault;
@@ -253,13 +261,17 @@ async function poll() {
   }
 }
 
+// The goal form's limits and hint: where the API takes a goal (the arena less the car's body
+// at each wall), the numbers it enforces; a goal outside is sent all the same and the API's
+// refusal shown (the form does not block it with the browser's tooltip: novalidate).
 function setupArena() {
-  const [xmin, ymin, xmax, ymax] = config.arena;
+  const [xmin, ymin, xmax, ymax] = config.goal_area;
   for (const [id, lo, hi] of [["goal-x", xmin, xmax], ["goal-y", ymin, ymax]]) {
     $(id).min = lo; $(id).max = hi;
   }
-  $("arena").textContent = `Arena: x ${fmt(xmin, 1)} … ${fmt(xmax, 1)} m, y ${fmt(ymin, 1)} … ${fmt(ymax, 1)} m. ` +
+  $("arena").textContent = `A goal lies within x ${fmt(xmin)} … ${fmt(xmax)} m, y ${fmt(ymin)} … ${fmt(ymax)} m. ` +
     "Or click the ground in the 3D view (with the token in its box).";
+  $("lifetime").textContent = fmt(config.manual.lifetime_s, 1);
 }
 
 async function init() {

@@ -290,7 +290,10 @@ def test_goal_outside_the_arena_is_refused_with_the_reason(h: Harness) -> None:
     r = h.post("/api/goal", json={"x": 3.0, "y": 0.0})
     assert r.status_code == 409
     detail = r.json()["detail"]
-    assert "outside the arena" in detail and "-2.00..2.00" in detail
+    # the numbers the dashboard's form gets from /api/config (the arena less the car's body)
+    xmin, ymin, xmax, ymax = h.get("/api/config").json()["goal_area"]
+    assert "outside the arena" in detail and f"x {xmin:.2f}..{xmax:.2f}" in detail
+    assert f"y {ymin:.2f}..{ymax:.2f} m" in detail and "-1.78..1.78" in detail
     r = h.post("/api/route", json={"goals": [{"x": 0.0, "y": 0.5}, {"x": 0.0, "y": -7.0}]})
     assert r.status_code == 409 and "(0.00, -7.00) m is outside the arena" in r.json()["detail"]
     assert h.get("/api/status").json()["mode"] == "idle"  # nothing was started
@@ -302,10 +305,10 @@ def test_a_route_goal_outside_the_arena_is_named_by_its_place(h: Harness) -> Non
 
 
 def test_a_goal_near_the_arena_edge_does_not_drive_into_it(h: Harness) -> None:
-    r = h.post("/api/goal", json={"x": 1.84, "y": -0.3})
-    if r.status_code == 409:  # refused: too close to the edge for the car's body
-        assert "outside the region" in r.json()["detail"]
-        return
+    r = h.post("/api/goal", json={"x": 1.84, "y": -0.3})  # inside the walls, not the goal area
+    assert r.status_code == 409  # refused: too close to the edge for the car's body
+    assert "outside the arena: a goal must lie within x -1.78..1.78" in r.json()["detail"]
+    r = h.post("/api/goal", json={"x": 1.75, "y": -0.3})  # just inside it
     assert r.status_code == 200, r.text
     for _ in range(120):
         h.step()
@@ -676,7 +679,8 @@ def spec() -> dict[str, Any]:
 
 def test_the_property_walk_covers_every_endpoint(spec: dict[str, Any]) -> None:
     ops = {(m, p) for m, p, _ in operations(spec)}
-    assert len(ops) == 17 and ("POST", "/api/map/load") in ops and ("POST", "/api/stop") in ops
+    assert len(ops) == 18 and ("POST", "/api/map/load") in ops and ("POST", "/api/stop") in ops
+    assert ("POST", "/api/drive") in ops
 
 
 @st.composite

@@ -17,7 +17,7 @@ from tests.server.conftest import benchmark_module
 
 ROOT = Path(__file__).resolve().parents[2]
 BENCH = ROOT / "benchmarks"
-OPERATIONS = 17  # every operation of the OpenAPI document but GET /api/camera.mjpeg
+OPERATIONS = 18  # every operation of the OpenAPI document but GET /api/camera.mjpeg
 
 
 @pytest.fixture(scope="module")

@@ -51,12 +51,19 @@ def test_a_path_blocked_by_a_new_landmark_is_replanned_around_it() -> None:
 def test_goal_outside_the_arena_is_refused_with_the_bounds() -> None:
     nav = _navigator()
     empty = MapView(np.zeros((0, 2)), np.zeros((0, 2, 2)))
-    try:
-        nav.plan_route(np.zeros(3), [GoalPose(5.0, 0.0)], "voronoi", empty)
-    except Exception as exc:  # NoPathError
-        assert getattr(exc, "reason", "") == "outside_arena" and "x -3.00..3.00" in str(exc)
-    else:
-        raise AssertionError("a goal outside the arena was accepted")
+    # where a goal may lie: the arena less the car's radius (0.15 m) at each wall, the planner's
+    assert nav.goal_area == (-2.85, -2.85, 2.85, 2.85) == tuple(nav.world(empty).bounds)
+    for x in (5.0, 2.9):  # beyond the wall, and inside it but within the car's radius of it
+        try:
+            nav.plan_route(np.zeros(3), [GoalPose(x, 0.0)], "voronoi", empty)
+        except Exception as exc:  # NoPathError
+            assert getattr(exc, "reason", "") == "outside_arena", exc
+            assert "x -2.85..2.85, y -2.85..2.85 m" in str(exc) and "pick a goal" in str(exc)
+        else:
+            raise AssertionError(f"a goal outside the goal area was accepted: x {x}")
+    # on the edge of the area is inside it (the form's max is inclusive too)
+    legs = nav.plan_route(np.zeros(3), [GoalPose(2.85, 0.0)], "visibility", empty)
+    assert np.allclose(legs[0].xy[-1], [2.85, 0.0])
 
 
 def test_a_circle_is_refused_with_the_reason_when_none_keeps_clear() -> None:

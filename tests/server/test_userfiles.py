@@ -190,7 +190,8 @@ def test_an_install_without_the_dashboard_files_refuses_to_start(
     from server.api import create_app
 
     monkeypatch.setattr(web, "files", lambda _name: tmp_path)  # an empty package folder
-    with pytest.raises(web.WebFilesMissingError, match=r"index\.html, app\.js, style\.css"):
+    every = ", ".join(web.FILES).replace(".", r"\.")
+    with pytest.raises(web.WebFilesMissingError, match=every):
         create_app(lambda: None)  # type: ignore[arg-type,return-value]
 
 
