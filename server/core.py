@@ -39,12 +39,13 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+from numpy.typing import NDArray
 
 from navigation.command import DriveCommand
-from navigation.guard import GuardAction, GuardVerdict, relative_covariances
+from navigation.guard import GuardAction, GuardVerdict, predict_poses, relative_covariances
 from navigation.path import NoPathError, Path
 from server.health import CoreHealth, PerceptionFigures
-from server.manual import DEAD_MAN_STOP, ManualCommand
+from server.manual import COMMAND_LIFETIME_S, DEAD_MAN_STOP, ManualCommand
 from server.navigator import STOP, MapView, Navigator
 from server.perception import Perceived
 from server.records import (
@@ -68,6 +69,7 @@ log = logging.getLogger(__name__)
 # an overrun streak this many times the limit faults even while perception says it can shed
 OVERRUN_CEILING = 4
 OVERRUN_FIX = "lower loop.frames_per_step or raise loop.period_s"
+MANUAL_PATH_POINTS = 9  # of the arc a manual command drives, drawn as the path on the map
 
 Control = tuple[float, float]  # (speed m/s, steering rad) as applied to the motors
 ControlHistory = Sequence[tuple[float, Control]]  # (clock time, control) at every change
@@ -444,6 +446,18 @@ class RobotCore:
         self.guard_verdict = verdict
         return verdict
 
+    def _manual_path(self, pose: NDArray[np.float64]) -> NDArray[np.float64] | None:
+        """Manual mode's "path" for the map: where the command the guard passed takes the car
+        over its lifetime (None while standing)."""
+        u = self.guard_verdict.command
+        if self.navigator.mode != "manual" or u.speed == 0.0:
+            return None
+        times = np.linspace(0.0, COMMAND_LIFETIME_S, MANUAL_PATH_POINTS)
+        path: NDArray[np.float64] = predict_poses(
+            pose, [(u.speed, u.steering)], times, self.wheelbase
+        )[0]
+        return path
+
     def _estimate(
         self,
         perceived: Perceived,
@@ -537,7 +551,7 @@ class RobotCore:
             pose_cov=snap.pose_cov.copy(),
             landmarks=landmarks,
             trail=self.trail(),
-            path=nav.path.waypoints.copy() if nav.path else None,
+            path=nav.path.waypoints.copy() if nav.path else self._manual_path(snap.pose),
             route=nav.route,
             command=(float(command[0]), float(command[1])),
             health={

@@ -55,8 +55,12 @@ async function driveSend(cmd) {
 
 function driveTick() {
   const cmd = driveInput();
-  if (cmd) driveSend(cmd);
-  else driveHalt(true);
+  if (!cmd) { driveHalt(true); return; }
+  if (!drive.stick) {  // the keys, shown on the stick
+    const n = Math.max(1, Math.hypot(cmd.steering, cmd.throttle));
+    knobAt(-cmd.steering / n, -cmd.throttle / n);
+  }
+  driveSend(cmd);
 }
 
 function driveStart() {

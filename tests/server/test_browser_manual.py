@@ -97,7 +97,7 @@ def page(browser: Any, server: DirectServer) -> Iterator[Watched]:  # noqa: F811
     w.page.close()
 
 
-def fresh(server: DirectServer, after: dict[str, Any]) -> dict[str, Any]:
+def fresh(server: DirectServer, after: dict[str, Any]) -> Any:
     """The first state published after ``after`` (the truth in a state is as of its step)."""
     return server.wait_for("a new state", lambda s: s["stamp"] > after["stamp"], 5)
 

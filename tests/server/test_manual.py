@@ -68,9 +68,14 @@ def test_a_manual_command_drives_until_it_expires_then_the_car_stops_and_idles()
     assert core.navigator.mode == "manual" and core.message == "manual drive"
     r = core.step(_moving(FORWARD), 1.0 + COMMAND_LIFETIME_S - 0.01)
     assert r.command == FORWARD and r.state.mode == "manual"
+    # on the map, the path is where the command takes the car over its lifetime
+    path = r.state.path
+    assert path is not None and np.allclose(path[0], r.state.pose)
+    assert np.allclose(path[-1], r.state.pose + [FORWARD.speed * COMMAND_LIFETIME_S, 0.0, 0.0])
     r = core.step(_moving(FORWARD), 1.0 + COMMAND_LIFETIME_S)  # no newer command: expired
     assert r.command == DriveCommand(0.0, 0.0) and r.state.mode == "idle"
     assert r.state.message == DEAD_MAN_STOP and "0.4 s" in DEAD_MAN_STOP
+    assert r.state.path is None
 
 
 def test_a_newer_command_replaces_the_old_one_and_lives_from_its_own_time() -> None:
@@ -186,7 +191,7 @@ def test_between_steps_the_dead_man_stops_the_car_on_a_real_time_clock(tmp_path:
     cfg = with_overrides(service_config(tmp_path), car={"realtime": True})
     svc = build_service(cfg)
     try:
-        assert svc.car.clock.realtime
+        assert getattr(svc.car.clock, "realtime", False)
         t0 = time.monotonic()
         svc.loop.drive(DriveCommand(0.15, 0.0))
         assert svc.car.drive.state.speed == pytest.approx(0.15)
