@@ -298,3 +298,25 @@ def test_the_goal_area_served_is_the_one_the_api_enforces(h: Harness) -> None:
     r = h.post("/api/plan", json={"goals": [{"x": xmax - 0.02, "y": 0.0}]}, auth=False)
     assert r.status_code == 200, r.text
     assert np.isclose(r.json()["legs"][0]["waypoints"][-1][0], xmax - 0.02)
+
+
+def test_driven_by_hand_at_a_stand_the_car_is_stopped_short_of_it(h: Harness) -> None:
+    """The simulated car (true poses, the world's stands) held at full throttle straight at
+    landmark 8: the guard slows and stops it before its body touches the stand, and says why."""
+    from hardware.sim.physics import body_contact
+
+    world, geometry = h.svc.car.truth.world, h.svc.car.geometry  # type: ignore[union-attr]
+    stand = next(lm for lm in world.landmarks if lm.tag_id == 8)
+    x, y, theta = h.true_pose()  # the default world's start: landmark 8 is dead ahead
+    assert abs(math.atan2(stand.y - y, stand.x - x) - theta) < math.radians(5.0)
+    actions = set()
+    for _ in range(60):  # 18 s at full throttle: 3.6 m, were it not stopped
+        r = h.post("/api/drive", json={"throttle": 1.0, "steering": 0.0})
+        assert r.status_code == 200, r.text
+        actions.add(r.json()["guard"])
+        h.step(dt=0.3)  # within the command's lifetime: it drives on
+        assert body_contact(world, h.true_pose(), geometry.wheelbase, geometry.radius) is None
+        assert h.get("/api/status").json()["fault"] is None
+    assert math.hypot(stand.x - h.true_pose()[0], stand.y - h.true_pose()[1]) < 0.7  # it got near
+    assert "stopped" in actions and r.json()["speed"] == 0.0
+    assert "landmark 8's stand" in (r.json()["reason"] or ""), r.json()
