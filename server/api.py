@@ -429,11 +429,12 @@ def build_router() -> APIRouter:
         response_model=DriveOut,
         dependencies=act,
         responses=ACT | {409: error_response("the car is in fault")},
+        description=f"Manual drive with a normalised stick. The command drives for "
+        f"{COMMAND_LIFETIME_S} s (the dead-man rule) unless a newer one replaces it; then the car "
+        f"stops. Send it about every {SEND_PERIOD_S} s while driving; the collision guard may "
+        "slow, bend or stop it.",
     )
     def drive(request: Request, body: DriveRequest) -> DriveOut:
-        """Manual drive with a normalised stick. The command drives for ``lifetime_s`` (0.4 s,
-        the dead-man rule) unless a newer one replaces it; then the car stops. Send it about
-        every 0.1 s while driving; the collision guard may slow, bend or stop it."""
         svc = _service(request)
         command = svc.manual.command(body.throttle, body.steering)
         try:

@@ -91,8 +91,9 @@ class StartRequest(Strict):
 
 
 class DriveRequest(Strict):
-    """Manual drive: a normalised stick. The command lives 0.4 s (the dead-man rule): send it
-    again about every 0.1 s while driving; the car stops when no newer one came."""
+    """Manual drive: a normalised stick. The command lives a short while (the dead-man rule:
+    ``manual.lifetime_s`` of GET /api/config): send it again while driving (every
+    ``manual.send_period_s``); the car stops when no newer one came."""
 
     throttle: float = Field(
         strict=True,

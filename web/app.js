@@ -271,7 +271,7 @@ function setupArena() {
   }
   $("arena").textContent = `A goal lies within x ${fmt(xmin)} … ${fmt(xmax)} m, y ${fmt(ymin)} … ${fmt(ymax)} m. ` +
     "Or click the ground in the 3D view (with the token in its box).";
-  $("lifetime").textContent = fmt(config.manual.lifetime_s, 1);
+  $("lifetime").textContent = `${fmt(config.manual.lifetime_s, 1)} s`;
 }
 
 async function init() {

@@ -1,8 +1,8 @@
 // picar-slam dashboard: manual drive. An on-screen joystick (pointer events: touch, mouse, pen)
-// and the keyboard (arrows and WASD) send POST /api/drive about every 0.1 s while held. Letting
-// go, hiding the tab, leaving the window or losing the connection stops the car (a zero command);
-// the server stops it anyway when no command came for 0.4 s (the dead-man rule). Uses app.js's
-// api(), notice() and config.
+// and the keyboard (arrows and WASD) send POST /api/drive every config.manual.send_period_s while
+// held. Letting go, hiding the tab, leaving the window or losing the connection stops the car (a
+// zero command); the server stops it anyway when no command came for its lifetime (the dead-man
+// rule, config.manual.lifetime_s). Uses app.js's api(), notice() and config.
 "use strict";
 
 const DRIVE_KEYS = {
@@ -64,10 +64,8 @@ function driveTick() {
 }
 
 function driveStart() {
-  if (drive.timer === null) {
-    const period = config && config.manual ? config.manual.send_period_s : 0.1;
-    drive.timer = setInterval(driveTick, period * 1000);
-  }
+  if (!config) { notice("Manual drive: not connected to the car yet.", true); return; }
+  if (drive.timer === null) drive.timer = setInterval(driveTick, config.manual.send_period_s * 1000);
   driveTick();
 }
 
