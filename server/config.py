@@ -51,6 +51,7 @@ from common.config import (
 )
 from common.tomlfile import read_toml
 from server.anchor import START_OBSERVE_S
+from server.manual import MANUAL_MAX_SPEED
 from server.retention import KEEP_MB, KEEP_RUNS
 
 MAX_BODY_BYTES = 64 * 1024  # of a request's body (a JSON action); the map upload has its own
@@ -139,6 +140,7 @@ class NavigationSection:
     arena: tuple[Float, Float, Float, Float] | None = None
     guard_horizon_s: PositiveFloat = 0.6  # the guard predicts each command held this long (s)
     guard_k_sigma: NonNegativeFloat = 2.0  # the car's body grows by this many sigma of its position
+    manual_max_speed: PositiveFloat = MANUAL_MAX_SPEED  # m/s, manual drive's full stick
 
     def __post_init__(self) -> None:
         a = self.arena

@@ -10,7 +10,7 @@ from numpy.typing import NDArray
 
 from server.laps import LapChart
 
-Mode = Literal["idle", "circle", "goal"]
+Mode = Literal["idle", "circle", "goal", "manual"]
 
 
 @dataclass(frozen=True)

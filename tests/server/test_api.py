@@ -306,8 +306,10 @@ def test_goal_outside_the_arena_is_refused_with_the_reason(h: Harness) -> None:
     r = h.post("/api/goal", json={"x": 3.0, "y": 0.0})
     assert r.status_code == 409
     detail = r.json()["detail"]
-    # the region the API enforces: the arena less the car's size (the form's limits)
+    # the numbers the dashboard's form gets from /api/config (the arena less the car's body)
+    xmin, ymin, xmax, ymax = h.get("/api/config").json()["goal_area"]
     assert "outside the area the car can reach" in detail and "x -1.78 to 1.78 m" in detail
+    assert f"x {xmin:.2f} to {xmax:.2f} m, y {ymin:.2f} to {ymax:.2f} m" in detail
     r = h.post("/api/route", json={"goals": [{"x": 0.0, "y": 0.5}, {"x": 0.0, "y": -7.0}]})
     assert r.status_code == 409 and "(0.00, -7.00) m is outside the area" in r.json()["detail"]
     assert h.get("/api/status").json()["mode"] == "idle"  # nothing was started
@@ -319,10 +321,10 @@ def test_a_route_goal_outside_the_arena_is_named_by_its_place(h: Harness) -> Non
 
 
 def test_a_goal_near_the_arena_edge_does_not_drive_into_it(h: Harness) -> None:
-    r = h.post("/api/goal", json={"x": 1.84, "y": -0.3})
-    if r.status_code == 409:  # refused: too close to the edge for the car's body
-        assert "outside the area the car can reach" in r.json()["detail"]
-        return
+    r = h.post("/api/goal", json={"x": 1.84, "y": -0.3})  # inside the walls, not the goal area
+    assert r.status_code == 409  # refused: too close to the edge for the car's body
+    assert "outside the area the car can reach (x -1.78 to 1.78 m" in r.json()["detail"]
+    r = h.post("/api/goal", json={"x": 1.75, "y": -0.3})  # just inside it
     assert r.status_code == 200, r.text
     for _ in range(120):
         h.step()
@@ -693,7 +695,8 @@ def spec() -> dict[str, Any]:
 
 def test_the_property_walk_covers_every_endpoint(spec: dict[str, Any]) -> None:
     ops = {(m, p) for m, p, _ in operations(spec)}
-    assert len(ops) == 17 and ("POST", "/api/map/load") in ops and ("POST", "/api/stop") in ops
+    assert len(ops) == 18 and ("POST", "/api/map/load") in ops and ("POST", "/api/stop") in ops
+    assert ("POST", "/api/drive") in ops
 
 
 @st.composite
