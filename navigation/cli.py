@@ -98,19 +98,22 @@ def _drive_sim(args: argparse.Namespace) -> int:
             )
         return 0 if result["state"] == "reached" else 1
 
+    from slam.progress import is_quiet, progress_bars
+
     rng = np.random.default_rng(args.seed)
     by_kind: dict[str, list[int]] = collections.defaultdict(lambda: [0, 0])
     reasons: collections.Counter[str] = collections.Counter()
     times = []
-    for i in range(args.random):
-        kind, start, goal = _random_case(rng, i, limits)
-        r = _run(start, goal, limits, config, args.period, args.time_limit, verbose=False)
-        by_kind[kind][1] += 1
-        if r["state"] == "reached":
-            by_kind[kind][0] += 1
-            times.append(r["time_s"])
-        else:
-            reasons[(r["reason"] or "silent timeout").split(":")[0]] += 1
+    with progress_bars(is_quiet(args)) as bars:
+        for i in bars.track(range(args.random), description="random cases"):
+            kind, start, goal = _random_case(rng, i, limits)
+            r = _run(start, goal, limits, config, args.period, args.time_limit, verbose=False)
+            by_kind[kind][1] += 1
+            if r["state"] == "reached":
+                by_kind[kind][0] += 1
+                times.append(r["time_s"])
+            else:
+                reasons[(r["reason"] or "silent timeout").split(":")[0]] += 1
     reached = sum(v[0] for v in by_kind.values())
     summary = {
         "cases": args.random,

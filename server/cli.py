@@ -30,6 +30,12 @@ def build_parser() -> argparse.ArgumentParser:
         description="Landmark EKF-SLAM for the SunFounder PiCar-V.",
     )
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
+    parser.add_argument(
+        "-q",
+        "--quiet",
+        action="store_true",
+        help="no progress bars (they are drawn on stderr only when it is a terminal)",
+    )
     parser.add_argument("--version", action="version", version=f"%(prog)s {package_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMAND_MODULES:

@@ -13,9 +13,13 @@ import logging
 import os
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from server.config import ConfigError, with_overrides
 from server.userfiles import Discovered, discover
+
+if TYPE_CHECKING:
+    from server.replay import ReplayResult
 
 log = logging.getLogger(__name__)
 
@@ -55,6 +59,12 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
 
     r = sub.add_parser("replay", help="re-run a recorded log's filter and compare the estimates")
     r.add_argument("log", type=Path, help="a run directory or its run.mcap")
+    r.add_argument(
+        "--plot",
+        type=Path,
+        metavar="FILE",
+        help="draw the replayed run into FILE (.svg or .png): trajectory, map, 1-sigma over time",
+    )
     r.set_defaults(func=replay_command)
 
     i = sub.add_parser("init", help="write a commented config file for serve to find")
@@ -140,13 +150,27 @@ def banner(files: list[str], host: str, port: int, viser_port: int, token: str) 
 
 def replay_command(args: argparse.Namespace) -> int:
     from server.replay import replay
+    from slam.plot import check_plot_path
+    from slam.progress import is_quiet, progress_bars
 
+    plot = getattr(args, "plot", None)  # absent when the command's parser is used alone
     try:
-        result = replay(args.log)
+        if plot is not None:
+            check_plot_path(plot)
+    except ValueError as exc:
+        return fail(f"replay --plot: {exc}")
+    try:
+        with progress_bars(is_quiet(args)) as bars:
+            task = bars.add_task("replay", total=None)
+            result = replay(
+                args.log, lambda done, total: bars.update(task, completed=done, total=total)
+            )
     except OSError as exc:
         return fail(f"replay: cannot read the log {os_error_text(exc)}")
     except ValueError as exc:
         return fail(f"replay: {exc}")
+    if plot is not None and (code := _replay_plot(result, args.log, plot)) != 0:
+        return code
     same = result.max_pose_diff <= 1e-9 and result.max_landmark_diff <= 1e-9
     if result.cut is not None:
         print(
@@ -158,6 +182,21 @@ def replay_command(args: argparse.Namespace) -> int:
     print(f"max |landmark - recorded| {result.max_landmark_diff:.3g}")
     print("the replay reproduces the recorded estimates" if same else "the replay DIFFERS")
     return 0 if same else FAILED
+
+
+def _replay_plot(result: ReplayResult, log_path: Path, plot: Path) -> int:
+    from server.replay import run_plot
+    from slam.plot import save
+    from slam.trajectory_plot import run_figure
+
+    try:
+        written = save(run_figure(run_plot(result, f"replay of {log_path}")), plot)
+    except ValueError as exc:
+        return fail(f"replay --plot: {exc}")
+    except OSError as exc:
+        return fail(f"replay --plot: cannot write {os_error_text(exc)}", FAILED)
+    print(f"plot written: {written}", file=sys.stderr)
+    return 0
 
 
 def init_command(args: argparse.Namespace) -> int:

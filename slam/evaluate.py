@@ -29,6 +29,7 @@ fraction of the Python cost.
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import time
@@ -436,6 +437,7 @@ class RobotResult:
     landmarks: dict[int, FloatArray] = field(repr=False)
     nees: FloatArray = field(repr=False)
     refined: RobotResult | None = field(default=None, repr=False)
+    landmark_covs: dict[int, FloatArray] = field(default_factory=dict, repr=False)  # 2x2 each
 
     def as_dict(self) -> dict[str, float | int]:
         """The figures as a plain dict: ``robot`` and `RESULT_KEYS`."""
@@ -480,12 +482,14 @@ def run_robot(
     window: tuple[float, float] | None = None,
     slam: bool = True,
     refine: bool = False,
+    on_step: Callable[[int, int], None] | None = None,
 ) -> RobotResult:
     """Run the filter (or, with ``slam=False``, dead reckoning) over one robot's recording.
 
     ``window`` = (start, end) in seconds after the robot's first odometry sample limits the run
     to part of the recording (the start pose is then the ground truth at the window's start).
     ``refine``: also smooth the filter's run (`slam.evaluate_refine`), scored in ``refined``.
+    ``on_step(done, total)`` is called after each reading time (for a progress bar).
     """
     setting = setting or MrclamSetting()
     started = time.perf_counter()
@@ -514,6 +518,7 @@ def run_robot(
     post_cov: list[FloatArray] = []
     used = gated = 0
     estimated: dict[int, FloatArray] = {}
+    estimated_covs: dict[int, FloatArray] = {}
 
     if not slam:
         poses = pre.poses_from(i_start, i_end, start_pose)
@@ -541,7 +546,7 @@ def run_robot(
                 if pre.dt[j] > 0:
                     ekf.predict(unicycle, (pre.v[j], pre.omega[j]), pre.U[j], float(pre.dt[j]))
 
-        for stamp in stamps:
+        for done, stamp in enumerate(stamps, start=1):
             i_next = pre.index(float(stamp))
             if i_next > i_prev:
                 advance(i_next)
@@ -557,12 +562,14 @@ def run_robot(
             post_t.append(float(stamp))
             post_pose.append(ekf.pose)
             post_cov.append(ekf.pose_cov)
+            if on_step is not None:
+                on_step(done, stamps.size)
         if i_end > i_prev:
             advance(i_end)
         traj_t.append(np.array([pre.times[i_end]]))
         traj.append(ekf.pose[None, :])
         for lm_id in ekf.landmark_ids:
-            estimated[int(lm_id)] = ekf.landmark(lm_id)[0]
+            estimated[int(lm_id)], estimated_covs[int(lm_id)] = ekf.landmark(lm_id)
 
     times = np.concatenate(traj_t)
     poses = np.concatenate(traj)
@@ -613,6 +620,7 @@ def run_robot(
         landmarks=estimated,
         nees=nees,
         refined=refined,
+        landmark_covs=estimated_covs,
     )
 
 
@@ -634,12 +642,20 @@ def evaluate_dataset(
     window: tuple[float, float] | None = None,
     slam: bool = True,
     refine: bool = False,
+    on_step: Callable[[int, int, int], None] | None = None,
 ) -> list[RobotResult]:
-    """`run_robot` for each robot of ``dataset`` (default all it holds), in robot order."""
+    """`run_robot` for each robot of ``dataset`` (default all it holds), in robot order;
+    ``on_step(robot, done, total)`` after each reading time."""
     chosen = sorted(dataset.robots) if robots is None else list(robots)
     return [
         run_robot(
-            dataset.robots[r], dataset.landmarks, setting, window=window, slam=slam, refine=refine
+            dataset.robots[r],
+            dataset.landmarks,
+            setting,
+            window=window,
+            slam=slam,
+            refine=refine,
+            on_step=None if on_step is None else functools.partial(on_step, r),
         )
         for r in chosen
     ]

@@ -8,6 +8,11 @@ with ``--json`` exactly one JSON object ``{"robots": [{"robot": 1, "landmark_rms
 ``--refine`` every robot object and the mean also hold ``"refined": {the same keys}``: the
 batch smoother's figures over the same run (`slam.evaluate_refine`; ``seconds`` is the
 smoother's own time).
+
+``--plot FILE`` (.svg or .png) draws each robot's run (`slam.trajectory_plot`): the estimated
+and true trajectories, the map with 95 % ellipses and the surveyed landmarks, and the errors
+over time; with several robots each gets its own file, ``FILE`` with ``_robotN`` before the
+suffix. A progress bar per robot goes to stderr when it is a terminal (``--quiet``: none).
 """
 
 from __future__ import annotations
@@ -16,9 +21,14 @@ import argparse
 import json
 import math
 import sys
-from typing import TextIO
+from pathlib import Path
+from typing import TYPE_CHECKING, TextIO
 
 from slam.evaluate import RESULT_KEYS, MrclamSetting, RobotResult, mean_result
+from slam.progress import is_quiet, progress_bars
+
+if TYPE_CHECKING:
+    from slam.mrclam import MrclamDataset
 
 ROBOT_CHOICES = (1, 2, 3, 4, 5)
 
@@ -85,6 +95,12 @@ def add_eval_command(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -
         action="store_true",
         help="predict once per odometry sample instead of once per reading time (slower)",
     )
+    m.add_argument(
+        "--plot",
+        metavar="FILE",
+        type=Path,
+        help="draw each robot's run into FILE (.svg or .png; FILE_robotN.svg for several)",
+    )
     m.set_defaults(func=_eval_mrclam)
 
 
@@ -96,30 +112,78 @@ def _eval_mrclam(args: argparse.Namespace) -> int:
     if args.window is not None and not args.window[1] > args.window[0] >= 0.0:
         sys.stderr.write("picar-slam eval mrclam: --window needs 0 <= START < END seconds\n")
         return 2
+    plot = getattr(args, "plot", None)
+    if plot is not None:
+        from slam.plot import check_plot_path
+
+        try:
+            check_plot_path(plot)
+        except ValueError as exc:
+            sys.stderr.write(f"picar-slam eval mrclam: --plot: {exc}\n")
+            return 2
     setting = MrclamSetting.plain() if args.plain else MrclamSetting()
     if args.per_sample:
         setting = setting.replace(merge_predictions=False)
     try:
         dataset = load_dataset(args.dataset_dir, robots)
-        results = evaluate_dataset(
-            dataset,
-            robots,
-            setting,
-            window=tuple(args.window) if args.window else None,
-            slam=not args.dead_reckoning,
-            refine=args.refine,
-        )
+        with progress_bars(is_quiet(args)) as bars:
+            tasks = {r: bars.add_task(f"robot {r}", total=None) for r in robots}
+            results = evaluate_dataset(
+                dataset,
+                robots,
+                setting,
+                window=tuple(args.window) if args.window else None,
+                slam=not args.dead_reckoning,
+                refine=args.refine,
+                on_step=lambda r, done, total: bars.update(tasks[r], completed=done, total=total),
+            )
     except MrclamError as exc:
         sys.stderr.write(f"picar-slam eval mrclam: {exc}\n")
         return 2
     if args.tum_dir:
         for res in results:
             write_tum_pair(args.tum_dir, res, dataset.robots[res.robot].groundtruth)
+    if plot is not None:
+        try:
+            written = write_plots(plot, results, dataset)
+        except (OSError, ValueError) as exc:
+            sys.stderr.write(f"picar-slam eval mrclam: cannot write the plot: {exc}\n")
+            return 1
+        for path in written:
+            sys.stderr.write(f"plot written: {path}\n")
     if args.json:
         write_json(sys.stdout, results)
     else:
         write_table(sys.stdout, results, args)
     return 0
+
+
+def plot_path(path: Path, robot: int, several: bool) -> Path:
+    """Where robot ``robot``'s figure goes: ``path`` itself, or with ``_robotN`` for several."""
+    return path.with_name(f"{path.stem}_robot{robot}{path.suffix}") if several else path
+
+
+def write_plots(path: Path, results: list[RobotResult], dataset: MrclamDataset) -> list[Path]:
+    """Draw each robot's run (see the module docstring); the files written."""
+    from slam.plot import save
+    from slam.trajectory_plot import RunPlot, run_figure
+
+    written = []
+    for res in results:
+        truth = dataset.robots[res.robot].groundtruth
+        inside = truth.covers(res.trajectory_t)
+        times = res.trajectory_t[inside]
+        run = RunPlot(
+            title=f"MRCLAM robot {res.robot}",
+            times=times,
+            estimate=res.trajectory[inside],
+            truth=truth.interpolate(times),
+            landmarks={k: (xy, res.landmark_covs[k]) for k, xy in res.landmarks.items()},
+            reference=dataset.landmarks,
+            reference_label="surveyed landmarks",
+        )
+        written.append(save(run_figure(run), plot_path(path, res.robot, len(results) > 1)))
+    return written
 
 
 def _finite_or_none(value: float | int) -> float | int | None:

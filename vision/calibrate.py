@@ -251,15 +251,20 @@ def fit_boards(
     )
 
 
-def images_in(folder: str | Path) -> Iterator[tuple[str, NDArray[np.uint8]]]:
-    """``(file name, image)`` for each readable image file in ``folder`` (sorted by name)."""
+def image_files(folder: str | Path) -> list[Path]:
+    """The image files in ``folder``, sorted by name (CalibrationError if none or no folder)."""
     path = Path(folder)
     if not path.is_dir():
         raise CalibrationError(f"{path} is not a folder of images")
     files = sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
     if not files:
         raise CalibrationError(f"{path} holds no image files ({', '.join(IMAGE_SUFFIXES)})")
-    for f in files:
+    return files
+
+
+def images_in(folder: str | Path) -> Iterator[tuple[str, NDArray[np.uint8]]]:
+    """``(file name, image)`` for each readable image file in ``folder`` (sorted by name)."""
+    for f in image_files(folder):
         image = cv2.imread(str(f), cv2.IMREAD_COLOR)
         if image is None:
             log.warning("%s: cannot be read as an image, skipped", f.name)

@@ -6,9 +6,15 @@ import argparse
 import logging
 import math
 import sys
+from collections.abc import Iterable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from slam.landmark_ids import DEFAULT_FAMILY, TagFamily
+
+if TYPE_CHECKING:
+    import numpy as np
+    from numpy.typing import NDArray
 
 log = logging.getLogger(__name__)
 
@@ -93,7 +99,15 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
 
 
 def _calibrate(args: argparse.Namespace) -> int:
-    from vision.calibrate import CalibrationError, calibrate, grab_frames, images_in, parse_pattern
+    from slam.progress import is_quiet, progress_bars
+    from vision.calibrate import (
+        CalibrationError,
+        calibrate,
+        grab_frames,
+        image_files,
+        images_in,
+        parse_pattern,
+    )
 
     try:
         pattern = parse_pattern(args.board)
@@ -103,8 +117,10 @@ def _calibrate(args: argparse.Namespace) -> int:
         square = f"{args.square_mm:g} mm"
         return _fail(f"--square-mm must be a positive length in mm (got {square})", BAD_INPUT)
     try:
+        source: Iterable[tuple[str, NDArray[np.uint8]]]
         if args.images is not None:
             source = images_in(args.images)
+            n_images = len(image_files(args.images))
         else:
             source = grab_frames(
                 args.camera,
@@ -120,13 +136,16 @@ def _calibrate(args: argparse.Namespace) -> int:
                 f"hold the {args.board} board in front of camera {args.camera}; "
                 f"{args.count} shots, {args.interval:g} s apart - move it between shots"
             )
-        result = calibrate(
-            source,
-            pattern,
-            args.square_mm / 1000.0,
-            min_boards=args.min_boards,
-            rational=args.rational,
-        )
+        with progress_bars(is_quiet(args) or args.images is None) as bars:
+            if args.images is not None:  # a bar over the photos (live frames count themselves)
+                source = bars.track(source, total=n_images, description="chessboard photos")
+            result = calibrate(
+                source,
+                pattern,
+                args.square_mm / 1000.0,
+                min_boards=args.min_boards,
+                rational=args.rational,
+            )
     except CalibrationError as exc:
         return _fail(f"calibration refused: {exc}", FAILED)
     cam = result.camera
