@@ -167,7 +167,7 @@ class ZxingDecoder:
             self._passes.append(_Pass(binarizer, try_rotate, try_downscale, try_invert))
         if not roi_scale >= 1.0:
             raise DecoderError(f"roi_scale must be >= 1, got {roi_scale}")
-        self._formats = zxingcpp.BarcodeFormats(zxingcpp.BarcodeFormat.QRCode)
+        self._formats = zxingcpp.BarcodeFormat.QRCode
         self._roi_retry = roi_retry
         self._roi_scale = float(roi_scale)
         self._roi_margin = float(roi_margin)
@@ -178,7 +178,9 @@ class ZxingDecoder:
     def _read(self, img: NDArray[np.uint8], p: _Pass, errors: bool) -> list[Any]:
         return self._zx.read_barcodes(
             img,
-            formats=self._formats,
+            # a BarcodeFormats set made per call: zxing-cpp takes one format as well, but its
+            # stubs want the set, and a set kept on the decoder leaks at exit (nanobind warns)
+            formats=self._zx.BarcodeFormats(self._formats),
             try_rotate=p.try_rotate,
             try_downscale=p.try_downscale,
             try_invert=p.try_invert,
