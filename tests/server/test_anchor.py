@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from server.anchor import START_OBSERVE_S, GateState, StartGate, start_gate
-from server.config import ConfigError, LoopSection, ServiceConfig
+from server.config import ConfigError, LoopSection, config_from_mapping
 from server.core import ResetMap, StartCircle, StartRoute, StepInputs, Stop
 from server.navigator import STOP
 from server.perception import Perceived
@@ -67,7 +67,7 @@ def test_a_route_holds_too_and_a_stop_ends_the_hold() -> None:
     assert r.state.mode == "goal" and r.command == STOP
     r = core.step(still(reading(core, 4, (-1.0, 1.0), 0.9)), 1.0)
     assert r.state.mode == "goal" and r.command.speed > 0.0
-    assert r.state.message == "driving to goal 1 of 1"
+    assert r.state.message == "Driving to the goal"
 
     core.apply(ResetMap())  # a new map: anchored again
     core.apply(StartCircle())
@@ -84,5 +84,5 @@ def test_a_route_holds_too_and_a_stop_ends_the_hold() -> None:
 
 def test_the_config_key_has_the_constant_default_and_refuses_a_negative() -> None:
     assert LoopSection().start_observe_s == START_OBSERVE_S
-    with pytest.raises(ConfigError, match="loop.start_observe_s: must be >= 0"):
-        ServiceConfig(loop=LoopSection(start_observe_s=-1.0))
+    with pytest.raises(ConfigError, match=r"loop\.start_observe_s: must be >= 0 \(got -1"):
+        config_from_mapping({"loop": {"start_observe_s": -1.0}})

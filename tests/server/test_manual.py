@@ -294,7 +294,7 @@ def test_the_goal_area_served_is_the_one_the_api_enforces(h: Harness) -> None:
     assert xmin > arena[0] and xmax < arena[2]  # the car's body keeps off the walls
     for x, y in ((xmax + 0.02, 0.0), (0.0, ymin - 0.02)):
         r = h.post("/api/plan", json={"goals": [{"x": x, "y": y}]}, auth=False)
-        assert r.status_code == 409 and f"x {xmin:.2f}..{xmax:.2f}" in r.json()["detail"]
+        assert r.status_code == 409 and f"x {xmin:.2f} to {xmax:.2f} m" in r.json()["detail"]
     r = h.post("/api/plan", json={"goals": [{"x": xmax - 0.02, "y": 0.0}]}, auth=False)
     assert r.status_code == 200, r.text
     assert np.isclose(r.json()["legs"][0]["waypoints"][-1][0], xmax - 0.02)
