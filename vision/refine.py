@@ -74,11 +74,27 @@ class RefinedCorners:
     inliers: NDArray[np.bool_] | None = None  # (4, S) edge points the lines were fitted to
 
 
+_DISTORTED_KEY = "refine.has_distortion"  # the camera's cache entry (a camera is immutable)
+
+
+def _has_distortion(camera: Any) -> bool:
+    """``camera.has_distortion``, kept in the camera's own cache (it is asked once per code per
+    frame, and computing it costs more than some of the refinement's steps)."""
+    cache = getattr(camera, "cache", None)
+    if cache is None:
+        return bool(camera.has_distortion)
+    store: dict[str, Any] = cache()
+    known = store.get(_DISTORTED_KEY)
+    if known is None:
+        known = store[_DISTORTED_KEY] = bool(camera.has_distortion)
+    return bool(known)
+
+
 class _Lens:
     """Undistort / distort pixel coordinates with a CameraModel (or identity without one)."""
 
     def __init__(self, camera: Any | None) -> None:
-        self.camera = camera if camera is not None and camera.has_distortion else None
+        self.camera = camera if camera is not None and _has_distortion(camera) else None
 
     def undistort(self, px: FloatArray) -> FloatArray:
         if self.camera is None:
@@ -97,11 +113,14 @@ class _Lens:
         return cam.project(np.stack([xn, yn, np.ones_like(xn)], axis=1)).reshape(px.shape)
 
 
+@lru_cache(maxsize=16)
+def _square(n: int) -> NDArray[np.float32]:
+    return np.array([[0, 0], [n, 0], [n, n], [0, n]], dtype=np.float32)
+
+
 def _homography(quad: FloatArray, n: int) -> FloatArray:
-    src = np.array([[0, 0], [n, 0], [n, n], [0, n]], dtype=np.float64)
-    return cv2.getPerspectiveTransform(src.astype(np.float32), quad.astype(np.float32)).astype(
-        np.float64
-    )
+    H: FloatArray = cv2.getPerspectiveTransform(_square(n), quad.astype(np.float32))
+    return H  # (float64)
 
 
 def _apply_h(H: FloatArray, uv: FloatArray) -> FloatArray:
@@ -112,9 +131,15 @@ def _apply_h(H: FloatArray, uv: FloatArray) -> FloatArray:
 def _moments(x: FloatArray, y: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Per-point moments ``(1, x, y, x^2, y^2, x y)`` of (E, S) points about each row's mean
     (so that the sums in ``_fit_lines`` lose no precision), and those means."""
-    xr, yr = x.mean(axis=1), y.mean(axis=1)
-    u, v = x - xr[:, None], y - yr[:, None]
-    return np.stack([np.ones_like(u), u, v, u * u, v * v, u * v]), xr, yr
+    n = x.shape[1]
+    xr, yr = x.sum(axis=1) / n, y.sum(axis=1) / n
+    m = np.empty((6, *x.shape))
+    m[0] = 1.0
+    u, v = np.subtract(x, xr[:, None], out=m[1]), np.subtract(y, yr[:, None], out=m[2])
+    np.multiply(u, u, out=m[3])
+    np.multiply(v, v, out=m[4])
+    np.multiply(u, v, out=m[5])
+    return m, xr, yr
 
 
 def _fit_lines(
@@ -137,8 +162,11 @@ class _Layout:
     s: FloatArray  # (S,) positions along an edge, modules from its start corner
     uv: FloatArray  # (4S, 2) edge sample points, module coordinates
     edge: NDArray[np.intp]  # (4S,) edge index of each sample
-    sure: NDArray[np.bool_]  # (4S,) this and the neighbouring outer modules are finder modules
+    sure: NDArray[np.bool_]  # (4, S) this and the neighbouring outer modules are finder modules
     centres: FloatArray  # (K, 2) where the dark level is read (finder or border cell centres)
+    rows: NDArray[np.intp]  # (4S,) 0, 1, ... (the profiles' row index)
+    pad: NDArray[np.bool_]  # (4, samples_per_module) False: beyond an edge's ends
+    points: FloatArray  # (4S + K, 2) uv, then centres (mapped by one homography product)
 
 
 @lru_cache(maxsize=8)
@@ -165,9 +193,175 @@ def _layout(n: int, samples_per_module: int, bordered: bool = False) -> _Layout:
         s=s,
         uv=np.concatenate(uv),
         edge=np.concatenate(edge),
-        sure=np.concatenate(sure),
+        sure=np.stack(sure),
         centres=centres,
+        rows=np.arange(4 * s.size),
+        pad=np.zeros((4, samples_per_module), dtype=bool),
+        points=np.concatenate([*uv, centres]),
     )
+
+
+@dataclass(frozen=True)
+class _Probes:
+    """Where one code's image is sampled: the edge profiles and the level points."""
+
+    base: FloatArray  # (4S, 2) undistorted edge sample points
+    normal: FloatArray  # (4S, 2) their outward unit normals
+    t: FloatArray  # (T,) outward distances along a profile, undistorted px
+    profiles: FloatArray  # (4S, T, 2) image (distorted) pixels of the profiles' samples
+    extra: FloatArray  # (K + 4S, 2) image pixels: dark-level centres, then the quiet zone
+
+
+def _probes(
+    H: FloatArray,
+    lay: _Layout,
+    d: FloatArray,
+    side: FloatArray,
+    module_px: float,
+    lens: _Lens,
+    step_px: float,
+    rough_u: FloatArray,
+) -> _Probes:
+    """The sample points of the profiles across the edges, through the lens (if any)."""
+    half = 0.8 * module_px + 1.5
+    t = np.arange(-half, half + 1e-9, step_px)  # outward distance, undistorted px
+    # TL, TR, BR, BL run clockwise on screen (y down): the outward normal is (dy, -dx) then.
+    # (the sign of the diagonals' cross product is the sign of the quad's signed area)
+    (x0, y0), (x1, y1), (x2, y2), (x3, y3) = rough_u.tolist()
+    orient = 1.0 if (x2 - x0) * (y3 - y1) - (y2 - y0) * (x3 - x1) > 0 else -1.0
+    normals = d[:, ::-1] * np.array([orient, -orient]) / side[:, None]
+    mapped = _apply_h(H, lay.points)
+    base, centres = mapped[: lay.uv.shape[0]], mapped[lay.uv.shape[0] :]  # (4S, 2), (K, 2)
+    normal = normals[lay.edge]
+    # Dark level: finder-pattern centres; light level: the quiet zone just past the window.
+    quiet = base + (0.4 * module_px + half) * normal
+    extra_u = np.concatenate([centres, quiet])
+    if lens.camera is None:
+        profiles = base[:, None, :] + t[None, :, None] * normal[:, None, :]
+        return _Probes(base, normal, t, profiles, extra_u)
+    # Through the lens, each short profile is a quadratic through its distorted ends and
+    # middle (the error of that over a few pixels is far below 0.01 px): 3 points a profile
+    # go through the lens model instead of all T.
+    m = base.shape[0]
+    d_all = lens.distort(
+        np.concatenate([base - half * normal, base, base + half * normal, extra_u])
+    )
+    pm, p0, pp = d_all[:m, None, :], d_all[m : 2 * m, None, :], d_all[2 * m : 3 * m, None, :]
+    u = (t / half)[None, :, None]
+    profiles = p0 + u * ((pp - pm) / 2.0) + (u * u) * ((pp - 2.0 * p0 + pm) / 2.0)
+    return _Probes(base, normal, t, profiles, d_all[3 * m :])
+
+
+def _sample(gray: NDArray[np.uint8], pr: _Probes) -> tuple[FloatArray, FloatArray] | None:
+    """The image (bilinear) along the profiles (4S, T) and at the extra points (K + 4S,); -1
+    outside the image. None when the probes are not finite or miss the image."""
+    pts = np.concatenate([pr.profiles.reshape(-1, 2), pr.extra])
+    if not np.isfinite(pts).all():
+        return None
+    # sample from a float copy of just the region the probes cover
+    bx, by, bw, bh = cv2.boundingRect(pts.astype(np.float32))  # floor(min) .. floor(max)
+    h_img, w_img = gray.shape
+    x0, y0 = max(bx - 1, 0), max(by - 1, 0)
+    x1, y1 = min(bx + bw + 2, w_img), min(by + bh + 2, h_img)
+    if not (x1 > x0 + 1 and y1 > y0 + 1):
+        return None
+    img = gray[y0:y1, x0:x1].astype(np.float32)
+    off = np.array([x0, y0], dtype=np.float64)
+    remap = dict(interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0)
+    prof = cv2.remap(img, (pr.profiles - off).astype(np.float32), None, **remap)
+    ev = cv2.remap(img, (pr.extra - off).astype(np.float32)[:, None, :], None, **remap)
+    return prof, ev.ravel()
+
+
+def _thresholds(ev: FloatArray, lay: _Layout, spm: int) -> FloatArray | None:
+    """The mid level per profile (4S,) from the dark and light samples; None when there is no
+    usable contrast."""
+    k = lay.centres.shape[0]
+    dark_v = ev[:k]
+    quiet_v = ev[k:]
+    light_v = np.sort(quiet_v[quiet_v >= 0])
+    if (dark_v < 0).any() or light_v.size < 4:
+        return None
+    # the second darkest: the median of a QR code's 3 finder centres; of a marker's 8 border
+    # cells (grey at a few px per cell, blur mixes in the white beside them) one near the darkest
+    dark = float(np.sort(dark_v)[1])
+    light = float(light_v[light_v.size // 2])
+    if light - dark < 20.0:
+        return None
+    # The mid level per profile, for uneven light: the quiet zone just outside this sample
+    # gives the local gain, and the dark level is taken to scale with it (light * reflectance).
+    # (averaged over a module along each edge, so that pixel noise does not enter)
+    S = lay.s.size
+    ok_q = quiet_v >= 0
+    sums = np.zeros((8, S))
+    sums[:4] = np.where(ok_q, quiet_v, 0.0).reshape(4, S)
+    sums[4:] = ok_q.reshape(4, S)
+    win = cv2.boxFilter(sums, -1, (2 * spm + 1, 1), normalize=False, borderType=cv2.BORDER_CONSTANT)
+    qsum, qcnt = win[:4], win[4:]
+    q = np.where(qcnt > 0.5, qsum / np.maximum(qcnt, 1.0), light).reshape(-1)
+    thr: FloatArray = (0.5 * (1.0 + dark / light) * q).astype(np.float32)[:, None]
+    return thr
+
+
+def _edge_points(
+    prof: FloatArray, thr: FloatArray, pr: _Probes, lay: _Layout, step_px: float
+) -> tuple[FloatArray, FloatArray, NDArray[np.bool_]]:
+    """The outermost mid-level crossing along each profile: x, y (4, S) and whether found."""
+    # Outermost dark sample along each profile; the crossing lies between it and the next one.
+    T = prof.shape[1]
+    last = T - 1 - np.argmax((prof < thr)[:, ::-1], axis=1)  # T - 1: none, or none after it
+    has = (last < T - 1) & (prof.min(axis=1) >= 0)
+    j = np.minimum(last, T - 2)
+    i0, i1 = prof[lay.rows, j], prof[lay.rows, j + 1]
+    frac = np.minimum(np.maximum((thr[:, 0] - i0) / np.maximum(i1 - i0, 1e-6), 0.0), 1.0)
+    t_edge = pr.t[j] + frac * step_px
+    e = pr.base + t_edge[:, None] * pr.normal
+    S = lay.s.size
+    return e[:, 0].reshape(4, S), e[:, 1].reshape(4, S), has.reshape(4, S)
+
+
+def _robust_lines(
+    ex: FloatArray,
+    ey: FloatArray,
+    ok: NDArray[np.bool_],
+    lay: _Layout,
+    module_px: float,
+    spm: int,
+    prior: NDArray[np.bool_] | None,
+) -> tuple[FloatArray, FloatArray, FloatArray, NDArray[np.bool_]] | None:
+    """Robust line per edge (all four at once): seed on the finder stretches, then take in the
+    points on the line (a light outer module puts its crossing a module inside) whose
+    neighbours a module away along the edge are on it too (so their outer modules are dark
+    and blur along the edge does not move the crossing; beyond an edge's ends: quiet zone).
+    The lines (a, b, c) and the points they were fitted to; None when too few."""
+    tol = max(0.4 * module_px, 0.5)
+    pad = lay.pad
+    if prior is not None and prior.shape == ok.shape:
+        use, start = ok & prior, 3  # the previous fit's points: one tightening pass
+    else:
+        use, start = ok & lay.sure, 0
+    moments, xr, yr = _moments(ex, ey)
+    for it in range(start, 4):
+        n_use = use.sum(axis=1)
+        if n_use.min() < 3:
+            return None
+        la, lb, lc = _fit_lines(moments, xr, yr, use)
+        res = np.abs(la[:, None] * ex + lb[:, None] * ey - lc[:, None])
+        if it >= 2:  # then tighten to the spread of the points in use (per edge)
+            ranked = np.sort(np.where(use, res, np.inf), axis=1)  # np.nanmedian is slow
+            spread = ranked[_EDGE_ROWS, (n_use - 1) // 2] * 1.4826
+            tol_e = np.minimum(np.maximum(4.0 * spread, 0.3), tol)[:, None]
+        else:
+            tol_e = tol
+        on = np.concatenate([pad, ok & (res < tol_e), pad], axis=1)
+        use = on[:, spm:-spm] & on[:, : -2 * spm] & on[:, 2 * spm :]
+    if use.sum(axis=1).min() < 3:
+        return None
+    la, lb, lc = _fit_lines(moments, xr, yr, use)
+    return la, lb, lc, use
+
+
+_EDGE_ROWS = np.arange(4)
 
 
 def refine_corners(
@@ -194,140 +388,30 @@ def refine_corners(
     rough = np.asarray(corners, dtype=np.float64).reshape(4, 2)
     rough_u = lens.undistort(rough)
     fallback = RefinedCorners(rough.copy(), rough_u, refined=False)
-    if gray.ndim != 2 or not np.all(np.isfinite(rough_u)):
+    if gray.ndim != 2 or not np.isfinite(rough_u).all():
         return fallback
     n = modules
     lay = _layout(n, samples_per_module, bordered)
     d = rough_u[_NEXT] - rough_u  # edge vectors TL->TR, TR->BR, BR->BL, BL->TL
     side = np.hypot(d[:, 0], d[:, 1])
-    if np.any(side < 1e-6):
+    if side.min() < 1e-6:
         return fallback
-    module_px = float(side.mean()) / n
+    module_px = float(side.sum()) / 4.0 / n
     if not module_px > 0.5:
         return fallback
-    H = _homography(rough_u, n)
-    half = 0.8 * module_px + 1.5
-    t = np.arange(-half, half + 1e-9, step_px)  # outward distance, undistorted px
-
-    # TL, TR, BR, BL run clockwise on screen (y down): the outward normal is (dy, -dx) then.
-    x, y = rough_u[:, 0], rough_u[:, 1]
-    orient = 1.0 if np.dot(x, y[_NEXT]) - np.dot(y, x[_NEXT]) > 0 else -1.0
-    normals = orient * np.stack([d[:, 1], -d[:, 0]], axis=1) / side[:, None]
-    base_all = _apply_h(H, lay.uv)  # (4S, 2)
-    normal_all = normals[lay.edge]
-    # Dark level: finder-pattern centres; light level: the quiet zone just past the window.
-    quiet = base_all + (0.4 * module_px + half) * normal_all
-    extra_u = np.concatenate([_apply_h(H, lay.centres), quiet])
-    if lens.camera is None:
-        px_d = base_all[:, 0:1] + t[None, :] * normal_all[:, 0:1]  # (4S, T)
-        py_d = base_all[:, 1:2] + t[None, :] * normal_all[:, 1:2]
-        extra = extra_u
-        profile_from = np.concatenate([base_all, normal_all])
-    else:
-        # Through the lens, each short profile is a quadratic through its distorted ends and
-        # middle (the error of that over a few pixels is far below 0.01 px): 3 points a
-        # profile go through the lens model instead of all T.
-        ends = [base_all - half * normal_all, base_all, base_all + half * normal_all]
-        d_all = lens.distort(np.concatenate([*ends, extra_u]))
-        m = base_all.shape[0]
-        pm, p0, pp = d_all[:m], d_all[m : 2 * m], d_all[2 * m : 3 * m]
-        extra = d_all[3 * m :]
-        profile_from = d_all[: 3 * m]
-        u = t[None, :] / half
-        c1, c2 = (pp - pm) / 2.0, (pp - 2.0 * p0 + pm) / 2.0
-        px_d = p0[:, 0:1] + u * c1[:, 0:1] + u * u * c2[:, 0:1]
-        py_d = p0[:, 1:2] + u * c1[:, 1:2] + u * u * c2[:, 1:2]
-    # (the profiles are finite when what they are built from is)
-    if not (np.isfinite(profile_from).all() and np.isfinite(extra).all()):
+    probes = _probes(_homography(rough_u, n), lay, d, side, module_px, lens, step_px, rough_u)
+    sampled = _sample(gray, probes)
+    if sampled is None:
         return fallback
-    # sample from a float copy of just the region the probes cover
-    h_img, w_img = gray.shape
-    x0 = max(int(min(px_d.min(), extra[:, 0].min())) - 1, 0)
-    y0 = max(int(min(py_d.min(), extra[:, 1].min())) - 1, 0)
-    x1 = min(int(max(px_d.max(), extra[:, 0].max())) + 3, w_img)
-    y1 = min(int(max(py_d.max(), extra[:, 1].max())) + 3, h_img)
-    if not (x1 > x0 + 1 and y1 > y0 + 1):
+    prof, ev = sampled
+    thr = _thresholds(ev, lay, samples_per_module)
+    if thr is None:
         return fallback
-    img = gray[y0:y1, x0:x1].astype(np.float32)
-    remap = dict(interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0)
-    prof = cv2.remap(img, (px_d - x0).astype(np.float32), (py_d - y0).astype(np.float32), **remap)
-    ev = cv2.remap(
-        img,
-        (extra[:, 0:1] - x0).astype(np.float32),
-        (extra[:, 1:2] - y0).astype(np.float32),
-        **remap,
-    ).ravel()
-    k = lay.centres.shape[0]
-    dark_v = ev[:k]
-    quiet_v = ev[k:]
-    light_v = np.sort(quiet_v[quiet_v >= 0])
-    if (dark_v < 0).any() or light_v.size < 4:
+    ex, ey, ok = _edge_points(prof, thr, probes, lay, step_px)
+    lines = _robust_lines(ex, ey, ok, lay, module_px, samples_per_module, prior)
+    if lines is None:
         return fallback
-    # the second darkest: the median of a QR code's 3 finder centres; of a marker's 8 border cells
-    # (grey at a few px per cell, blur mixes in the white beside them) one near the darkest
-    dark = float(np.sort(dark_v)[1])
-    light = float(light_v[light_v.size // 2])
-    if light - dark < 20.0:
-        return fallback
-    # The mid level per profile, for uneven light: the quiet zone just outside this sample
-    # gives the local gain, and the dark level is taken to scale with it (light * reflectance).
-    # (averaged over a module along each edge, so that pixel noise does not enter)
-    S = lay.s.size
-    h = samples_per_module
-    ok_q = (quiet_v >= 0).reshape(4, S)
-    qv = np.where(ok_q, quiet_v.reshape(4, S), 0.0)
-    padded = np.zeros((2, 4, S + 2 * h + 1))
-    padded[0, :, h + 1 : h + 1 + S] = qv
-    padded[1, :, h + 1 : h + 1 + S] = ok_q
-    cs, cn = np.cumsum(padded, axis=2)
-    qsum = cs[:, 2 * h + 1 :] - cs[:, :S]
-    qcnt = cn[:, 2 * h + 1 :] - cn[:, :S]
-    q = np.where(qcnt > 0, qsum / np.maximum(qcnt, 1.0), light).reshape(-1)
-    thr = (0.5 * (1.0 + dark / light) * q).astype(np.float32)[:, None]
-
-    # Outermost dark sample along each profile; the crossing lies between it and the next one.
-    T = prof.shape[1]
-    below = prof < thr
-    last = T - 1 - np.argmax(below[:, ::-1], axis=1)
-    has = below.any(axis=1) & (last < T - 1) & (prof.min(axis=1) >= 0)
-    rows = np.arange(prof.shape[0])
-    j = np.clip(last, 0, T - 2)
-    i0, i1 = prof[rows, j], prof[rows, j + 1]
-    frac = np.clip((thr[:, 0] - i0) / np.maximum(i1 - i0, 1e-6), 0.0, 1.0)
-    t_edge = t[j] + frac * step_px
-    ex = (base_all[:, 0] + t_edge * normal_all[:, 0]).reshape(4, S)
-    ey = (base_all[:, 1] + t_edge * normal_all[:, 1]).reshape(4, S)
-    ok = has.reshape(4, S)
-
-    # Robust line per edge (all four at once): seed on the finder stretches, then take in the
-    # points on the line (a light outer module puts its crossing a module inside) whose
-    # neighbours a module away along the edge are on it too (so their outer modules are dark
-    # and blur along the edge does not move the crossing; beyond an edge's ends: quiet zone).
-    tol = max(0.4 * module_px, 0.5)
-    spm = samples_per_module
-    pad = np.zeros((4, spm), dtype=bool)
-    start = 0
-    if prior is not None and prior.shape == (4, S):
-        use, start = ok & prior, 3  # the previous fit's points: one tightening pass
-    else:
-        use = ok & lay.sure.reshape(4, S)
-    moments, xr, yr = _moments(ex, ey)
-    for it in range(start, 4):
-        if (use.sum(axis=1) < 3).any():
-            return fallback
-        la, lb, lc = _fit_lines(moments, xr, yr, use)
-        res = np.abs(la[:, None] * ex + lb[:, None] * ey - lc[:, None])
-        if it >= 2:  # then tighten to the spread of the points in use (per edge)
-            ranked = np.sort(np.where(use, res, np.inf), axis=1)  # np.nanmedian is slow
-            spread = ranked[np.arange(4), (use.sum(axis=1) - 1) // 2] * 1.4826
-            tol_e = np.clip(4.0 * spread, 0.3, tol)[:, None]
-        else:
-            tol_e = tol
-        on = np.concatenate([pad, ok & (res < tol_e), pad], axis=1)
-        use = on[:, spm:-spm] & on[:, : -2 * spm] & on[:, 2 * spm :]
-    if (use.sum(axis=1) < 3).any():
-        return fallback
-    la, lb, lc = _fit_lines(moments, xr, yr, use)
+    la, lb, lc, use = lines
     res = la[:, None] * ex + lb[:, None] * ey - lc[:, None]
     count = int(use.sum())
     rss = float((res[use] ** 2).sum())
@@ -335,15 +419,16 @@ def refine_corners(
     # corner k is where edge (k-1) meets edge k
     pa, pb, pc = la[_PREV], lb[_PREV], lc[_PREV]
     det = pa * lb - pb * la
-    if (np.abs(det) < 1e-9).any():
+    if np.abs(det).min() < 1e-9:
         return fallback
-    out_u = np.stack([(pc * lb - pb * lc) / det, (pa * lc - pc * la) / det], axis=1)
+    out_u = np.empty((4, 2))
+    out_u[:, 0] = (pc * lb - pb * lc) / det
+    out_u[:, 1] = (pa * lc - pc * la) / det
     move = np.hypot(*(out_u - rough_u).T)
     if not np.isfinite(out_u).all() or float(move.max()) > 1.5 * module_px + 1.0:
         return fallback
-    out = lens.distort(out_u)
     return RefinedCorners(
-        corners=out,
+        corners=lens.distort(out_u),
         corners_undistorted=out_u,
         refined=True,
         line_rms_px=math.sqrt(rss / max(count, 1)),
