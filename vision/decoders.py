@@ -40,6 +40,14 @@ DECODER_NAMES = ("zxing", "pyzbar", "opencv")
 DEFAULT_DECODER = "zxing"
 
 
+Room = Callable[[], bool]
+"""Whether optional work still fits the step's budget (``vision.budget.StepBudget.has_room``)."""
+
+
+def _always() -> bool:
+    return True
+
+
 class DecoderError(ValueError):
     """A decoder was asked for by a name it does not know, or given an unusable image."""
 
@@ -128,6 +136,10 @@ class ZxingDecoder:
 
     ``max_retries`` caps the region retries per frame. ``try_downscale`` / ``try_rotate`` /
     ``try_invert`` are zxing's own options.
+
+    ``decode(gray, room)``: ``room`` (a step budget's ``has_room``) is asked before every pass
+    after the first and before every region retry (and each pass of one): a pass that has
+    started finishes, no new one starts once the budget is spent. The first pass always runs.
     """
 
     name = "zxing"
@@ -200,15 +212,17 @@ class ZxingDecoder:
             dtype=np.float64,
         )
 
-    def _found(self, img: NDArray[np.uint8]) -> list[Any]:
-        for p in self._passes:
+    def _found(self, img: NDArray[np.uint8], room: Room) -> list[Any]:
+        for i, p in enumerate(self._passes):
+            if i > 0 and not room():
+                break
             found = [r for r in self._read(img, p, errors=False) if r.valid]
             if found:
                 return found
         return []
 
     def _retry_upscaled(
-        self, gray: NDArray[np.uint8], corners: NDArray[np.float64]
+        self, gray: NDArray[np.uint8], corners: NDArray[np.float64], room: Room
     ) -> list[RawDetection]:
         h, w = gray.shape
         c = corners.mean(axis=0)
@@ -220,7 +234,7 @@ class ZxingDecoder:
         s = self._roi_scale
         roi = cv2.resize(gray[y0:y1, x0:x1], None, fx=s, fy=s, interpolation=cv2.INTER_CUBIC)
         out = []
-        for r in self._found(roi):
+        for r in self._found(roi, room):
             # pixel centres: x_roi = (x + 0.5) * s - 0.5
             cr = (self._corners(r) + 0.5) / s - 0.5 + np.array([x0, y0])
             if _valid_corners(cr):
@@ -228,7 +242,7 @@ class ZxingDecoder:
         return out
 
     def _retry_rectified(
-        self, gray: NDArray[np.uint8], corners: NDArray[np.float64]
+        self, gray: NDArray[np.uint8], corners: NDArray[np.float64], room: Room
     ) -> list[RawDetection]:
         """Warp the located quad to a frontal square (perspective and scale undone), decode."""
         side = float(np.max(np.linalg.norm(np.roll(corners, -1, axis=0) - corners, axis=1)))
@@ -245,27 +259,29 @@ class ZxingDecoder:
         except (cv2.error, np.linalg.LinAlgError):
             return []
         out = []
-        for r in self._found(warped):
+        for r in self._found(warped, room):
             cr = cv2.perspectiveTransform(self._corners(r).reshape(-1, 1, 2), Hinv).reshape(4, 2)
             if _valid_corners(cr):
                 out.append(RawDetection(r.text, cr.astype(np.float64), self.name, _modules(r)))
         return out
 
     def _retry_roi(
-        self, gray: NDArray[np.uint8], corners: NDArray[np.float64]
+        self, gray: NDArray[np.uint8], corners: NDArray[np.float64], room: Room
     ) -> list[RawDetection]:
-        found = self._retry_upscaled(gray, corners)
-        if not found and self._rectify:
-            found = self._retry_rectified(gray, corners)
+        found = self._retry_upscaled(gray, corners, room)
+        if not found and self._rectify and room():
+            found = self._retry_rectified(gray, corners, room)
         return found
 
-    def decode(self, gray: NDArray[np.uint8]) -> list[RawDetection]:
+    def decode(self, gray: NDArray[np.uint8], room: Room = _always) -> list[RawDetection]:
         gray = as_gray(gray)
         out: list[RawDetection] = []
         failed: list[NDArray[np.float64]] = []
         for i, p in enumerate(self._passes):
             if i > 0 and out and not failed and not self._all_passes:
                 break  # the first pass read everything it located
+            if i > 0 and not room():
+                break  # the budget is spent: no new pass
             for r in self._read(gray, p, errors=self._roi_retry):
                 corners = self._corners(r)
                 if not _valid_corners(corners):
@@ -282,8 +298,10 @@ class ZxingDecoder:
                 continue  # read by another pass
             if any(float(np.abs(corners - c).max()) < 0.5 for c in tried):
                 continue  # located identically by both passes: one retry is enough
+            if not room():
+                break  # the budget is spent: no new retry
             tried.append(corners)
-            for det in self._retry_roi(gray, corners):
+            for det in self._retry_roi(gray, corners, room):
                 _add_unique(out, det)
         return out
 

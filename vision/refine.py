@@ -40,6 +40,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 FloatArray = NDArray[np.float64]
+Float32Array = NDArray[np.float32]  # image samples and the levels they are compared with
 
 QR_MODULES = 21
 # (start corner index, end corner index) of each edge, and the finder-pattern stretches of the
@@ -99,7 +100,7 @@ class _Lens:
     def undistort(self, px: FloatArray) -> FloatArray:
         if self.camera is None:
             return np.asarray(px, dtype=float)
-        return self.camera.undistort_pixels(px)
+        return np.asarray(self.camera.undistort_pixels(px), dtype=np.float64)
 
     def distort(self, px: FloatArray) -> FloatArray:
         """The inverse of ``undistort``: undistorted pixels -> rays (skew included) -> the
@@ -110,7 +111,8 @@ class _Lens:
         p = px.reshape(-1, 2)
         yn = (p[:, 1] - cam.cy) / cam.fy
         xn = (p[:, 0] - cam.cx - cam.K[0, 1] * yn) / cam.fx
-        return cam.project(np.stack([xn, yn, np.ones_like(xn)], axis=1)).reshape(px.shape)
+        rays = np.stack([xn, yn, np.ones_like(xn)], axis=1)
+        return np.asarray(cam.project(rays), dtype=np.float64).reshape(px.shape)
 
 
 @lru_cache(maxsize=16)
@@ -119,8 +121,7 @@ def _square(n: int) -> NDArray[np.float32]:
 
 
 def _homography(quad: FloatArray, n: int) -> FloatArray:
-    H: FloatArray = cv2.getPerspectiveTransform(_square(n), quad.astype(np.float32))
-    return H  # (float64)
+    return np.asarray(cv2.getPerspectiveTransform(_square(n), quad.astype(np.float32)), np.float64)
 
 
 def _apply_h(H: FloatArray, uv: FloatArray) -> FloatArray:
@@ -252,7 +253,7 @@ def _probes(
     return _Probes(base, normal, t, profiles, d_all[3 * m :])
 
 
-def _sample(gray: NDArray[np.uint8], pr: _Probes) -> tuple[FloatArray, FloatArray] | None:
+def _sample(gray: NDArray[np.uint8], pr: _Probes) -> tuple[Float32Array, Float32Array] | None:
     """The image (bilinear) along the profiles (4S, T) and at the extra points (K + 4S,); -1
     outside the image. None when the probes are not finite or miss the image."""
     pts = np.concatenate([pr.profiles.reshape(-1, 2), pr.extra])
@@ -267,13 +268,17 @@ def _sample(gray: NDArray[np.uint8], pr: _Probes) -> tuple[FloatArray, FloatArra
         return None
     img = gray[y0:y1, x0:x1].astype(np.float32)
     off = np.array([x0, y0], dtype=np.float64)
-    remap = dict(interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0)
-    prof = cv2.remap(img, (pr.profiles - off).astype(np.float32), None, **remap)
-    ev = cv2.remap(img, (pr.extra - off).astype(np.float32)[:, None, :], None, **remap)
+    maps = ((pr.profiles - off).astype(np.float32), (pr.extra - off).astype(np.float32)[:, None])
+    prof, ev = (
+        np.asarray(
+            cv2.remap(img, m, None, cv2.INTER_LINEAR, None, cv2.BORDER_CONSTANT, -1.0), np.float32
+        )
+        for m in maps
+    )
     return prof, ev.ravel()
 
 
-def _thresholds(ev: FloatArray, lay: _Layout, spm: int) -> FloatArray | None:
+def _thresholds(ev: Float32Array, lay: _Layout, spm: int) -> Float32Array | None:
     """The mid level per profile (4S,) from the dark and light samples; None when there is no
     usable contrast."""
     k = lay.centres.shape[0]
@@ -299,12 +304,11 @@ def _thresholds(ev: FloatArray, lay: _Layout, spm: int) -> FloatArray | None:
     win = cv2.boxFilter(sums, -1, (2 * spm + 1, 1), normalize=False, borderType=cv2.BORDER_CONSTANT)
     qsum, qcnt = win[:4], win[4:]
     q = np.where(qcnt > 0.5, qsum / np.maximum(qcnt, 1.0), light).reshape(-1)
-    thr: FloatArray = (0.5 * (1.0 + dark / light) * q).astype(np.float32)[:, None]
-    return thr
+    return (0.5 * (1.0 + dark / light) * q).astype(np.float32)[:, None]
 
 
 def _edge_points(
-    prof: FloatArray, thr: FloatArray, pr: _Probes, lay: _Layout, step_px: float
+    prof: Float32Array, thr: Float32Array, pr: _Probes, lay: _Layout, step_px: float
 ) -> tuple[FloatArray, FloatArray, NDArray[np.bool_]]:
     """The outermost mid-level crossing along each profile: x, y (4, S) and whether found."""
     # Outermost dark sample along each profile; the crossing lies between it and the next one.

@@ -12,13 +12,15 @@ camera mounting at the given pan and tilt. Per tag over the step: ``vision.fusio
 Bounded work per step:
 
 - Full-frame decodes only when needed: the first frame of the step, then at least every
-  ``track.decode_period_s`` (a code coming into view is found within it), a frame where a
-  track was lost, and every frame while no code is being followed (a far code that one frame
-  does not read, the next may). In between, the codes found are followed (``vision.track``):
-  their corners predicted and refined on the image around them (only that region is
-  converted to grey), the ID known from the track; a track in doubt (poor edge fit, corners
-  jumped, a high PnP reprojection error) has just its region decoded again, if the budget has
-  room, and is dropped when its code is not there.
+  ``track.decode_period_s`` (a code coming into view is found within it) and on a frame where
+  a track was lost, both while the budget has room, and every frame while no code is being
+  followed (a far code that one frame does not read, the next may). A decode that has started
+  finishes its first pass of each family; the QR cascade's further passes and region retries
+  (``vision.decoders.ZxingDecoder``) start only while the budget has room. In between, the
+  codes found are followed (``vision.track``): their corners predicted and refined on the
+  image around them (only that region is converted to grey), the ID known from the track; a
+  track in doubt (poor edge fit, corners jumped, a high PnP reprojection error) has just its
+  region decoded again, if the budget has room, and is dropped when its code is not there.
 - The frames used, at most ``frames_per_step``, are spread evenly over the step (the newest
   always among them), and with ``budget_ms`` shed as the step goes when they would not fit
   (``vision.budget``), down to ``fewest_frames``. ``SensorStep`` says what was done: frames
@@ -46,6 +48,7 @@ are reported in ``SensorStep.rejected`` (each with a reason) and logged at debug
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import time
@@ -66,6 +69,7 @@ from vision.decoders import (
     Decoder,
     DecoderError,
     RawDetection,
+    ZxingDecoder,
     as_gray,
     make_decoder,
 )
@@ -409,10 +413,18 @@ class LandmarkSensor:
         )
 
     # ------------------------------------------------------------------ one frame
+    def _decode_qr(self, gray: NDArray[np.uint8], step: _Step) -> list[RawDetection]:
+        """The QR decoder on ``gray``; a cascade's later passes and retries only within the
+        step's budget (the first pass always runs)."""
+        if isinstance(self.decoder, ZxingDecoder):
+            return self.decoder.decode(gray, room=step.budget.has_room)
+        return self.decoder.decode(gray)
+
     def _decode_frame(self, gray: NDArray[np.uint8], stamp: float, step: _Step) -> list[_Seen]:
-        """Full-frame decode: every code of ours read, refined; their tracks started or renewed."""
+        """Full-frame decode: every code of ours read, refined; their tracks started or renewed.
+        Each family's first pass runs; the QR cascade's further passes only within the budget."""
         try:
-            raw = (self.decoder.decode(gray) if self._read_qr else []) + self.markers.detect(gray)
+            raw = (self._decode_qr(gray, step) if self._read_qr else []) + self.markers.detect(gray)
         except DecoderError as exc:
             step.rejected.append(Rejection(stamp, None, f"frame not decodable: {exc}"))
             return []
@@ -469,8 +481,11 @@ class LandmarkSensor:
         if doubt is not None:
             if not step.budget.has_room():
                 return None
-            decode = self.markers.detect if track.bordered else self.decoder.decode
-            det = redecode_region(gray, decode, track, stamp, cfg.region_margin)
+            if track.bordered:
+                det = redecode_region(gray, self.markers.detect, track, stamp, cfg.region_margin)
+            else:
+                qr = functools.partial(self._decode_qr, step=step)
+                det = redecode_region(gray, qr, track, stamp, cfg.region_margin)
             step.regions += 1
             if det is None:
                 return None
@@ -506,11 +521,14 @@ class LandmarkSensor:
         for tag_id in [t for t, tr in step.tracks.items() if stamp - tr.stamp > cfg.max_gap_s]:
             del step.tracks[tag_id]
         seen: list[_Seen] | None = None
+        periodic = (  # (a periodic decode is optional: it starts only within the budget)
+            step.last_decode is None or stamp - step.last_decode >= cfg.decode_period_s - 1e-9
+        ) and step.budget.has_room()
         due = (
             not cfg.enabled
             or not step.tracks  # nothing to follow: look for codes (a far one may read now)
             or step.last_decode is None
-            or stamp - step.last_decode >= cfg.decode_period_s - 1e-9
+            or periodic
         )
         if not due:
             boxes = [

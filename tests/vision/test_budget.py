@@ -4,15 +4,18 @@ not fit, never below the minimum, and the step's report (degraded, at_minimum) s
 from __future__ import annotations
 
 import math
+from typing import Any
 
+import cv2
 import numpy as np
 import pytest
 
 from vision.budget import StepBudget, spread
 from vision.camera import CameraModel
+from vision.decoders import RawDetection, Room, ZxingDecoder
 from vision.mounting import R_BASE_OPTICAL0, CameraMounting
 from vision.render import TagPlacement, render_frame
-from vision.scenes import CAMERA_HEIGHT
+from vision.scenes import CAMERA_HEIGHT, tag_scene
 from vision.sensor import LandmarkSensor, SensorConfig, SensorConfigError
 
 CAM = CameraModel.default()
@@ -26,6 +29,11 @@ class FakeClock:
 
     def __call__(self) -> float:
         return self.t
+
+
+class F:
+    def __init__(self, stamp: float, image: np.ndarray) -> None:
+        self.stamp, self.image = stamp, image
 
 
 class CostlyFrame:
@@ -161,3 +169,62 @@ def test_budget_settings_are_checked() -> None:
     with pytest.raises(SensorConfigError, match="track"):
         SensorConfig.from_mapping({"track": {"no_such_key": 1}})
     assert SensorConfig.from_mapping({"track": {"enabled": False}}).track.enabled is False
+
+
+class CostlyZxing(ZxingDecoder):
+    """The zxing cascade, each of whose passes costs ``cost_s`` on the fake clock."""
+
+    def __init__(self, clock: FakeClock, cost_s: float) -> None:
+        super().__init__()
+        self.clock, self.cost_s = clock, cost_s
+        self.reads = self.retries = 0
+
+    def _read(self, img: np.ndarray, p: Any, errors: bool) -> list[Any]:
+        self.reads += 1
+        self.clock.t += self.cost_s
+        return super()._read(img, p, errors)
+
+    def _retry_roi(self, gray: np.ndarray, corners: np.ndarray, room: Room) -> list[RawDetection]:
+        self.retries += 1
+        return super()._retry_roi(gray, corners, room)
+
+
+def _far_code() -> np.ndarray:
+    """A frame with a code at 1.62 m that zxing locates but cannot read in its first pass (the
+    cascade then runs 10 passes: its second binarizer and region retries, all in vain)."""
+    rng = np.random.default_rng(11)
+    for _ in range(5):  # the fifth render of this random stream
+        r, yaw = float(rng.uniform(1.3, 2.2)), float(rng.uniform(-1.0, 1.0))
+        sc = tag_scene(r, yaw, rng, blur_sigma=0.8, noise_sigma=4.0)
+        image = sc.render(rng).image
+    return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+
+
+def test_the_decoder_cascade_starts_no_pass_past_the_budget() -> None:
+    gray = _far_code()
+    clock = FakeClock()
+    unbounded = CostlyZxing(clock, 0.010)
+    assert unbounded.decode(gray) == [] and unbounded.reads >= 6 and unbounded.retries >= 1
+    # 25 ms of budget: passes start at 0, 10 and 20 ms; the one started at 20 ms finishes
+    for budget in (0.025, 0.005):
+        clock.t = 0.0
+        bounded = CostlyZxing(clock, 0.010)
+        bounded.decode(gray, room=lambda b=budget: clock.t < b)
+        assert bounded.reads == math.ceil(budget / 0.010)  # the first pass always runs
+        assert clock.t < budget + 0.010  # at most the pass that had started runs past it
+    assert bounded.retries == 0  # no room left for a region retry after the first pass
+
+
+def test_a_spent_budget_starts_no_periodic_decode() -> None:
+    """The first frame's decode spends the budget: the step's other frames are only tracked
+    (no periodic decode at 0.25 s, no further pass), down to the minimum of frames."""
+    clock = FakeClock()
+    cfg = SensorConfig(budget_ms=50.0, families=("qr",))
+    slow = CostlyZxing(clock, 0.060)
+    sensor = LandmarkSensor(CAM, MOUNT, config=cfg, decoder=slow, clock=clock, cpu_clock=clock)
+    step, read = _step(sensor, clock, 0.001)
+    assert step.frames_decoded == 1 and slow.reads == 1
+    assert step.frames_tracked == step.frames_used - 1 == 4 and step.at_minimum
+    assert len(step.observations) == 1
+    free = LandmarkSensor(CAM, MOUNT, config=SensorConfig(families=("qr",)))
+    assert free.process([F(0.025 * i, IMAGES[i]) for i in range(20)]).frames_decoded == 2
