@@ -16,12 +16,16 @@ each hold 20 renders of one scene spread over 0.35..2.5 m. ``ms_per_step`` is th
 time (the text table adds wall time), so that other work on a shared machine does not count.
 
 Tracking (``tracking`` in the JSON): the CPU ms of one 20-frame step through the sensor as the
-loop runs it (tracking codes between full-frame decodes, no budget), on consecutive frames of
-the simulated car driving its circle in the default world, steps with codes in view; beside it
-``plain_decode_ms``, ``zxingcpp.read_barcodes(gray)`` with its default options on one full
-frame of the same steps (the newest), and ``ratio`` = ms_per_step / plain_decode_ms: what a
-step costs in plain full-frame decodes. ``untracked_ms_per_step`` is the same steps with every
-frame decoded in full (tracking off), for comparison. Medians over the steps.
+loop runs it (tracking codes between full-frame decodes, no budget; the tag families the
+world holds, as the service reads them in simulation: QR codes in the default world), on
+consecutive frames of the simulated car driving its circle in the default world, steps with
+codes in view; beside it ``plain_decode_ms``, ``zxingcpp.read_barcodes(gray)`` with its
+default options on one full frame of the same steps (the newest; the median of 3 calls), and
+``ratio`` = ms_per_step / plain_decode_ms: what a step costs in plain full-frame decodes.
+``untracked_ms_per_step`` is the same steps with every frame decoded in full (tracking off),
+``all_families_ms_per_step`` the tracked steps with every family read (QR and AprilTag 36h11,
+the sensor's default without a world, e.g. on the car), for comparison. Medians over the
+steps.
 
     .venv/bin/python benchmarks/vision.py                 # table (400 frames)
     .venv/bin/python benchmarks/vision.py --frames 100    # a quick run
@@ -204,12 +208,18 @@ def tracking(steps: int, seed: int) -> dict[str, float]:
         if len(infos) == 20 and all(i.render.visible for i in infos):
             batches.append([Frame(i.stamp, i.render.image) for i in infos])
     out: dict[str, float] = {"steps": float(len(batches))}
-    for key, track in (("ms_per_step", True), ("untracked_ms_per_step", False)):
+    world_families = tuple(sorted({lm.family.value for lm in world.landmarks}))
+    runs = (
+        ("ms_per_step", True, world_families),
+        ("untracked_ms_per_step", False, world_families),
+        ("all_families_ms_per_step", True, SensorConfig().families),
+    )
+    for key, track, families in runs:
         sensor = LandmarkSensor(
             car.camera.model,
             cfg.mounting,
             registry,
-            SensorConfig(track=TrackConfig(enabled=track)),
+            SensorConfig(track=TrackConfig(enabled=track), families=families),
         )
         sensor.process(batches[0], 0.3, 0.0)  # warm-up
         cpu, decoded = [], []
@@ -219,15 +229,18 @@ def tracking(steps: int, seed: int) -> dict[str, float]:
             cpu.append((time.thread_time() - c0) * 1000.0)
             decoded.append(step.frames_decoded)
         out[key] = float(np.median(cpu))
-        if track:
+        if key == "ms_per_step":
             out["frames_decoded_per_step"] = float(np.median(decoded))
     plain = []
     for frames in batches:
         gray = cv2.cvtColor(frames[-1].image, cv2.COLOR_BGR2GRAY)
         zxingcpp.read_barcodes(gray)  # warm
-        c0 = time.thread_time()
-        zxingcpp.read_barcodes(gray)
-        plain.append((time.thread_time() - c0) * 1000.0)
+        calls = []
+        for _ in range(3):
+            c0 = time.thread_time()
+            zxingcpp.read_barcodes(gray)
+            calls.append((time.thread_time() - c0) * 1000.0)
+        plain.append(float(np.median(calls)))
     out["plain_decode_ms"] = float(np.median(plain))
     out["ratio"] = out["ms_per_step"] / out["plain_decode_ms"]
     return {k: round(v, 3) for k, v in out.items()}
@@ -367,8 +380,8 @@ def main() -> int:
             f"tracking, {tr['steps']:.0f} steps of the simulated car (20 frames, codes in view): "
             f"{tr['ms_per_step']:.1f} CPU ms per step ({tr['frames_decoded_per_step']:.0f} "
             f"frames decoded in full), {tr['untracked_ms_per_step']:.1f} with every frame "
-            f"decoded; plain zxing {tr['plain_decode_ms']:.1f} ms per frame; "
-            f"ratio {tr['ratio']:.2f}"
+            f"decoded, {tr['all_families_ms_per_step']:.1f} reading every family; plain zxing "
+            f"{tr['plain_decode_ms']:.1f} ms per frame; ratio {tr['ratio']:.2f}"
         )
     return 0
 

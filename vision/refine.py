@@ -46,10 +46,9 @@ QR_MODULES = 21
 # (start corner index, end corner index) of each edge, and the finder-pattern stretches of the
 # edge (in module units from the start corner) where the outer module row is dark for certain.
 _EDGES = ((0, 1), (1, 2), (2, 3), (3, 0))
-# np.roll(x, -1) and np.roll(x, 1) along the corner axis, as plain indexing (np.roll is slow on
+# np.roll(x, -1) along the corner axis, as plain indexing (np.roll is slow on
 # arrays this small, and this runs for every code in every frame)
 _NEXT = np.array([1, 2, 3, 0])
-_PREV = np.array([3, 0, 1, 2])
 
 
 def _sure_ranges(n: int, bordered: bool) -> tuple[tuple[tuple[float, float], ...], ...]:
@@ -145,15 +144,33 @@ def _moments(x: FloatArray, y: FloatArray) -> tuple[FloatArray, FloatArray, Floa
 
 def _fit_lines(
     moments: FloatArray, xr: FloatArray, yr: FloatArray, w: NDArray[np.bool_]
-) -> tuple[FloatArray, FloatArray, FloatArray]:
+) -> FloatArray:
     """Total-least-squares lines ``a x + b y = c`` (unit (a, b)), one per row of (E, S) points
-    (given by ``_moments``) with the points where ``w`` is True."""
-    sw, sx, sy, sxx, syy, sxy = (moments * w).sum(axis=2)
-    mx, my = sx / sw, sy / sw
-    cxx, cyy, cxy = sxx - sx * mx, syy - sy * my, sxy - sx * my
-    theta = 0.5 * np.arctan2(2.0 * cxy, cxx - cyy)  # direction of the largest spread
-    a, b = -np.sin(theta), np.cos(theta)
-    return a, b, a * (mx + xr) + b * (my + yr)
+    (given by ``_moments``) with the points where ``w`` is True (at least one a row): the
+    (3, E) rows a, b, c. (In plain floats: for four lines numpy's per-call cost dominates.)"""
+    lines = []
+    sums = (moments * w).sum(axis=2).tolist()
+    for sw, sx, sy, sxx, syy, sxy, x0, y0 in zip(*sums, xr.tolist(), yr.tolist(), strict=True):
+        mx, my = sx / sw, sy / sw
+        cxx, cyy, cxy = sxx - sx * mx, syy - sy * my, sxy - sx * my
+        theta = 0.5 * math.atan2(2.0 * cxy, cxx - cyy)  # direction of the largest spread
+        a, b = -math.sin(theta), math.cos(theta)
+        lines.append((a, b, a * (mx + x0) + b * (my + y0)))
+    return np.array(lines).T
+
+
+def _intersections(lines: FloatArray) -> FloatArray | None:
+    """Corner k where line k - 1 meets line k ((3, 4) rows a, b, c): (4, 2), or None when two
+    neighbouring lines are (nearly) parallel."""
+    a, b, c = lines.tolist()
+    out = []
+    for k in range(4):
+        p = k - 1  # (index -1: the last line)
+        det = a[p] * b[k] - b[p] * a[k]
+        if abs(det) < 1e-9:
+            return None
+        out.append(((c[p] * b[k] - b[p] * c[k]) / det, (a[p] * c[k] - c[p] * a[k]) / det))
+    return np.array(out)
 
 
 @dataclass(frozen=True)
@@ -332,12 +349,12 @@ def _robust_lines(
     module_px: float,
     spm: int,
     prior: NDArray[np.bool_] | None,
-) -> tuple[FloatArray, FloatArray, FloatArray, NDArray[np.bool_]] | None:
+) -> tuple[FloatArray, NDArray[np.bool_]] | None:
     """Robust line per edge (all four at once): seed on the finder stretches, then take in the
     points on the line (a light outer module puts its crossing a module inside) whose
     neighbours a module away along the edge are on it too (so their outer modules are dark
     and blur along the edge does not move the crossing; beyond an edge's ends: quiet zone).
-    The lines (a, b, c) and the points they were fitted to; None when too few."""
+    The lines ((3, 4): a, b, c) and the points they were fitted to; None when too few."""
     tol = max(0.4 * module_px, 0.5)
     pad = lay.pad
     if prior is not None and prior.shape == ok.shape:
@@ -349,8 +366,8 @@ def _robust_lines(
         n_use = use.sum(axis=1)
         if n_use.min() < 3:
             return None
-        la, lb, lc = _fit_lines(moments, xr, yr, use)
-        res = np.abs(la[:, None] * ex + lb[:, None] * ey - lc[:, None])
+        la, lb, lc = _fit_lines(moments, xr, yr, use)[:, :, None]
+        res = np.abs(la * ex + lb * ey - lc)
         if it >= 2:  # then tighten to the spread of the points in use (per edge)
             ranked = np.sort(np.where(use, res, np.inf), axis=1)  # np.nanmedian is slow
             spread = ranked[_EDGE_ROWS, (n_use - 1) // 2] * 1.4826
@@ -361,8 +378,7 @@ def _robust_lines(
         use = on[:, spm:-spm] & on[:, : -2 * spm] & on[:, 2 * spm :]
     if use.sum(axis=1).min() < 3:
         return None
-    la, lb, lc = _fit_lines(moments, xr, yr, use)
-    return la, lb, lc, use
+    return _fit_lines(moments, xr, yr, use), use
 
 
 _EDGE_ROWS = np.arange(4)
@@ -415,21 +431,16 @@ def refine_corners(
     lines = _robust_lines(ex, ey, ok, lay, module_px, samples_per_module, prior)
     if lines is None:
         return fallback
-    la, lb, lc, use = lines
-    res = la[:, None] * ex + lb[:, None] * ey - lc[:, None]
+    abc, use = lines
+    la, lb, lc = abc[:, :, None]
+    res = la * ex + lb * ey - lc
     count = int(use.sum())
     rss = float((res[use] ** 2).sum())
-
-    # corner k is where edge (k-1) meets edge k
-    pa, pb, pc = la[_PREV], lb[_PREV], lc[_PREV]
-    det = pa * lb - pb * la
-    if np.abs(det).min() < 1e-9:
+    out_u = _intersections(abc)  # corner k is where edge (k-1) meets edge k
+    if out_u is None or not np.isfinite(out_u).all():
         return fallback
-    out_u = np.empty((4, 2))
-    out_u[:, 0] = (pc * lb - pb * lc) / det
-    out_u[:, 1] = (pa * lc - pc * la) / det
-    move = np.hypot(*(out_u - rough_u).T)
-    if not np.isfinite(out_u).all() or float(move.max()) > 1.5 * module_px + 1.0:
+    move = out_u - rough_u
+    if float((move * move).sum(axis=1).max()) > (1.5 * module_px + 1.0) ** 2:
         return fallback
     return RefinedCorners(
         corners=lens.distort(out_u),
