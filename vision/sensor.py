@@ -21,6 +21,9 @@ Bounded work per step:
   image around them (only that region is converted to grey), the ID known from the track; a
   track in doubt (poor edge fit, corners jumped, a high PnP reprojection error) has just its
   region decoded again, if the budget has room, and is dropped when its code is not there.
+  Tracks carry over to the next step when it follows on (its first frame within
+  ``track.max_gap_s`` of theirs, pan and tilt unchanged): their image velocity then predicts
+  its first tracked frames (which matters when frames are shed and lie far apart).
 - The frames used, at most ``frames_per_step``, are spread evenly over the step (the newest
   always among them), and with ``budget_ms`` shed as the step goes when they would not fit
   (``vision.budget``), down to ``fewest_frames``. ``SensorStep`` says what was done: frames
@@ -354,6 +357,8 @@ class LandmarkSensor:
         budget_s = None if self.config.budget_ms is None else self.config.budget_ms / 1e3
         self._budget = StepBudget(budget_s, self.config.fewest_frames, clock)
         self._cpu_clock = cpu_clock
+        # the tracks at the end of the last step, and the pan and tilt they were seen at
+        self._carried: tuple[dict[int, Track], tuple[float, float]] = ({}, (0.0, 0.0))
 
     # ------------------------------------------------------------------ checks
     def check_image(self, image: Any) -> str | None:
@@ -578,9 +583,12 @@ class LandmarkSensor:
         timed.sort(key=lambda p: p[0])
         cpu0 = self._cpu_clock()
         step = _Step(self.mounting.transform(pan, tilt), self._budget, rejected)
+        if timed:
+            step.tracks = self._tracks_from_last_step(timed[0][0], (pan, tilt))
         wanted = min(len(timed), self.config.frames_per_step)
         newest, used_stamps = self._frames(timed, step)
         spent_s = step.budget.finish()
+        self._carried = (step.tracks, (pan, tilt))
         observations = self._fuse(step, len(used_stamps))
         for r in rejected:
             log.debug("rejected (stamp %s, tag %s): %s", r.stamp, r.tag_id, r.reason)
@@ -608,6 +616,18 @@ class LandmarkSensor:
             degraded=degraded,
             at_minimum=len(used_stamps) <= self._budget.minimum,
         )
+
+    def _tracks_from_last_step(
+        self, first_stamp: float, pan_tilt: tuple[float, float]
+    ) -> dict[int, Track]:
+        """The last step's tracks, if this step follows on from it (its first frame within
+        ``track.max_gap_s`` after theirs, the camera not turned): their velocity then predicts
+        this step's first tracked frames (the first frame is decoded in full all the same)."""
+        tracks, seen_at = self._carried
+        if seen_at != pan_tilt:
+            return {}
+        gap = self.config.track.max_gap_s
+        return {k: t for k, t in tracks.items() if 0.0 < first_stamp - t.stamp <= gap}
 
     def _frames(
         self, timed: list[tuple[float, FrameLike]], step: _Step

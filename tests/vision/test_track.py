@@ -164,3 +164,24 @@ def test_a_moving_apriltag_is_followed_on_its_border_and_reads_as_well() -> None
     last = [d for d in tracking.detections if d.stamp == frames[-1].stamp]
     assert len(last) == 1
     assert _err(last[0].corners, renders[-1].corners[key]) < 0.25
+
+
+def test_tracks_carry_over_to_the_next_step_and_predict_its_frames() -> None:
+    """Five frames a step, 0.125 s apart (a budget's minimum): the last step's tracks know the
+    code's image velocity, so the new step's first tracked frame is predicted well enough to
+    follow (a fresh sensor has no velocity yet there: the edge fit misses, the region is
+    decoded again); the corners stay on the renderer's."""
+    renders = _moving(50, [TAG])
+    steps = [[F(DT * i, renders[i].image) for i in range(j, j + 25, 5)] for j in (0, 25)]
+    sensor = LandmarkSensor(CAM, MOUNT)
+    sensor.process(steps[0])
+    carried = sensor.process(steps[1])
+    fresh = LandmarkSensor(CAM, MOUNT).process(steps[1])
+    assert carried.regions_decoded == 0 < fresh.regions_decoded
+    assert carried.frames_tracked == 2 and carried.observations[0].n_frames == 5
+    (last,) = carried.detections
+    assert _err(last.corners, renders[45].corners[TAG.tag_id]) < 0.25
+    # turned camera (another pan): nothing is carried over
+    turned = LandmarkSensor(CAM, MOUNT)
+    turned.process(steps[0], pan=0.1)
+    assert turned.process(steps[1]).regions_decoded == fresh.regions_decoded
