@@ -10,7 +10,11 @@ fusion's trend and median want the whole step. :class:`StepBudget` decides how m
 - after each frame, the time spent so far plus the expected cost of the frames still planned
   is checked against the budget; when it would not fit, the rest are thinned (spread again)
   down to what fits, never below ``minimum`` frames in all, and the newest frame is always
-  used (the freshest reading, and the one the dashboard shows).
+  used (the freshest reading, and the one the dashboard shows);
+- optional work asks first: work within a frame (a decoder's further pass, a region retry)
+  whether the budget is not spent yet (:meth:`StepBudget.has_room`), extra work of about a
+  frame's cost (a periodic full decode) whether it fits beside the frames still planned
+  (:meth:`StepBudget.has_room_for_more`).
 
 The clock is the caller's (the sensor measures elapsed time in the process that does the work,
 so on a busy or slow core a frame costs what it really takes there); tests pass a fake one.
@@ -97,6 +101,18 @@ class StepBudget:
     def has_room(self) -> bool:
         """Whether optional work (a region re-decode, an extra full decode) fits now."""
         return self.budget_s is None or self.spent_s() < self.budget_s
+
+    def has_room_for_more(self) -> bool:
+        """Whether optional extra work that costs about a frame (a periodic full decode, one
+        after a lost track) fits: the frames still planned, the current one included, at the
+        cost per frame measured (on earlier steps, else on this one), and one more frame's
+        worth end within the budget."""
+        if self.budget_s is None:
+            return True
+        spent = self.spent_s()
+        per = self.cost_per_frame_s or (spent / self._used if self._used else 0.0)
+        left = len(self._order) - self._used  # (the frame in hand is not done yet)
+        return spent + per * (left + 1) <= self.budget_s
 
     def finish(self) -> float:
         """End the step: fold its cost per frame into the average; the time spent (s)."""

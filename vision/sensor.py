@@ -13,8 +13,9 @@ Bounded work per step:
 
 - Full-frame decodes only when needed: the first frame of the step, then at least every
   ``track.decode_period_s`` (a code coming into view is found within it) and on a frame where
-  a track was lost, both while the budget has room, and every frame while no code is being
-  followed (a far code that one frame does not read, the next may). A decode that has started
+  a track was lost, both only when they fit beside the frames still planned (the budget's
+  ``has_room_for_more``), and every frame while no code is being followed (a far code that
+  one frame does not read, the next may). A decode that has started
   finishes its first pass of each family; the QR cascade's further passes and region retries
   (``vision.decoders.ZxingDecoder``) start only while the budget has room. In between, the
   codes found are followed (``vision.track``): their corners predicted and refined on the
@@ -526,9 +527,9 @@ class LandmarkSensor:
         for tag_id in [t for t, tr in step.tracks.items() if stamp - tr.stamp > cfg.max_gap_s]:
             del step.tracks[tag_id]
         seen: list[_Seen] | None = None
-        periodic = (  # (a periodic decode is optional: it starts only within the budget)
+        periodic = (  # (optional: only when it fits beside the frames still planned)
             step.last_decode is None or stamp - step.last_decode >= cfg.decode_period_s - 1e-9
-        ) and step.budget.has_room()
+        ) and step.budget.has_room_for_more()
         due = (
             not cfg.enabled
             or not step.tracks  # nothing to follow: look for codes (a far one may read now)
@@ -541,7 +542,7 @@ class LandmarkSensor:
                 for t in step.tracks.values()
             ]
             seen, lost = self._track_frame(source.around(boxes), stamp, step)
-            if lost and step.budget.has_room():
+            if lost and step.budget.has_room_for_more():
                 seen = None  # a code may have moved or a new one covered it: decode in full
         if seen is None:
             try:

@@ -228,3 +228,31 @@ def test_a_spent_budget_starts_no_periodic_decode() -> None:
     assert len(step.observations) == 1
     free = LandmarkSensor(CAM, MOUNT, config=SensorConfig(families=("qr",)))
     assert free.process([F(0.025 * i, IMAGES[i]) for i in range(20)]).frames_decoded == 2
+
+
+def test_a_periodic_decode_waits_when_the_frames_planned_fill_the_budget() -> None:
+    """30 ms a frame, 100 ms of budget: 5 frames (the minimum) at 0, 0.025, 0.175, 0.325 and
+    0.475 s. At 0.325 s a periodic decode is due and 90 ms are spent (under the budget), but the
+    frames still planned fill it: the frame is tracked, not decoded."""
+    clock = FakeClock()
+    step, read = _step(_sensor(100.0, clock), clock, 0.030)
+    assert read == [0, 1, 7, 13, 19] and step.at_minimum
+    assert (step.frames_decoded, step.frames_tracked) == (1, 4)
+    b = StepBudget(None, 5, clock)
+    assert b.has_room() and b.has_room_for_more()  # no budget: always room
+
+
+def test_extra_work_fits_beside_the_frames_planned() -> None:
+    clock = FakeClock()
+    b = StepBudget(0.1, 2, clock)
+    b.cost_per_frame_s = 0.01  # measured on earlier steps
+    b.start(20, 20)
+    assert b.planned == 10  # what 100 ms hold at 10 ms a frame
+    assert not b.has_room_for_more()  # 10 frames planned fill the budget
+    b.start(4, 4)
+    assert b.planned == 4 and b.has_room_for_more()  # 40 + 10 ms of 100
+    b.next_frame()
+    clock.t += 0.045  # a slow first frame: 45 ms, and 3 of 10 ms still to come
+    assert b.has_room() and b.has_room_for_more()  # 45 + 10 * (4 + 1) = 95 ms
+    clock.t += 0.01
+    assert b.has_room() and not b.has_room_for_more()  # 55 + 50 ms
