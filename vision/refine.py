@@ -270,11 +270,14 @@ def _probes(
     return _Probes(base, normal, t, profiles, d_all[3 * m :])
 
 
+_FAR_PX = 1e6  # probes this far out miss any image (and their bounds fit OpenCV's int)
+
+
 def _sample(gray: NDArray[np.uint8], pr: _Probes) -> tuple[Float32Array, Float32Array] | None:
     """The image (bilinear) along the profiles (4S, T) and at the extra points (K + 4S,); -1
     outside the image. None when the probes are not finite or miss the image."""
     pts = np.concatenate([pr.profiles.reshape(-1, 2), pr.extra])
-    if not np.isfinite(pts).all():
+    if not np.abs(pts).max() < _FAR_PX:  # (also when not finite)
         return None
     # sample from a float copy of just the region the probes cover
     bx, by, bw, bh = cv2.boundingRect(pts.astype(np.float32))  # floor(min) .. floor(max)
