@@ -99,7 +99,8 @@ class StepBudget:
         return self._clock() - self._t0
 
     def has_room(self) -> bool:
-        """Whether optional work (a region re-decode, an extra full decode) fits now."""
+        """Whether optional work within a frame (a decoder's further pass, a region re-decode)
+        may start now: the budget is not spent yet."""
         return self.budget_s is None or self.spent_s() < self.budget_s
 
     def has_room_for_more(self) -> bool:
