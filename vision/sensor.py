@@ -12,13 +12,19 @@ camera mounting at the given pan and tilt. Per tag over the step: ``vision.fusio
 Bounded work per step:
 
 - Full-frame decodes only when needed: the first frame of the step, then at least every
-  ``track.decode_period_s`` (a code coming into view is found within it), a frame where a
-  track was lost, and every frame while no code is being followed (a far code that one frame
-  does not read, the next may). In between, the codes found are followed (``vision.track``):
-  their corners predicted and refined on the image around them (only that region is
-  converted to grey), the ID known from the track; a track in doubt (poor edge fit, corners
-  jumped, a high PnP reprojection error) has just its region decoded again, if the budget has
-  room, and is dropped when its code is not there.
+  ``track.decode_period_s`` (a code coming into view is found within it) and on a frame where
+  a track was lost, both only when they fit beside the frames still planned (the budget's
+  ``has_room_for_more``), and every frame while no code is being followed (a far code that
+  one frame does not read, the next may). A decode that has started
+  finishes its first pass of each family; the QR cascade's further passes and region retries
+  (``vision.decoders.ZxingDecoder``) start only while the budget has room. In between, the
+  codes found are followed (``vision.track``): their corners predicted and refined on the
+  image around them (only that region is converted to grey), the ID known from the track; a
+  track in doubt (poor edge fit, corners jumped, a high PnP reprojection error) has just its
+  region decoded again, if the budget has room, and is dropped when its code is not there.
+  Tracks carry over to the next step when it follows on (its first frame within
+  ``track.max_gap_s`` of theirs, pan and tilt unchanged): their image velocity then predicts
+  its first tracked frames (which matters when frames are shed and lie far apart).
 - The frames used, at most ``frames_per_step``, are spread evenly over the step (the newest
   always among them), and with ``budget_ms`` shed as the step goes when they would not fit
   (``vision.budget``), down to ``fewest_frames``. ``SensorStep`` says what was done: frames
@@ -46,6 +52,7 @@ are reported in ``SensorStep.rejected`` (each with a reason) and logged at debug
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import time
@@ -79,6 +86,7 @@ from vision.decoders import (
     Decoder,
     DecoderError,
     RawDetection,
+    ZxingDecoder,
     as_gray,
     make_decoder,
 )
@@ -326,6 +334,8 @@ class LandmarkSensor:
         budget_s = None if self.config.budget_ms is None else self.config.budget_ms / 1e3
         self._budget = StepBudget(budget_s, self.config.fewest_frames, clock)
         self._cpu_clock = cpu_clock
+        # the tracks at the end of the last step, and the pan and tilt they were seen at
+        self._carried: tuple[dict[int, Track], tuple[float, float]] = ({}, (0.0, 0.0))
 
     # ------------------------------------------------------------------ checks
     def check_image(self, image: Any) -> str | None:
@@ -385,10 +395,18 @@ class LandmarkSensor:
         )
 
     # ------------------------------------------------------------------ one frame
+    def _decode_qr(self, gray: NDArray[np.uint8], step: _Step) -> list[RawDetection]:
+        """The QR decoder on ``gray``; a cascade's later passes and retries only within the
+        step's budget (the first pass always runs)."""
+        if isinstance(self.decoder, ZxingDecoder):
+            return self.decoder.decode(gray, room=step.budget.has_room)
+        return self.decoder.decode(gray)
+
     def _decode_frame(self, gray: NDArray[np.uint8], stamp: float, step: _Step) -> list[_Seen]:
-        """Full-frame decode: every code of ours read, refined; their tracks started or renewed."""
+        """Full-frame decode: every code of ours read, refined; their tracks started or renewed.
+        Each family's first pass runs; the QR cascade's further passes only within the budget."""
         try:
-            raw = (self.decoder.decode(gray) if self._read_qr else []) + self.markers.detect(gray)
+            raw = (self._decode_qr(gray, step) if self._read_qr else []) + self.markers.detect(gray)
         except DecoderError as exc:
             step.rejected.append(Rejection(stamp, None, f"frame not decodable: {exc}"))
             return []
@@ -445,8 +463,11 @@ class LandmarkSensor:
         if doubt is not None:
             if not step.budget.has_room():
                 return None
-            decode = self.markers.detect if track.bordered else self.decoder.decode
-            det = redecode_region(gray, decode, track, stamp, cfg.region_margin)
+            if track.bordered:
+                det = redecode_region(gray, self.markers.detect, track, stamp, cfg.region_margin)
+            else:
+                qr = functools.partial(self._decode_qr, step=step)
+                det = redecode_region(gray, qr, track, stamp, cfg.region_margin)
             step.regions += 1
             if det is None:
                 return None
@@ -482,11 +503,14 @@ class LandmarkSensor:
         for tag_id in [t for t, tr in step.tracks.items() if stamp - tr.stamp > cfg.max_gap_s]:
             del step.tracks[tag_id]
         seen: list[_Seen] | None = None
+        periodic = (  # (optional: only when it fits beside the frames still planned)
+            step.last_decode is None or stamp - step.last_decode >= cfg.decode_period_s - 1e-9
+        ) and step.budget.has_room_for_more()
         due = (
             not cfg.enabled
             or not step.tracks  # nothing to follow: look for codes (a far one may read now)
             or step.last_decode is None
-            or stamp - step.last_decode >= cfg.decode_period_s - 1e-9
+            or periodic
         )
         if not due:
             boxes = [
@@ -494,7 +518,7 @@ class LandmarkSensor:
                 for t in step.tracks.values()
             ]
             seen, lost = self._track_frame(source.around(boxes), stamp, step)
-            if lost and step.budget.has_room():
+            if lost and step.budget.has_room_for_more():
                 seen = None  # a code may have moved or a new one covered it: decode in full
         if seen is None:
             try:
@@ -536,9 +560,12 @@ class LandmarkSensor:
         timed.sort(key=lambda p: p[0])
         cpu0 = self._cpu_clock()
         step = _Step(self.mounting.transform(pan, tilt), self._budget, rejected)
+        if timed:
+            step.tracks = self._tracks_from_last_step(timed[0][0], (pan, tilt))
         wanted = min(len(timed), self.config.frames_per_step)
         newest, used_stamps = self._frames(timed, step)
         spent_s = step.budget.finish()
+        self._carried = (step.tracks, (pan, tilt))
         observations = self._fuse(step, len(used_stamps))
         for r in rejected:
             log.debug("rejected (stamp %s, tag %s): %s", r.stamp, r.tag_id, r.reason)
@@ -566,6 +593,18 @@ class LandmarkSensor:
             degraded=degraded,
             at_minimum=len(used_stamps) <= self._budget.minimum,
         )
+
+    def _tracks_from_last_step(
+        self, first_stamp: float, pan_tilt: tuple[float, float]
+    ) -> dict[int, Track]:
+        """The last step's tracks, if this step follows on from it (its first frame within
+        ``track.max_gap_s`` after theirs, the camera not turned): their velocity then predicts
+        this step's first tracked frames (the first frame is decoded in full all the same)."""
+        tracks, seen_at = self._carried
+        if seen_at != pan_tilt:
+            return {}
+        gap = self.config.track.max_gap_s
+        return {k: t for k, t in tracks.items() if 0.0 < first_stamp - t.stamp <= gap}
 
     def _frames(
         self, timed: list[tuple[float, FrameLike]], step: _Step
