@@ -79,7 +79,10 @@ class LoopSection:
 
     period_s: float = 0.5
     frames_per_step: int = 20
-    camera_stale_s: float = 2.0
+    camera_stale_s: float = 0.3  # no frame this long (s): the motors stop (a dropped camera)
+    perception_deadline_s: float | None = None  # the vision worker's answer (s; None: a period)
+    stage_deadline_s: float | None = None  # core, actuation, publish stage each (s; None: a period)
+    heartbeat_timeout_s: float = 0.3  # a vision worker silent this long (s) is hung or dead
     overrun_streak: int = 5
     start_mode: Literal["idle", "circle"] = "idle"
     perception: Literal["process", "thread"] = "process"
@@ -150,6 +153,7 @@ _POSITIVE = {
     "loop.period_s",
     "loop.frames_per_step",
     "loop.camera_stale_s",
+    "loop.heartbeat_timeout_s",
     "loop.overrun_streak",
     "loop.perception_share",
     "slam.gate_chi2",
@@ -191,6 +195,12 @@ def _check_ranges(cfg: ServiceConfig) -> None:
         )
     if cfg.service.port == cfg.service.viser_port:
         raise ConfigError("service.viser_port: must differ from service.port")
+    for key in ("perception_deadline_s", "stage_deadline_s"):
+        limit = getattr(cfg.loop, key)
+        if limit is not None and not limit > 0:
+            raise ConfigError(
+                f"loop.{key}: must be > 0 s, or left out for one period (got {limit!r})"
+            )
     stand = cfg.navigation.stand_radius
     if stand is not None and not stand >= 0:
         raise ConfigError(f"navigation.stand_radius: must be >= 0 (got {stand!r})")

@@ -19,15 +19,17 @@ never waits for the new one), and the fault says when the new worker runs.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import dataclasses
 import logging
 import math
+import os
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
@@ -54,10 +56,14 @@ from server.mapfile import map_json
 from server.navigator import Navigator
 from server.perception import FAULT_PREFIX, Perceived, Perception, PerceptionFault
 from server.records import FilterRecord, StepRecord
+from server.starvation import StarvationWatch, Watched
 from server.state import GoalPose, LoopState, Truth
+from server.supervisor import STAGE_GRACE_S, Supervisor, Watch
 from slam.ekf import EkfSlam
 
 __all__ = ["ControlLoop", "LoopFaultError", "LoopSettings", "Publisher", "StepRecorder"]
+
+DRIVE_PREFIX = "drive: "  # how the drive's faults begin
 
 log = logging.getLogger(__name__)
 
@@ -72,20 +78,38 @@ class StepRecorder(Protocol):
     def write_frame(self, stamp: float, image: np.ndarray) -> None: ...
 
 
+@runtime_checkable
+class WatchedPerception(Protocol):
+    """A perception whose worker the supervisor can look at every tick (see
+    :meth:`server.perception.CameraPerception.watch`)."""
+
+    def watch(self) -> str | None: ...
+
+    @property
+    def worker_pids(self) -> list[int]: ...
+
+
 # On a simulated clock that is not real time (tests, offline runs) a step has no wall-clock
 # deadline; a vision worker that takes this long to answer is hung all the same.
 OFFLINE_PERCEPTION_DEADLINE_S = 30.0
+# how long the supervisor waits for the loop's lock to show a fault it found; a step holding it
+# longer (a hung core stage) takes the fault up when it gets back, and the fault is published
+# at once from the last state
+SUPERVISOR_LOCK_WAIT_S = 0.05
 
 
 @dataclass(frozen=True)
 class LoopSettings:
     """The shell's watchdog and deadlines and the core's settings (period, noise, gate, overrun
     rule). ``perception_deadline_s``: the most the vision worker may take to answer a step
-    (default: one period) before the motors are stopped and the worker is replaced."""
+    (default: one period) before the motors are stopped and the worker is replaced;
+    ``stage_deadline_s``: the most each of the core, actuation and publish stages may take
+    (default: one period) before the supervisor stops the motors."""
 
-    camera_stale_s: float = 2.0
+    camera_stale_s: float = 0.3
     watch_camera: bool = True
     perception_deadline_s: float | None = None
+    stage_deadline_s: float | None = None
     core: CoreSettings = field(default_factory=CoreSettings)
 
     @property
@@ -96,6 +120,13 @@ class LoopSettings:
         if not real_time:
             return OFFLINE_PERCEPTION_DEADLINE_S
         return self.perception_deadline_s or self.period_s
+
+    def stage_deadlines(self, real_time: bool) -> dict[str, float]:
+        """Each stage's deadline for the supervisor (perception's with a grace over the worker's
+        own, so that the worker's timeout acts first)."""
+        stage = self.stage_deadline_s or self.period_s
+        perception = self.perception_deadline(real_time) + STAGE_GRACE_S
+        return {"perception": perception, "core": stage, "actuation": stage, "publish": stage}
 
     @property
     def gate_chi2(self) -> float:
@@ -138,7 +169,17 @@ class ControlLoop:
             simulated=car.simulated,
         )
         self._started_at = t0
-        self._deadline_s = settings.perception_deadline(getattr(car.clock, "realtime", True))
+        self._real_time = bool(getattr(car.clock, "realtime", True))
+        self._deadline_s = settings.perception_deadline(self._real_time)
+        self._pending_fault: str | None = None  # found by the supervisor while a step held the lock
+        self._step_tid: int | None = None  # the step thread's id (for the CPU starvation watch)
+        watches: list[Watch] = [self._watch_camera, self._watch_drive]
+        if isinstance(perception, WatchedPerception):
+            watches.insert(0, perception.watch)
+        watches.append(StarvationWatch(self._threads_to_watch))
+        self.supervisor = Supervisor(
+            settings.stage_deadlines(self._real_time), self._supervised_fault, watches
+        )
         self._frames_since = t0
         self._applied: Control = (0.0, 0.0)
         # (clock time, (speed, steering)) whenever the applied control changes: the prediction
@@ -158,7 +199,7 @@ class ControlLoop:
 
     @property
     def fault(self) -> str | None:
-        return self.core.fault
+        return self.core.fault or self._pending_fault
 
     @property
     def message(self) -> str | None:
@@ -204,6 +245,7 @@ class ControlLoop:
     def clear_fault(self) -> None:
         with self._lock:
             self.health.overrun_streak = 0
+            self._pending_fault = None
         self._request(ClearFault())
 
     def reset_map(self) -> None:
@@ -223,85 +265,151 @@ class ControlLoop:
             self.core.apply(request)
         self._republish()
 
-    def _stop_motors(self) -> None:
-        with self._drive_lock:
+    def _stop_motors(self, wait_s: float = -1.0) -> None:
+        """Motors off; a command computed before this is never applied. ``wait_s``: the most to
+        wait for the drive lock (negative: as long as it takes); without it (a drive call that
+        hangs) the stop is sent all the same and the step's command refused by the epoch."""
+        got = self._drive_lock.acquire(timeout=wait_s)
+        try:
             self._stop_epoch += 1
             self.car.drive.stop()
-            self._set_applied((0.0, 0.0))
+            if got:
+                self._set_applied((0.0, 0.0))
+        finally:
+            if got:
+                self._drive_lock.release()
 
     def _enter_fault(self, reason: str) -> None:
         log.error("fault: %s (motors stopped)", reason)
+        self._count(reason)
         self._stop_motors()
         with self._lock:
             self.core.apply(EnterFault(reason))
 
+    def _count(self, reason: str) -> None:
+        if reason.startswith(DRIVE_PREFIX):
+            self.health.drive_faults += 1
+
+    def _supervised_fault(self, reason: str) -> None:
+        """A fault the supervisor found (its thread, within a tick): the motors stop at once and
+        the fault is shown. A step holding the lock (a hung core stage) takes the fault up when
+        it gets back; meanwhile the last state is published with the fault. Nothing is done
+        while the car is already in a fault (its motors are stopped)."""
+        if self.core.fault is not None or self._pending_fault is not None:
+            return
+        log.error("fault: %s (motors stopped)", reason)
+        self._count(reason)
+        self._stop_motors(wait_s=SUPERVISOR_LOCK_WAIT_S)
+        if not self._lock.acquire(timeout=SUPERVISOR_LOCK_WAIT_S):
+            self._pending_fault = reason
+            state = dataclasses.replace(self.latest, fault=reason, command=(0.0, 0.0))
+        else:
+            try:
+                if self.core.fault is None:
+                    self.core.apply(EnterFault(reason))
+                state = self._build_state((0.0, 0.0))
+            finally:
+                self._lock.release()
+        self.latest = state
+        self._publish(state)
+
+    def _take_pending_fault(self) -> None:
+        """Enter the fault the supervisor found while this step held the lock (the step's
+        thread, before it could actuate)."""
+        reason, self._pending_fault = self._pending_fault, None
+        if reason is not None:
+            with self._lock:
+                if self.core.fault is None:
+                    self.core.apply(EnterFault(reason))
+
     # -- the step ------------------------------------------------------------------------------
     def step_once(self, lateness_s: float = 0.0, deadline: float | None = None) -> LoopState:
-        """Run one whole step synchronously (the worker thread calls this; so do tests)."""
+        """Run one whole step synchronously (the worker thread calls this; so do tests). Each
+        stage runs under the supervisor's deadline."""
         t_start = time.perf_counter()
         cpu_start = time.thread_time()
+        self._step_tid = threading.get_native_id()
         stages: dict[str, float] = {}
         now = self.car.clock.now()
         epoch = self._stop_epoch
         index = self.core.steps
-        applied: Control = (0.0, 0.0)
-        records: tuple[FilterRecord, ...] = ()
-        try:
-            perceived = self._perceive(stages)
-        except PerceptionFault as exc:  # a hung or dead worker: it is being replaced
-            self._perception_fault(str(exc))
-            perceived = Perceived([])
-        except Exception as exc:  # the step still estimates (dead reckoning), in fault
-            log.exception("perception failed in step %d", index)
-            self._enter_fault(f"{type(exc).__name__} in the control step: {exc}")
-            perceived = Perceived([])
+        with self._stage("perception", index, stages):
+            perceived = self._perceive_or_fault(stages, index)
         cpu_perceive = time.thread_time() - cpu_start
-        try:
-            with self._lock:
-                t = time.perf_counter()
-                result = self.core.step(self._inputs(perceived), now)
-                stages["core"] = time.perf_counter() - t
-            records = result.records
-            self._forget_controls_before(self.core.t_last)
-            t = time.perf_counter()
-            if result.fault is not None:
-                log.error("fault: %s (motors stopped)", result.fault)
-                self._stop_motors()
-            else:
-                applied = self._actuate(result.command.speed, result.command.steering, epoch)
-            stages["actuation"] = time.perf_counter() - t
-        except DriveFault as exc:
-            self.health.drive_faults += 1
-            self._enter_fault(f"drive: {exc}")
-        except Exception as exc:  # any failure of a step stops the car, with the reason
-            log.exception("step %d failed", index)
-            self._enter_fault(f"{type(exc).__name__} in the control step: {exc}")
-
+        records, applied = self._estimate_and_act(perceived, now, epoch, index, stages)
         self._watchdog()
-        t = time.perf_counter()
-        # recorded before the state is built, so the published health counts this step (its
-        # publish time and total are filled in below: stage_s is the same dict)
-        self.health.record(
-            StepTiming(
-                index=self.core.steps,
-                deadline=now if deadline is None else deadline,
-                lateness_s=max(0.0, lateness_s),
-                stage_s=stages,
-                total_s=t - t_start,
-                overrun=False,
-                cpu_s=_step_cpu(time.thread_time() - cpu_start, cpu_perceive, perceived),
+        with self._stage("publish", index, stages):
+            self._take_pending_fault()
+            # recorded before the state is built, so the published health counts this step (its
+            # publish time and total are filled in below: stage_s is the same dict)
+            self.health.record(
+                StepTiming(
+                    index=self.core.steps,
+                    deadline=now if deadline is None else deadline,
+                    lateness_s=max(0.0, lateness_s),
+                    stage_s=stages,
+                    total_s=time.perf_counter() - t_start,
+                    overrun=False,
+                    cpu_s=_step_cpu(time.thread_time() - cpu_start, cpu_perceive, perceived),
+                )
             )
-        )
-        state = self._build_state(applied)
-        self.latest = state
-        self._publish(state)
-        self._record(index, now, records, state)
-        stages["publish"] = time.perf_counter() - t
+            state = self._build_state(applied)
+            self.latest = state
+            self._record(index, now, records, state)  # first: a kill -9 loses the least
+            state = self.latest  # with the fault, if the log could not be written
+            self._publish(state)
         if self.health.recent and self.health.recent[-1].index == self.core.steps:
             self.health.recent[-1] = dataclasses.replace(
                 self.health.recent[-1], total_s=time.perf_counter() - t_start
             )
         return state
+
+    @contextlib.contextmanager
+    def _stage(self, name: str, index: int, stages: dict[str, float]) -> Iterator[None]:
+        """Run a stage of step ``index`` under the supervisor's deadline; its time into
+        ``stages``."""
+        t = time.perf_counter()
+        self.supervisor.begin(name, index)
+        try:
+            yield
+        finally:
+            self.supervisor.end()
+            stages[name] = time.perf_counter() - t
+
+    def _perceive_or_fault(self, stages: dict[str, float], index: int) -> Perceived:
+        try:
+            return self._perceive(stages)
+        except PerceptionFault as exc:  # a hung or dead worker: it is being replaced
+            self._perception_fault(str(exc))
+        except Exception as exc:  # the step still estimates (dead reckoning), in fault
+            log.exception("perception failed in step %d", index)
+            self._enter_fault(f"{type(exc).__name__} in the control step: {exc}")
+        return Perceived([])
+
+    def _estimate_and_act(
+        self, perceived: Perceived, now: float, epoch: int, index: int, stages: dict[str, float]
+    ) -> tuple[tuple[FilterRecord, ...], Control]:
+        """The core stage, then the actuation stage: the filter's records and what was applied."""
+        applied: Control = (0.0, 0.0)
+        records: tuple[FilterRecord, ...] = ()
+        try:
+            with self._stage("core", index, stages), self._lock:
+                result = self.core.step(self._inputs(perceived), now)
+            records = result.records
+            self._forget_controls_before(self.core.t_last)
+            with self._stage("actuation", index, stages):
+                self._take_pending_fault()
+                if result.fault is not None:
+                    log.error("fault: %s (motors stopped)", result.fault)
+                    self._stop_motors()
+                else:
+                    applied = self._actuate(result.command.speed, result.command.steering, epoch)
+        except DriveFault as exc:
+            self._enter_fault(f"{DRIVE_PREFIX}{exc}")
+        except Exception as exc:  # any failure of a step stops the car, with the reason
+            log.exception("step %d failed", index)
+            self._enter_fault(f"{type(exc).__name__} in the control step: {exc}")
+        return records, applied
 
     def _perceive(self, stages: dict[str, float]) -> Perceived:
         t = time.perf_counter()
@@ -368,21 +476,40 @@ class ControlLoop:
             del self._controls[:k]
 
     def _watchdog(self) -> None:
+        """The camera and drive watches at the end of a step (the supervisor's thread asks them
+        every tick in real time; offline this is where they run)."""
         if self.core.fault is not None:
             return
+        for watch in (self._watch_camera, self._watch_drive):
+            reason = watch()
+            if reason is not None:
+                self._enter_fault(reason)
+                return
+
+    def _watch_camera(self) -> str | None:
         stale = self.car.camera.staleness()
         self.health.camera_staleness_s = stale
         s = self.settings
         running_for = self.car.clock.now() - self._started_at
         if s.watch_camera and stale > s.camera_stale_s and running_for > s.camera_stale_s:
-            self._enter_fault(
-                f"camera: no frame for {stale:.1f} s (limit {s.camera_stale_s:.1f} s); "
+            return (
+                f"camera: no frame for {stale:.2f} s (limit {s.camera_stale_s:.2f} s); "
                 "check the USB cable and that no other program holds the camera"
             )
-        state = self.car.drive.state
-        if state.fault is not None:
-            self.health.drive_faults += 1
-            self._enter_fault(f"drive: {state.fault}")
+        return None
+
+    def _threads_to_watch(self) -> list[Watched]:
+        """The threads whose wait for a CPU the supervisor watches: the step's, the worker's."""
+        out = []
+        if self._step_tid is not None:
+            out.append(Watched("control step", os.getpid(), self._step_tid))
+        if isinstance(self.perception, WatchedPerception):
+            out += [Watched("vision worker", pid, pid) for pid in self.perception.worker_pids]
+        return out
+
+    def _watch_drive(self) -> str | None:
+        fault = self.car.drive.state.fault
+        return None if fault is None else f"{DRIVE_PREFIX}{fault}"
 
     # -- publishing ----------------------------------------------------------------------------
     def _build_state(self, command: Control) -> LoopState:
@@ -413,9 +540,20 @@ class ControlLoop:
             if p.image is not None and p.newest_stamp:
                 self.recorder.write_frame(p.newest_stamp, p.image)
             self.recorder.write_step(StepRecord.of(index, now, records, state))
-        except Exception:
-            log.exception("recorder failed; recording stops")
+        except Exception as exc:  # a full disk, a failed card: stop recording, stop the car
+            log.exception("recorder failed at step %d; recording stops", index)
             self.recorder = None
+            self._recording_failed(recording_fault(exc, index))
+
+    def _recording_failed(self, reason: str) -> None:
+        """The car stops and the fault says so (or, already in a fault, the message does); once
+        cleared, it drives on without a log."""
+        if self.core.fault is None:
+            self._enter_fault(reason)
+            self.latest = self._build_state((0.0, 0.0))
+        else:
+            with self._lock:
+                self.core.message = reason
 
     def _republish(self) -> None:
         state = self._build_state(self.latest.command if self.navigator.mode != "idle" else (0, 0))
@@ -426,6 +564,8 @@ class ControlLoop:
     async def run(self, should_stop: Callable[[], bool] | None = None) -> None:
         """Run steps on absolute deadlines until :meth:`shutdown` (or ``should_stop()``)."""
         self._running = True
+        if self._real_time:  # deadlines in wall-clock time mean nothing on a simulated clock
+            self.supervisor.start()
         loop = asyncio.get_running_loop()
         clock = self.car.clock
         period = self.settings.period_s
@@ -447,13 +587,24 @@ class ControlLoop:
         finally:
             self._running = False
             self.car.drive.stop()
+            self.supervisor.close()
 
     def shutdown(self) -> None:
         """End :meth:`run` after the current step; the motors are stopped."""
         self._running = False
         self.stop("service stopping")
+        self.supervisor.close()
         self._executor.shutdown(wait=True, cancel_futures=True)
         self.perception.close()
+
+
+def recording_fault(exc: BaseException, index: int) -> str:
+    """The dashboard's message for a log that could not be written (e.g. a full disk)."""
+    return (
+        f"recording: the log could not be written at step {index} ({exc}); recording stopped "
+        "and the motors too. Free disk space (the runs directory) and restart the service to "
+        "record again; clear the fault to drive on without a log"
+    )
 
 
 def _step_cpu(thread_s: float, perceive_s: float, perceived: Perceived) -> float:

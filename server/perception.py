@@ -6,6 +6,7 @@ from __future__ import annotations
 import ctypes
 import dataclasses
 import logging
+import math
 import multiprocessing
 import os
 import signal
@@ -15,6 +16,7 @@ import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
+from contextlib import suppress
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Protocol, TypeVar, runtime_checkable
 
@@ -39,6 +41,8 @@ _T = TypeVar("_T")
 WORKER_START_S = 120.0  # the most the first vision worker may take to start (imports, renderer)
 CLOSE_GRACE_S = 2.0  # on close, how long the worker may take to finish before it is killed
 PARENT_POLL_S = 0.25  # how often a vision worker checks that the service is still its parent
+HEARTBEAT_S = 0.05  # how often a vision worker's heartbeat thread says it is alive
+HEARTBEAT_TIMEOUT_S = 0.3  # a worker silent this long is hung (stopped, starved) or dead
 _PR_SET_PDEATHSIG = 1  # prctl(2): the signal a child gets when its parent (thread) exits
 
 
@@ -47,6 +51,17 @@ FAULT_PREFIX = "perception: "  # how the faults and notices of the vision worker
 
 class PerceptionFault(RuntimeError):
     """The vision worker missed its deadline or died; the message is for the dashboard."""
+
+
+def worker_fault(why: str) -> str:
+    """The dashboard's message for a vision worker that was found hung or dead."""
+    return f"{FAULT_PREFIX}{why}; it was stopped and a new one is starting"
+
+
+class _Beat(Protocol):
+    """A shared double (``multiprocessing.RawValue('d')``): the worker's last heartbeat."""
+
+    value: float
 
 
 @dataclass(frozen=True)
@@ -135,7 +150,12 @@ class CameraPerception:
     """
 
     def __init__(
-        self, camera: Camera, setup: SensorSetup, frames_per_step: int, in_process: bool = True
+        self,
+        camera: Camera,
+        setup: SensorSetup,
+        frames_per_step: int,
+        in_process: bool = True,
+        heartbeat_timeout_s: float = HEARTBEAT_TIMEOUT_S,
     ) -> None:
         self.camera = camera
         self.frames_per_step = frames_per_step
@@ -144,6 +164,10 @@ class CameraPerception:
         self._setup = setup
         self._sensor: LandmarkSensor | None = None
         self._pool: ProcessPoolExecutor | None = None
+        self._beat: _Beat | None = None  # the current worker's heartbeat (time.monotonic)
+        self._killed: ProcessPoolExecutor | None = None  # a pool the supervisor's watch killed
+        self._killed_why = ""
+        self.heartbeat_timeout_s = heartbeat_timeout_s
         self._starting: Future[bool] | None = None  # a new worker's start, until it is ready
         self._why: str | None = None  # why the last worker was replaced
         self._notice: str | None = None  # said once by the first result of a new worker
@@ -158,7 +182,8 @@ class CameraPerception:
     @property
     def worker_pids(self) -> list[int]:
         """The vision worker's process id (none in a thread)."""
-        return list(self._pool._processes) if self._pool is not None else []  # noqa: SLF001
+        pool = self._pool
+        return list(pool._processes or ()) if pool is not None else []  # noqa: SLF001
 
     def perceive(
         self, since: float, pan: float, tilt: float, deadline_s: float | None = None
@@ -192,15 +217,38 @@ class CameraPerception:
         """``fn(*args)`` in the worker, answered within ``deadline_s``; else the worker is
         killed, a new one started (not waited for) and PerceptionFault says so."""
         self._check_started()
-        assert self._pool is not None
+        pool = self._pool
+        assert pool is not None
         try:
-            return self._pool.submit(fn, *args).result(timeout=deadline_s)
+            return pool.submit(fn, *args).result(timeout=deadline_s)
         except TimeoutError:
             why = f"the vision worker did not answer within {deadline_s:.2f} s"
         except BrokenProcessPool:
-            why = "the vision worker died"
+            why = self._killed_why if self._killed is pool else "the vision worker died"
         self._restart(why)
-        raise PerceptionFault(f"{FAULT_PREFIX}{why}; it was stopped and a new one is starting")
+        raise PerceptionFault(worker_fault(why))
+
+    def watch(self) -> str | None:
+        """The supervisor's look at the worker (any thread, every tick): a worker whose
+        heartbeat is older than ``heartbeat_timeout_s`` (stopped, starved or dead) is killed at
+        once (the next step replaces it) and the fault returned, once per worker."""
+        pool, beat = self._pool, self._beat
+        if pool is None or beat is None or self._starting is not None or self._killed is pool:
+            return None
+        silent = time.monotonic() - beat.value
+        if silent <= self.heartbeat_timeout_s:
+            return None
+        pids = list(pool._processes or ())  # noqa: SLF001 - no public way to reach the worker
+        what = {"T": "is stopped", "t": "is stopped", "Z": "died", None: "died"}.get(
+            _process_state(pids[0]) if pids else None, "hangs"
+        )
+        why = f"the vision worker {what} (no heartbeat for {silent:.2f} s)"
+        self._killed, self._killed_why = pool, why
+        for pid in pids:
+            with suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)  # its future fails now: the step restarts it
+        log.error("perception: %s; killed", why)
+        return worker_fault(why)
 
     def _check_started(self) -> None:
         """PerceptionFault while a new worker is still starting (the step does not wait)."""
@@ -230,12 +278,17 @@ class CameraPerception:
         return dataclasses.replace(perceived, notice=notice)
 
     def _new_pool(self) -> ProcessPoolExecutor:
-        return ProcessPoolExecutor(
+        context = multiprocessing.get_context("spawn")
+        # +inf until the worker's first beat (its start is watched by _check_started)
+        beat: _Beat = context.RawValue("d", math.inf)
+        pool = ProcessPoolExecutor(
             max_workers=1,
-            mp_context=multiprocessing.get_context("spawn"),
+            mp_context=context,
             initializer=_worker_init,
-            initargs=(self._setup, self._renderer, os.getpid()),
+            initargs=(self._setup, self._renderer, os.getpid(), beat),
         )
+        self._beat = beat
+        return pool
 
     def _restart(self, why: str) -> None:
         """Kill the worker (hung or dead) and start a new one without waiting for it."""
@@ -312,8 +365,11 @@ _WORKER_SENSOR: list[LandmarkSensor] = []
 _WORKER_RENDERER: list[SimRenderer] = []
 
 
-def _worker_init(setup: SensorSetup, renderer: SimRenderer | None, parent: int) -> None:
+def _worker_init(
+    setup: SensorSetup, renderer: SimRenderer | None, parent: int, beat: _Beat
+) -> None:
     _die_with_parent(parent)
+    _start_heartbeat(beat)
     _warm_up(setup, renderer)
     _WORKER_SENSOR.append(setup.build())
     if renderer is not None:
@@ -356,6 +412,28 @@ def _die_with_parent(parent: int) -> None:
     if os.getppid() != parent:
         os._exit(1)
     threading.Thread(target=watch, name="picar-parent-watch", daemon=True).start()
+
+
+def _start_heartbeat(beat: _Beat) -> None:
+    """A thread that writes the time into ``beat`` every HEARTBEAT_S: a worker stopped (SIGSTOP),
+    starved of CPU or dead falls silent, also in the middle of a step."""
+
+    def run() -> None:
+        while True:
+            beat.value = time.monotonic()  # CLOCK_MONOTONIC: the same clock in every process
+            time.sleep(HEARTBEAT_S)
+
+    threading.Thread(target=run, name="picar-heartbeat", daemon=True).start()
+
+
+def _process_state(pid: int) -> str | None:
+    """The state letter of process ``pid`` from /proc (R, S, T stopped, Z zombie...); None when
+    it is gone or there is no /proc."""
+    try:
+        with open(f"/proc/{pid}/stat", encoding="ascii") as fh:
+            return fh.read().rsplit(")", 1)[-1].split()[0]
+    except (OSError, IndexError):
+        return None
 
 
 def _worker_ready() -> bool:

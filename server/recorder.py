@@ -15,6 +15,10 @@ own (zstd-compressed), written out to the operating system when the step is (the
 to disk even if the process dies; a power cut can lose what it has not yet written). A log cut
 short (no summary at its end) is read up to the last complete step by the stream reader, which
 needs no index; logs of the older shape (uncompressed 64 KiB chunks) read the same.
+
+A write that fails (a full disk: ENOSPC) raises to the loop, which stops recording and the car;
+the recorder is then broken (:attr:`Recorder.failed`) and its close only releases the files
+(what was flushed before the failure reads as a cut log).
 """
 
 from __future__ import annotations
@@ -23,9 +27,11 @@ import base64
 import json
 import logging
 import time
+from collections.abc import Callable
+from contextlib import suppress
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import cv2
 import numpy as np
@@ -90,21 +96,37 @@ IMAGE_SCHEMA = {
 }
 
 
+Opener = Callable[[Path, str], IO[Any]]  # (path, mode) -> an open file: the recorder's seam
+
+
+def open_file(path: Path, mode: str) -> IO[Any]:
+    """The recorder's files as the OS gives them (text in UTF-8)."""
+    return open(path, mode, encoding=None if "b" in mode else "utf-8")  # noqa: SIM115
+
+
 def _time(stamp: float) -> dict[str, int]:
     sec = int(stamp // 1)
     return {"sec": sec, "nsec": int(round((stamp - sec) * 1e9)) % 1_000_000_000}
 
 
 class Recorder:
-    """Writes ``run.mcap`` and ``trajectory.tum`` into ``directory`` (created)."""
+    """Writes ``run.mcap`` and ``trajectory.tum`` into ``directory`` (created); ``opener``
+    opens them (a test's or benchmark's full disk)."""
 
-    def __init__(self, directory: str | Path, meta: dict[str, Any], frames: bool = False) -> None:
+    def __init__(
+        self,
+        directory: str | Path,
+        meta: dict[str, Any],
+        frames: bool = False,
+        opener: Opener = open_file,
+    ) -> None:
         from mcap.writer import CompressionType, Writer
 
         self.directory = Path(directory)
         self.directory.mkdir(parents=True, exist_ok=True)
         self.path = self.directory / "run.mcap"
-        self._fh = open(self.path, "wb")  # noqa: SIM115 - closed in close()
+        self.failed: OSError | None = None  # the write that broke the log, if one did
+        self._fh = opener(self.path, "wb")  # closed in close()
         self._writer = Writer(self._fh, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
         self._writer.start(profile="", library="picar-slam")
         self._channels: dict[str, int] = {}
@@ -118,7 +140,7 @@ class Recorder:
                 schema["title"], "jsonschema", json.dumps(schema).encode()
             )
             self._channels[topic] = self._writer.register_channel(topic, "json", sid)
-        self._tum = open(self.directory / "trajectory.tum", "w", encoding="utf-8")  # noqa: SIM115
+        self._tum = opener(self.directory / "trajectory.tum", "w")
         self.frames = frames
         self._closed = False
         self._add("/meta", meta, time.time())
@@ -134,8 +156,17 @@ class Recorder:
         self._writer.add_message(self._channels[topic], ns, json.dumps(msg).encode(), ns)
 
     def write_step(self, record: StepRecord) -> None:
-        if self._closed:
+        """The step and its pose, flushed to the OS (OSError, e.g. a full disk: the log is
+        broken from here on)."""
+        if self._closed or self.failed is not None:
             return
+        try:
+            self._write_step(record)
+        except OSError as exc:
+            self.failed = exc
+            raise
+
+    def _write_step(self, record: StepRecord) -> None:
         stamp = record.stamp
         self._add("/step", record.to_json(), stamp)
         x, y, th = record.pose
@@ -158,18 +189,28 @@ class Recorder:
         self._flush()  # the step's frame (written before it) goes out with it
 
     def write_frame(self, stamp: float, image: np.ndarray) -> None:
-        if self._closed or not self.frames:
+        if self._closed or self.failed is not None or not self.frames:
             return
         ok, jpg = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, 80])
         if ok:
             data = base64.b64encode(jpg.tobytes()).decode()
             msg = {"timestamp": _time(stamp), "frame_id": "camera", "data": data, "format": "jpeg"}
-            self._add("/frame", msg, stamp)
+            try:  # a burst of frames may fill a chunk: written out here
+                self._add("/frame", msg, stamp)
+            except OSError as exc:
+                self.failed = exc
+                raise
 
     def close(self) -> None:
         if self._closed:
             return
         self._closed = True
+        if self.failed is not None:  # the log ends at its last flushed step (a cut log)
+            for fh in (self._fh, self._tum):
+                with suppress(OSError):  # what is still buffered has nowhere to go
+                    fh.close()
+            log.warning("recording in %s ended early: %s", self.directory, self.failed)
+            return
         try:
             self._writer.finish()
         finally:

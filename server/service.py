@@ -31,7 +31,7 @@ from server.loop import ControlLoop, LoopFaultError, LoopSettings, Publisher
 from server.navigator import Navigator
 from server.offthread import OffThread
 from server.perception import CameraPerception, DirectPerception, Perception, SensorSetup
-from server.recorder import Recorder
+from server.recorder import Opener, Recorder, open_file
 from server.retention import RUN_DIR_FORMAT, prune_runs
 from server.state import GoalPose
 from vision.camera import CameraModel
@@ -169,19 +169,22 @@ def _world_families(config: ServiceConfig, world: Any | None) -> dict[str, list[
     return {"families": sorted({lm.family.value for lm in world.landmarks})}
 
 
-def build_service(config: ServiceConfig, *, car: Car | None = None, world: Any = None) -> Service:
-    """Build (but do not start) the service. ``car``/``world`` may be injected (tests)."""
+def build_service(
+    config: ServiceConfig, *, car: Car | None = None, world: Any = None, opener: Opener = open_file
+) -> Service:
+    """Build (but do not start) the service. ``car``/``world`` may be injected (tests), and
+    ``opener``, which opens the recorder's files (a full disk in tests and benchmarks)."""
     token = load_or_create_token(config.service.token, config.service.token_file)
     if car is None:
         car, world = open_car(config)
     try:
-        return _build(config, car, world, token)
+        return _build(config, car, world, token, opener)
     except BaseException:
         car.close()  # a bad file after the car was opened: motors off, camera released
         raise
 
 
-def _build(config: ServiceConfig, car: Car, world: Any, token: str) -> Service:
+def _build(config: ServiceConfig, car: Car, world: Any, token: str, opener: Opener) -> Service:
     geometry = car.geometry
 
     if world is not None:
@@ -227,6 +230,7 @@ def _build(config: ServiceConfig, car: Car, world: Any, token: str) -> Service:
             setup,
             config.loop.frames_per_step,
             in_process=config.loop.perception == "thread",
+            heartbeat_timeout_s=config.loop.heartbeat_timeout_s,
         )
 
     nav = config.navigation
@@ -267,6 +271,8 @@ def _build(config: ServiceConfig, car: Car, world: Any, token: str) -> Service:
     settings = LoopSettings(
         camera_stale_s=config.loop.camera_stale_s,
         watch_camera=config.car.sensor == "camera",
+        perception_deadline_s=config.loop.perception_deadline_s,
+        stage_deadline_s=config.loop.stage_deadline_s,
         core=CoreSettings(
             period_s=config.loop.period_s,
             overrun_streak=config.loop.overrun_streak,
@@ -296,7 +302,7 @@ def _build(config: ServiceConfig, car: Car, world: Any, token: str) -> Service:
             },
         }
         try:
-            recorder = Recorder(directory, meta, frames=config.record.frames)
+            recorder = Recorder(directory, meta, frames=config.record.frames, opener=opener)
         except OSError as exc:
             log.warning("recording disabled: cannot write %s (%s)", directory, exc)
     loop = ControlLoop(

@@ -19,12 +19,17 @@ perception process holds a copy of the renderer and renders only the frames it u
 loop's process does not render at all (:class:`RecipeFrame` renders on first access).
 
 Fault injection: :meth:`SimCamera.drop_frames` makes the camera deliver nothing for a while (a
-dropped USB stream), so ``staleness()`` grows; :meth:`SimCamera.resume` ends it.
+dropped USB stream), so ``staleness()`` grows; :meth:`SimCamera.stall` also makes a read of
+frames (``frames_since``, ``recipes_since``, ``latest``) block in the caller meanwhile, as a
+camera driver call that hangs does (``staleness()`` never blocks: the loop's watch reads it);
+:meth:`SimCamera.resume` ends both. A stall blocks only on a real-time clock (on a fast clock,
+which only the loop moves, it is a drop).
 """
 
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -232,6 +237,8 @@ class SimCamera:
         self._t0 = physics.clock.now()
         self._cache: dict[int, SimFrameInfo] = {}
         self._drops: list[tuple[float, float]] = []
+        self._stall_until = -math.inf  # clock time a stalled read returns at
+        self._resumed = threading.Event()
         self._closed = False
         self.rendered = 0  # frames rendered so far (each at most once while in the buffer)
 
@@ -266,12 +273,13 @@ class SimCamera:
         self.physics.advance()
         k_last = self._last_index(self.physics.clock.now())
         k_first = max(1, k_last - self.config.camera_buffer + 1)
-        for k in [k for k in self._cache if k < k_first]:
-            del self._cache[k]
+        for k in [k for k in list(self._cache) if k < k_first]:  # list(): other threads read
+            self._cache.pop(k, None)
         return k_first, k_last
 
     # ------------------------------------------------------------------ Camera
     def frames_since(self, t: float) -> list[Frame]:
+        self._wait_stall()
         return [Frame(i.stamp, i.render.image) for i in self.frame_infos_since(t)]
 
     def frame_infos_since(self, t: float) -> list[SimFrameInfo]:
@@ -281,6 +289,7 @@ class SimCamera:
     def recipes_since(self, t: float) -> list[FrameRecipe]:
         """The frames :meth:`frames_since` would give, as recipes for :attr:`renderer` (none
         is rendered here)."""
+        self._wait_stall()
         return [self.recipe(k) for k in self._indices_since(t)]
 
     def _indices_since(self, t: float) -> list[int]:
@@ -307,6 +316,7 @@ class SimCamera:
         return None
 
     def latest(self) -> Frame | None:
+        self._wait_stall()
         if self._closed:
             return None
         k_first, _ = self._window()
@@ -336,7 +346,25 @@ class SimCamera:
         a = self.physics.clock.now() if start is None else float(start)
         self._drops.append((a, a + duration))
 
+    def stall(self, duration: float) -> None:
+        """From now for ``duration`` s: no frames, and a read blocks until the stall ends."""
+        if not (duration > 0.0 and math.isfinite(duration)):
+            raise ValueError(f"stall duration must be a finite number > 0, got {duration!r}")
+        self.drop_frames(duration)
+        self._resumed.clear()
+        self._stall_until = self.physics.clock.now() + duration
+
+    def _wait_stall(self) -> None:
+        clock = self.physics.clock
+        if not getattr(clock, "realtime", True):
+            return
+        left = self._stall_until - clock.now()
+        if left > 0.0:
+            self._resumed.wait(left / getattr(clock, "rate", 1.0))
+
     def resume(self) -> None:
-        """End every drop now (frames from now on are delivered again)."""
+        """End every drop and stall now (frames from now on are delivered again)."""
         now = self.physics.clock.now()
         self._drops = [(a, min(b, now)) for a, b in self._drops if a < now]
+        self._stall_until = -math.inf
+        self._resumed.set()

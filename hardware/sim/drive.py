@@ -8,20 +8,29 @@ fail now or at a given clock time (the motors stop, ``state.fault`` says why, an
 raises :class:`~hardware.interfaces.DriveFault`) until :meth:`SimDrive.clear_fault`; with
 ``persistent=False`` the fault clears itself after one ``apply`` has raised (a transient glitch).
 A collision (body against a stand, obstacle or the arena edge) is a fault of the same kind.
+:meth:`SimDrive.inject_i2c_error` is the real car's I2C failure (Errno 121: a flat battery, a
+loose HAT) as :class:`hardware.picar.PiCarDrive` reports it after its retries, same message.
 """
 
 from __future__ import annotations
 
+import errno
 import logging
 import math
+import os
 
 from hardware.interfaces import DriveFault, DriveState
+from hardware.picar import i2c_fault_message
 from hardware.sim.config import SimConfig
 from hardware.sim.physics import SimPhysics
 
 __all__ = ["SimConfig", "SimDrive"]
 
 log = logging.getLogger(__name__)
+
+PCA9685_ADDRESS = 0x40  # where the real car's chip answers (the message names it)
+I2C_BUS = 1
+I2C_ATTEMPTS = 4  # the real drive's first try and its 3 retries (hardware.config: i2c.retries)
 
 
 class SimDrive:
@@ -118,6 +127,15 @@ class SimDrive:
                 ph.fail(message)
             else:
                 ph.schedule_fault(message, when)
+
+    def inject_i2c_error(
+        self, code: int = errno.EREMOTEIO, at: float | None = None, *, persistent: bool = True
+    ) -> None:
+        """The I2C bus fails (``code``, default Errno 121) at clock time ``at`` (default now):
+        the fault the real drive reports when the PCA9685 stops answering, with its message."""
+        exc = OSError(code, os.strerror(code))
+        message = i2c_fault_message(exc, PCA9685_ADDRESS, I2C_BUS, I2C_ATTEMPTS)
+        self.inject_fault(message, at, persistent=persistent)
 
     def clear_fault(self) -> None:
         """Clear an injected fault or a collision (the car stays where it stopped)."""
