@@ -499,8 +499,11 @@ class ControlLoop:
         return None
 
     def _threads_to_watch(self) -> list[Watched]:
-        """The threads whose wait for a CPU the supervisor watches: the step's, the worker's."""
-        out = []
+        """The threads whose wait for a CPU the supervisor watches while a stage runs: the
+        step's, the worker's."""
+        out: list[Watched] = []
+        if self.supervisor.stage is None:
+            return out
         if self._step_tid is not None:
             out.append(Watched("control step", os.getpid(), self._step_tid))
         if isinstance(self.perception, WatchedPerception):

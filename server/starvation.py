@@ -5,8 +5,9 @@ field: nanoseconds spent runnable on a run queue); a thread that waited more tha
 the last ``window_s`` is starved, well before its stage misses its deadline.
 
 A thread that sleeps (between steps, waiting for the worker) does not wait on a run queue, so
-this counts only what the loop wanted to run and could not; normal sharing of the CPU (a web
-page, a build) costs a stage a few tens of milliseconds, far below the share.
+this counts only what the loop wanted to run and could not, and the loop watches only while a
+stage of a step runs; sharing the CPU with other work (a build: a busy thread on a shared core
+waits about half the time) stays below the share.
 """
 
 from __future__ import annotations
@@ -16,8 +17,11 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-STARVED_WINDOW_S = 0.2  # the window the wait is measured over
-STARVED_SHARE = 0.5  # a thread that waited for a CPU more than this share of it is starved
+STARVED_WINDOW_S = 0.3  # the window the wait is measured over
+# a thread that waited for a CPU more than this share of it is starved: it ran at a twentieth of
+# its speed at most (a machine loaded 4 times over its cores leaves a busy thread waiting 3/4 of
+# the time, and its steps late, which the stages' deadlines see)
+STARVED_SHARE = 0.95
 
 
 @dataclass(frozen=True)

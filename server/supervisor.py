@@ -12,6 +12,7 @@ report (``on_fault`` ignores a fault while the car is already in one).
 from __future__ import annotations
 
 import logging
+import os
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -20,6 +21,9 @@ from dataclasses import dataclass
 log = logging.getLogger(__name__)
 
 SUPERVISOR_TICK_S = 0.02  # how often the supervisor looks: the stop comes at most this late
+# the supervisor's thread asks for this nice value (it needs little CPU, and needs it on time
+# when other programs hog the processor); without the right (CAP_SYS_NICE) it keeps its own
+SUPERVISOR_NICE = -10
 # a stage's deadline is checked with this much grace over the stage's own timeout, if it has one
 # (the vision worker's deadline), so that the stage's own handling acts first
 STAGE_GRACE_S = 0.1
@@ -77,6 +81,12 @@ class Supervisor:
     def end(self) -> None:
         self._running = None
 
+    @property
+    def stage(self) -> str | None:
+        """The stage running now, if one is."""
+        running = self._running
+        return None if running is None else running.stage
+
     # -- the decision ----------------------------------------------------------------------------
     def check(self) -> list[str]:
         """What is wrong now: a stage past its deadline (once per stage and step), then what
@@ -115,9 +125,18 @@ class Supervisor:
             thread.join(timeout=1.0)
 
     def _run(self) -> None:
+        _raise_priority()
         while not self._stop.wait(self.tick_s):
             for reason in self.check():
                 try:
                     self.on_fault(reason)
                 except Exception:  # keep watching whatever the handler did
                     log.exception("supervisor: handling %r failed", reason)
+
+
+def _raise_priority() -> None:
+    """This thread at SUPERVISOR_NICE, if allowed (Linux: a thread's nice value is its own)."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), SUPERVISOR_NICE)
+    except (OSError, AttributeError) as exc:  # no CAP_SYS_NICE, or no setpriority
+        log.info("supervisor: keeps the default priority (%s)", exc)

@@ -17,7 +17,14 @@ import pytest
 from hardware.sim.car import make_sim_car
 from hardware.sim.config import SimConfig
 from hardware.sim.world import default_world
-from server.perception import CameraPerception, Perceived, PerceptionFault, SensorSetup
+from server.perception import (
+    HEARTBEAT_S,
+    HEARTBEAT_TIMEOUT_S,
+    CameraPerception,
+    Perceived,
+    PerceptionFault,
+    SensorSetup,
+)
 from vision.registry import LandmarkInfo, LandmarkRegistry
 from vision.sensor import SensorConfig
 
@@ -99,6 +106,38 @@ def test_a_hung_or_dead_worker_is_replaced_within_the_deadline(perception, fault
     assert back.notice is not None and f"pid {new}" in back.notice
     assert back.frames_used > 0
     assert _step(car, p).notice is None, "said once"
+
+
+@pytest.mark.parametrize(("fault", "what"), [("hung", "is stopped"), ("killed", "died")])
+def test_the_heartbeat_finds_a_hung_or_dead_worker_between_steps(perception, fault, what) -> None:
+    car, p = perception
+    _step(car, p)
+    assert p.watch() is None, "a live worker beats"
+    (old,) = p.worker_pids
+    os.kill(old, signal.SIGSTOP if fault == "hung" else signal.SIGKILL)
+    t = time.monotonic()
+    found = None
+    while found is None and time.monotonic() - t < 5.0:
+        found = p.watch()
+        time.sleep(0.01)
+    took = time.monotonic() - t
+    assert found is not None, "the watch never saw it"
+    assert took >= HEARTBEAT_TIMEOUT_S - HEARTBEAT_S - 0.01, "not before the heartbeat is late"
+    assert found.startswith("perception: the vision worker ") and what in found
+    assert "new one is starting" in found
+    assert p.watch() is None, "said once per worker"
+    t_end = time.monotonic() + 2.0
+    while _alive(old) and time.monotonic() < t_end:
+        time.sleep(0.02)
+    assert not _alive(old), "the watch killed it"
+    t = time.monotonic()
+    with pytest.raises(PerceptionFault) as info:
+        _step(car, p)
+    assert time.monotonic() - t < DEADLINE_S, "the step does not wait a deadline for it"
+    assert str(info.value) == found, "the step says what the watch found"
+    back, _ = _until_back(car, p)
+    assert back.frames_used > 0 and p.restarts == 1 and p.worker_pids != [old]
+    assert p.watch() is None, "the new worker beats"
 
 
 PARENT = textwrap.dedent(
