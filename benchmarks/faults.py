@@ -331,8 +331,9 @@ async def _trial(
     rng: random.Random,
 ) -> tuple[float, bool, bool]:
     """(seconds from the fault to the motors stopped, reason shown, drove again)."""
-    if not await _recover(svc):
-        raise RuntimeError(f"the car does not drive before a trial: {svc.loop.fault}")
+    if not await _recover(svc):  # counted as failed whole (not stopped, shown, recovered)
+        print(f"faults: the car does not drive before a trial: {svc.loop.fault}", file=sys.stderr)
+        return float("inf"), False, False
     await asyncio.sleep(rng.uniform(PERIOD_S, 2 * PERIOD_S))
     injected = await inject(injector)
     stopped = await _until(lambda: svc.car.drive.state.speed == 0.0, STOP_LIMIT_S)

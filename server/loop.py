@@ -9,11 +9,18 @@ are skipped rather than run late in a burst.
 
 Safety: :meth:`ControlLoop.stop` stops the motors at once from any thread, and a command computed
 before a stop is never applied after it (a stop epoch is checked under the drive lock). Any
-failure in a step (drive fault, estimator error, stale camera, an overrun streak with perception
-at its minimum) stops the motors and puts the loop in a fault state with the reason; only
-:meth:`clear_fault` leaves it. The vision worker answers each step within a deadline (one
-period): a hung or dead worker stops the motors in that step, is killed and replaced (the step
-never waits for the new one), and the fault says when the new worker runs.
+failure in a step (drive fault, estimator error, stale camera, a log that cannot be written, an
+overrun streak with perception at its minimum) stops the motors and puts the loop in a fault
+state with the reason; only :meth:`clear_fault` leaves it. The vision worker answers each step
+within a deadline (one period): a hung or dead worker stops the motors in that step, is killed
+and replaced (the step never waits for the new one), and the fault says when the new worker runs.
+
+In real time a supervisor (:mod:`server.supervisor`) watches from a thread of its own, every
+20 ms: each stage of a step (perception, core, actuation, publish) runs under a deadline, and the
+vision worker's heartbeat, the camera's staleness, the drive's fault and the CPU (a starved
+thread) are looked at between steps too; what it finds stops the motors at once, from outside
+the stage, with the reason shown (a stage that holds the loop's lock takes the fault up when it
+gets back, and cannot apply its command).
 """
 
 from __future__ import annotations

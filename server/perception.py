@@ -313,10 +313,24 @@ class CameraPerception:
             if proc.is_alive():
                 proc.kill()
                 proc.join(timeout=1.0)
+        _unblock_results(pool)
 
     def close(self) -> None:
         self._starting = None
         self._kill_pool(grace_s=CLOSE_GRACE_S)
+
+
+def _unblock_results(pool: ProcessPoolExecutor) -> None:
+    """Close this process's write end of a dead pool's result pipe. A worker killed while it
+    sent a result leaves half a message there, and the pool's manager thread would wait for the
+    rest for ever (the parent holds a write end too, so no end of file comes): a leaked thread
+    that also keeps the service from exiting. With the end closed, its read ends (EOF) and the
+    thread with it."""
+    queue = getattr(pool, "_result_queue", None)
+    writer = getattr(queue, "_writer", None)
+    if writer is not None:
+        with suppress(OSError):
+            writer.close()
 
 
 def _perceived(step: SensorStep, newest_stamp: float, image: NDArray[np.uint8] | None) -> Perceived:

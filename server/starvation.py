@@ -79,8 +79,11 @@ class StarvationWatch:
 
 
 def starved_fault(name: str, share: float, span_s: float) -> str:
+    """The dashboard's message (the share is read at tick times a little apart from the kernel's
+    count: shown at most 100 %)."""
     return (
-        f"cpu: the {name} waited for a CPU {100 * share:.0f} % of the last {span_s:.2f} s "
+        f"cpu: the {name} waited for a CPU {100 * min(share, 1.0):.0f} % of the last "
+        f"{span_s:.2f} s "
         "(other programs hold the processor); motors stopped. Stop what loads the CPU, then "
         "clear the fault to drive again"
     )
