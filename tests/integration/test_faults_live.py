@@ -78,7 +78,7 @@ def test_the_supervisor_stops_a_stalled_camera_and_a_stopped_worker(tmp_path: Pa
             fault = svc.loop.latest.fault or ""
             assert fault.startswith("perception: the vision worker"), fault
             assert await _drive(svc), "a new worker runs and the car drives again once cleared"
-            assert perception.worker_pids != [pid] and perception.restarts >= 1  # more: a busy machine
+            assert perception.worker_pids != [pid] and perception.restarts >= 1  # more if busy
         finally:
             await svc.stop()
 
