@@ -67,8 +67,9 @@ SETTLE_S = 0.5  # after a fault ends on the car's side, before the user clears i
 STALL_S = 1.5
 SPINNERS = 8
 STARVE_CPU = 1  # the core the service and the spinners share during CPU starvation
-SETTINGS = {
-    "loop": {"frames_per_step": 4, "period_s": PERIOD_S},
+PERIOD_ENV = "PICAR_FAULTS_PERIOD_S"  # how the kill -9 children learn --period
+SETTINGS: dict[str, dict[str, float]] = {
+    "loop": {"frames_per_step": 4, "period_s": float(os.environ.get(PERIOD_ENV, PERIOD_S))},
     "sim": {"camera_fps": 8.0},
 }
 
@@ -372,8 +373,14 @@ async def service_faults(trials: int, seed: int, names: list[str]) -> list[Trial
         try:
             for name in names:
                 stops, shown, recovered = [], 0, 0
-                for _ in range(trials):
+                for k in range(trials):
                     took, r, ok = await _trial(svc, FAULTS[name], injector, rng)
+                    print(  # progress (stderr): a cut-short run still says what it measured
+                        f"faults: {name} trial {k + 1}: stopped after {took:.3f} s, "
+                        f"reason shown {r}, recovered {ok}",
+                        file=sys.stderr,
+                        flush=True,
+                    )
                     stops.append(took)
                     shown += r
                     recovered += ok
@@ -458,16 +465,24 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", action="store_true")
     ap.add_argument(
+        "--period", type=float, default=PERIOD_S, help="the loop's period (s); default 0.5"
+    )
+    ap.add_argument(
         "--faults", nargs="*", choices=[*FAULTS, "kill -9"], default=None, help="default: all"
     )
     args = ap.parse_args()
     names = list(FAULTS) if args.faults is None else [f for f in args.faults if f in FAULTS]
+    SETTINGS["loop"]["period_s"] = args.period  # the kill -9 children are told below
+    os.environ[PERIOD_ENV] = str(args.period)
     load = os.getloadavg()[0]
     trials = asyncio.run(service_faults(args.trials, args.seed, names)) if names else []
     out: dict[str, Any] = {"trials": trials, "kill9_log_loss_s_max": None, "kill9_replayable": 0}
     if args.faults is None or "kill -9" in args.faults:
         rng = random.Random(args.seed + 1)
-        kills = [kill9_trial(rng) for _ in range(args.trials)]
+        kills = []
+        for k in range(args.trials):
+            kills.append(kill9_trial(rng))
+            print(f"faults: kill -9 trial {k + 1}: {kills[-1]}", file=sys.stderr, flush=True)
         clean = sum(k[2] == 0 for k in kills)
         trials.append(Trial("kill -9 of the service", args.trials, None, None, clean))
         out["kill9_log_loss_s_max"] = max(k[0] for k in kills)
