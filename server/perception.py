@@ -307,26 +307,27 @@ class CameraPerception:
         if pool is None:
             return
         processes = list(pool._processes.values())  # noqa: SLF001 - no public way to kill them
+        results = getattr(pool, "_result_queue", None)  # shutdown() forgets it
         pool.shutdown(wait=False, cancel_futures=True)
         for proc in processes:
             proc.join(timeout=grace_s)
             if proc.is_alive():
                 proc.kill()
                 proc.join(timeout=1.0)
-        _unblock_results(pool)
+        _unblock_results(results)
 
     def close(self) -> None:
         self._starting = None
         self._kill_pool(grace_s=CLOSE_GRACE_S)
 
 
-def _unblock_results(pool: ProcessPoolExecutor) -> None:
-    """Close this process's write end of a dead pool's result pipe. A worker killed while it
+def _unblock_results(queue: object) -> None:
+    """Close this process's write end of a dead pool's result pipe (``queue``: the pool's
+    result queue, taken before its shutdown). A worker killed while it
     sent a result leaves half a message there, and the pool's manager thread would wait for the
     rest for ever (the parent holds a write end too, so no end of file comes): a leaked thread
     that also keeps the service from exiting. With the end closed, its read ends (EOF) and the
     thread with it."""
-    queue = getattr(pool, "_result_queue", None)
     writer = getattr(queue, "_writer", None)
     if writer is not None:
         with suppress(OSError):
