@@ -43,7 +43,6 @@ CLOSE_GRACE_S = 2.0  # on close, how long the worker may take to finish before i
 PARENT_POLL_S = 0.25  # how often a vision worker checks that the service is still its parent
 HEARTBEAT_S = 0.05  # how often a vision worker's heartbeat thread says it is alive
 HEARTBEAT_TIMEOUT_S = 0.3  # a worker silent this long is hung (stopped, starved) or dead
-RUNNABLE = "is starved of CPU or spins"  # a silent worker the kernel says is ready to run
 _PR_SET_PDEATHSIG = 1  # prctl(2): the signal a child gets when its parent (thread) exits
 
 
@@ -240,9 +239,10 @@ class CameraPerception:
         if silent <= self.heartbeat_timeout_s:
             return None
         pids = list(pool._processes or ())  # noqa: SLF001 - no public way to reach the worker
-        what = {"T": "is stopped", "t": "is stopped", "Z": "died", None: "died", "R": RUNNABLE}.get(
-            _process_state(pids[0]) if pids else None, "hangs"
-        )
+        state = _process_state(pids[0]) if pids else None
+        if state == "R":  # running: a decode that holds the GIL silences the beat; the call's
+            return None  # deadline judges a busy worker, this watch a stopped or dead one
+        what = {"T": "is stopped", "t": "is stopped", "Z": "died", None: "died"}.get(state, "hangs")
         why = f"the vision worker {what} (no heartbeat for {silent:.2f} s)"
         self._killed, self._killed_why = pool, why
         for pid in pids:
