@@ -102,7 +102,16 @@ class LoopSection:
 
     period_s: PositiveFloat = 0.5
     frames_per_step: PositiveInt = 20
-    camera_stale_s: PositiveFloat = 2.0
+    camera_stale_s: PositiveFloat = (
+        0.3  # no frame this long (s): the motors stop (a dropped camera)
+    )
+    perception_deadline_s: PositiveFloat | None = (
+        None  # the vision worker's answer (s; None: a period)
+    )
+    stage_deadline_s: PositiveFloat | None = (
+        None  # core, actuation, publish each (s; None: a period)
+    )
+    heartbeat_timeout_s: PositiveFloat = 0.3  # a vision worker silent this long (s) is hung or dead
     overrun_streak: PositiveInt = 5
     start_mode: Literal["idle", "circle"] = "idle"
     perception: Literal["process", "thread"] = "process"
