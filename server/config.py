@@ -52,6 +52,7 @@ from common.config import (
 from common.tomlfile import read_toml
 from server.anchor import START_OBSERVE_S
 from server.manual import MANUAL_MAX_SPEED
+from server.records import CALIBRATE_ODOMETRY
 from server.retention import KEEP_MB, KEEP_RUNS
 
 MAX_BODY_BYTES = 64 * 1024  # of a request's body (a JSON action); the map upload has its own
@@ -134,7 +135,7 @@ class SlamSection:
     initial_pose: tuple[Float, Float, Float] = (0.0, 0.0, 0.0)
     initial_sigma_xy: PositiveFloat = 0.001
     initial_sigma_theta: PositiveFloat = 0.001
-    calibrate_odometry: Bool = True  # estimate speed scale, yaw-rate scale, steering offset
+    calibrate_odometry: Bool = CALIBRATE_ODOMETRY  # speed/yaw-rate scale, steering offset
 
 
 @config_dataclass

@@ -57,6 +57,7 @@ from server.manual import COMMAND_LIFETIME_S, DEAD_MAN_STOP, ManualCommand
 from server.navigator import STOP, MapView, Navigator
 from server.perception import Perceived
 from server.records import (
+    CALIBRATE_ODOMETRY,
     FilterRecord,
     FilterStart,
     Predict,
@@ -107,7 +108,7 @@ class CoreSettings:
     initial_sigma_theta: float = 0.001
     gate_chi2: float = 13.8155
     trail_length: int = 4000
-    calibrate_odometry: bool = True  # speed scale, yaw-rate scale, steering offset as states
+    calibrate_odometry: bool = CALIBRATE_ODOMETRY  # speed/yaw-rate scale, steering offset states
     start_observe_s: float = START_OBSERVE_S  # the anchored start's hold (server.anchor)
 
     @property

@@ -44,6 +44,14 @@ def matrix2(m: Sequence[Sequence[float]] | np.ndarray) -> Matrix2:
     return (pair(rows[0]), pair(rows[1]))
 
 
+# The service's filter does not estimate the odometry calibration by default
+# (`slam.calibrate_odometry` turns it on): the states converge on the simulated car, but the
+# navigation stack (the follower's and the guard's predictions) still uses the nominal model, and
+# with the filter calibrating the two disagree - goals were missed in
+# tests/integration/test_goal_run.py. Off until the controller uses the estimate.
+CALIBRATE_ODOMETRY = False
+
+
 @dataclass(frozen=True)
 class FilterStart:
     """How a new filter starts: independent position and heading uncertainty, the gate, and

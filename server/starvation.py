@@ -17,7 +17,10 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-STARVED_WINDOW_S = 0.3  # the window the wait is measured over
+# the window the wait is measured over: a full second, so that a busy moment of the machine (a
+# browser drawing the 3D view, a build starting) is not a fault - a shorter starvation shows as a
+# late stage, which the stages' deadlines and the frame shedding handle
+STARVED_WINDOW_S = 1.0
 # a thread that waited for a CPU more than this share of it is starved: it ran at a twentieth of
 # its speed at most (a machine loaded 4 times over its cores leaves a busy thread waiting 3/4 of
 # the time, and its steps late, which the stages' deadlines see)

@@ -46,7 +46,8 @@ def _record(directory: Path, shell: HandShell) -> None:
 def _drive(steps: int, seed: int) -> tuple[HandShell, dict[float, np.ndarray]]:
     world = default_world()
     car = make_sim_car(world, SimConfig(render_frames=False), realtime=False, seed=seed)
-    core = _core(world, car)
+    # the service's default filter (no odometry calibration states: the smoother has none either)
+    core = _core(world, car, calibrate_odometry=False)
     shell = HandShell(world, car, core, DirectSensor(world, car, seed=seed + 1))
     shell.log_start = [float(v) for v in core.ekf.pose]  # type: ignore[attr-defined]
     core.apply(StartCircle())

@@ -206,7 +206,7 @@ def test_a_refused_goal_shows_the_apis_reason_and_the_hint_its_numbers(
     p.wait_for_function("!document.getElementById('goal-refusal').hidden", timeout=10_000)
     refusal = p.inner_text("#goal-refusal")
     assert refusal.startswith("Refused: ") and "outside the area the car can reach" in refusal
-    assert f"x {xmin:.2f}..{xmax:.2f}" in refusal, refusal
+    assert f"x {xmin:.2f} to {xmax:.2f} m" in refusal, refusal
     assert server.get("/api/status")["mode"] == "idle"
     p.fill("#goal-x", "0")  # an accepted goal clears it
     p.fill("#goal-y", "-0.8")
