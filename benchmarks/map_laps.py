@@ -37,6 +37,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from server.config import ServiceConfig, with_overrides  # noqa: E402
 from server.service import build_service  # noqa: E402
 from server.state import LoopState  # noqa: E402
+from tests.simparts import sim_clock
 
 
 def drive(minutes: float, seed: int) -> tuple[LoopState, int, float]:
@@ -56,7 +57,7 @@ def drive(minutes: float, seed: int) -> tuple[LoopState, int, float]:
             period = cfg.loop.period_s
             state = svc.loop.latest
             for _ in range(int(round(minutes * 60.0 / period))):
-                svc.car.clock.advance(period)
+                sim_clock(svc.car).advance(period)
                 state = svc.loop.step_once()
                 if state.fault is not None:  # as pi_class: count it, clear it, drive on
                     faults += 1

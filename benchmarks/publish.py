@@ -38,6 +38,7 @@ sys.path.insert(0, str(ROOT))
 from server.api import create_app  # noqa: E402
 from server.config import ServiceConfig, with_overrides  # noqa: E402
 from server.service import Service, build_service  # noqa: E402
+from tests.simparts import sim_clock  # noqa: E402
 
 WARMUP_STEPS = 120  # the circle passes most landmarks: the map has formed
 PUBLISHING_THREADS = ("publish",)  # server.service.PUBLISH_THREAD (none before issue 9)
@@ -89,7 +90,12 @@ def measure(steps: int) -> dict[str, Any]:
         },
     )
     built: list[Service] = []
-    app = create_app(lambda: built.append(build_service(cfg)) or built[0], run_loop=False)
+
+    def make_service() -> Service:  # the app builds the service; the benchmark keeps a handle on it
+        built.append(build_service(cfg))
+        return built[0]
+
+    app = create_app(make_service, run_loop=False)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         from fastapi.testclient import TestClient
@@ -97,7 +103,7 @@ def measure(steps: int) -> dict[str, Any]:
         svc = built[0]
         svc.loop.start_circle()
         for _ in range(WARMUP_STEPS):
-            svc.car.clock.advance(svc.config.loop.period_s)
+            sim_clock(svc.car).advance(svc.config.loop.period_s)
             svc.loop.step_once()
         build: list[float] = []
         per_publisher: dict[str, list[float]] = {}
@@ -107,7 +113,7 @@ def measure(steps: int) -> dict[str, Any]:
             p.publish = _timed(p.publish, times)  # type: ignore[method-assign]
         off0 = _thread_cpu(PUBLISHING_THREADS)
         for _ in range(steps):
-            svc.car.clock.advance(svc.config.loop.period_s)
+            sim_clock(svc.car).advance(svc.config.loop.period_s)
             svc.loop.step_once()
             client.get("/api/status")
             client.get("/api/state")

@@ -31,6 +31,7 @@ from hardware.sim.car import make_sim_car  # noqa: E402
 from hardware.sim.config import SimConfig  # noqa: E402
 from hardware.sim.direct_sensor import DirectSensor  # noqa: E402
 from hardware.sim.world import default_world  # noqa: E402
+from tests.simparts import sim_camera, sim_clock, sim_truth
 
 
 def _steps(
@@ -50,15 +51,15 @@ def _steps(
         t0 = time.perf_counter()
         c0 = time.process_time()
         car.drive.apply(0.2, gamma)
-        car.clock.advance(0.5)
+        sim_clock(car).advance(0.5)
         if recipes:
-            frames_per_step = len(car.camera.recipes_since(t_prev))
+            frames_per_step = len(sim_camera(car).recipes_since(t_prev))
         else:
             frames = car.camera.frames_since(t_prev)
             frames_per_step = len(frames)
             if sensor is not None:
                 sensor.process(frames, car.mount.pan, car.mount.tilt)
-        car.truth.true_pose()
+        sim_truth(car).true_pose()
         times.append(time.perf_counter() - t0)
         cpu.append(time.process_time() - c0)
         t_prev = car.clock.now()

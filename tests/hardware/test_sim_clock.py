@@ -12,6 +12,7 @@ from hardware.sim.car import make_sim_car
 from hardware.sim.clock import SimClock
 from hardware.sim.config import SimConfig
 from hardware.sim.world import default_world
+from tests.simparts import sim_truth
 
 
 def test_is_a_clock() -> None:
@@ -86,7 +87,7 @@ def test_fast_sim_car_loop_of_many_steps() -> None:
     n = asyncio.run(loop())
     assert n == 400 * 20
     assert car.clock.now() == 200.0
-    assert car.truth.distance == pytest.approx(200.0 * 0.2 * 1.03, rel=0.02)
+    assert sim_truth(car).distance == pytest.approx(200.0 * 0.2 * 1.03, rel=0.02)
     assert car.drive.state.fault is None  # the circle stays clear of the stands
 
 
@@ -106,8 +107,8 @@ def test_realtime_car_follows_the_wall_clock() -> None:
     assert len(frames) >= 5  # 40 fps over at least 0.15 s
     assert all(f.stamp <= now for f in frames)
     assert [f.stamp for f in frames] == sorted(f.stamp for f in frames)
-    pose = car.truth.true_pose()
+    pose = sim_truth(car).true_pose()
     # the car has driven at 0.2 m/s for at least 0.15 s of wall time (straight ahead, +x)
     assert pose[0] >= 0.2 * 0.14 and abs(pose[1] + 0.8) < 1e-9
     with pytest.raises(ValueError, match="future"):
-        car.truth.pose_at(car.clock.now() + 10.0)
+        sim_truth(car).pose_at(car.clock.now() + 10.0)

@@ -13,6 +13,7 @@ from hardware.sim.config import SimConfig
 from hardware.sim.direct_sensor import DirectSensor, DirectSensorConfig
 from hardware.sim.world import World, WorldLandmark, default_world
 from slam.observe import observe
+from tests.simparts import sim_camera, sim_clock, sim_truth
 from vision.mounting import CameraMounting
 
 EXACT = DirectSensorConfig(range_sigma_rel=0.0, range_sigma_min=0.0, bearing_sigma=0.0)
@@ -95,7 +96,7 @@ def test_noise_matches_the_covariance_it_reports() -> None:
     n = len(nees)
     assert n == 2000
     # the sum of n chi2(2) values lies in its two-sided 99.9 % interval
-    lo, hi = chi2.ppf([0.0005, 0.9995], 2 * n)
+    lo, hi = (float(chi2.ppf(q, 2 * n)) for q in (0.0005, 0.9995))
     assert lo < sum(nees) < hi
 
 
@@ -111,8 +112,8 @@ def test_agrees_with_what_the_renderer_shows() -> None:
     car.drive.apply(0.2, math.atan(0.14 / 0.8))
     agree = 0
     for _ in range(50):
-        car.clock.advance(0.5)
-        info = car.camera.frame_infos_since(car.clock.now() - 0.01)[-1]
+        sim_clock(car).advance(0.5)
+        info = sim_camera(car).frame_infos_since(car.clock.now() - 0.01)[-1]
         seen = {tag_id for tag_id, _ in sensor.visible(info.pose)}
         agree += seen == set(info.render.visible)
     assert agree >= 45
@@ -125,18 +126,18 @@ def test_bound_to_a_car_reads_its_truth_and_head() -> None:
     other = DirectSensor(world, config=EXACT)
     car.drive.apply(0.2, 0.17)
     car.mount.set_pan_tilt(0.3, 0.05)
-    car.clock.advance(3.0)
+    sim_clock(car).advance(3.0)
     car.mount.set_pan_tilt(-0.3, 0.0)  # after the frames below
     frames = car.camera.frames_since(2.5)
     step = sensor.process(frames, 0.3, 0.05)
     assert step.frames_used == 20
-    pose = car.truth.pose_at(frames[-1].stamp)
+    pose = sim_truth(car).pose_at(frames[-1].stamp)
     expected = other.observe_pose(pose, frames[-1].stamp, 0.3, 0.05)
     assert [o.landmark_id for o in step.observations] == [o.landmark_id for o in expected]
     assert step.observations and all(o.stamp == frames[-1].stamp for o in step.observations)
     # observe(t): the pose and the pan/tilt of time t
     obs = sensor.observe(2.9)
-    want = other.observe_pose(car.truth.pose_at(2.9), 2.9, 0.3, 0.05)
+    want = other.observe_pose(sim_truth(car).pose_at(2.9), 2.9, 0.3, 0.05)
     assert [(o.landmark_id, o.range_m, o.bearing_rad) for o in obs] == [
         (o.landmark_id, o.range_m, o.bearing_rad) for o in want
     ]

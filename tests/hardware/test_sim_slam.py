@@ -19,6 +19,7 @@ from hardware.sim.direct_sensor import DirectSensor
 from hardware.sim.world import default_world
 from slam.ekf import EkfSlam
 from slam.motion import BicycleModel
+from tests.simparts import sim_clock, sim_truth
 
 
 @pytest.mark.parametrize("seed", [0, 1])
@@ -28,18 +29,18 @@ def test_ekf_on_the_simulated_car_maps_the_world(seed: int) -> None:
     car = make_sim_car(world, cfg, realtime=False, seed=seed)
     sensor = DirectSensor(world, car, seed=seed)
     car.mount.set_pan_tilt(0.3, 0.0)
-    ekf = EkfSlam(car.truth.true_pose(), np.eye(3) * 1e-8)
+    ekf = EkfSlam(sim_truth(car).true_pose(), np.eye(3) * 1e-8)
     model = BicycleModel(cfg.wheelbase)
     v, gamma = 0.2, math.atan(cfg.wheelbase / 0.8)
     U = np.diag([(0.1 * v) ** 2, 0.05**2])
     nees = []
     for _ in range(160):  # 80 s, three laps
         car.drive.apply(v, gamma)
-        car.clock.advance(0.5)
+        sim_clock(car).advance(0.5)
         ekf.predict(model, (v, gamma), U, 0.5)
         for obs in sensor.observe():
             ekf.update(obs.landmark_id, obs.z, obs.covariance, obs.sensor_offset)
-        e = car.truth.true_pose() - ekf.pose
+        e = sim_truth(car).true_pose() - ekf.pose
         e[2] = math.remainder(e[2], 2 * math.pi)
         nees.append(float(e @ np.linalg.solve(ekf.pose_cov, e)))
     assert sorted(ekf.landmark_ids) == [lm.tag_id for lm in world.landmarks]

@@ -20,6 +20,7 @@ from hardware.sim.car import make_sim_car
 from hardware.sim.config import SimConfig
 from hardware.sim.world import World, WorldLandmark, default_world
 from slam.observe import observe
+from tests.simparts import sim_camera, sim_clock, sim_truth
 from vision.camera import CameraModel
 from vision.decoders import ZxingDecoder
 from vision.mounting import CameraMounting
@@ -34,7 +35,7 @@ def _measure(
     info: SimFrameInfo, camera: CameraModel, mounting: CameraMounting, sizes: dict[int, float]
 ) -> dict[int, tuple[float, float]]:
     """Decode a frame and return id -> (planar range, bearing) from the sensor origin."""
-    gray = cv2.cvtColor(info.render.image, cv2.COLOR_BGR2GRAY)
+    gray = np.asarray(cv2.cvtColor(info.render.image, cv2.COLOR_BGR2GRAY), np.uint8)
     out = {}
     R_bo, t_bo = mounting.transform(info.pan, info.tilt)
     for det in ZxingDecoder().decode(gray):
@@ -92,9 +93,9 @@ def test_one_code_at_a_known_place(
     )
     car = make_sim_car(world, cfg, realtime=False, seed=5)
     car.mount.set_pan_tilt(pan, tilt)
-    car.clock.advance(0.2)
-    info = car.camera.frame_infos_since(0.1)[-1]
-    measured = _measure(info, car.camera.model, cfg.mounting, {11: 0.2})
+    sim_clock(car).advance(0.2)
+    info = sim_camera(car).frame_infos_since(0.1)[-1]
+    measured = _measure(info, sim_camera(car).model, cfg.mounting, {11: 0.2})
     assert set(measured) == {11}
     z = _truth(info, world, cfg.mounting, 11)
     assert z[0] == pytest.approx(r, rel=1e-9) and z[1] == pytest.approx(b, abs=1e-9)
@@ -113,9 +114,9 @@ def test_codes_seen_from_the_moving_car_in_the_default_world() -> None:
     decoded = 0
     seen_ids: set[int] = set()
     for k in range(1, 41):
-        car.clock.advance(0.5)
-        info = car.camera.frame_infos_since(car.clock.now() - 0.01)[-1]
-        measured = _measure(info, car.camera.model, cfg.mounting, sizes)
+        sim_clock(car).advance(0.5)
+        info = sim_camera(car).frame_infos_since(car.clock.now() - 0.01)[-1]
+        measured = _measure(info, sim_camera(car).model, cfg.mounting, sizes)
         _check(measured, info, world, cfg.mounting)
         decoded += len(measured)
         seen_ids |= set(measured)
@@ -142,9 +143,9 @@ def test_lens_from_a_camera_file_is_used(tmp_path) -> None:
         start=(0.0, 0.0, 0.0),
     )
     car = make_sim_car(world, cfg, realtime=False, seed=2)
-    assert car.camera.model == lens
-    car.clock.advance(0.1)
-    info = car.camera.frame_infos_since(0.0)[-1]
+    assert sim_camera(car).model == lens
+    sim_clock(car).advance(0.1)
+    info = sim_camera(car).frame_infos_since(0.0)[-1]
     # the renderer's exact corners are the lens's projection of the code's corners
     R_bo, t_bo3 = cfg.mounting.transform(0.0, 0.0)
     tag = world.landmarks[0]
@@ -178,20 +179,20 @@ def test_landmark_sensor_on_the_moving_car_measures_the_truth() -> None:
     registry = LandmarkRegistry.from_infos(
         [LandmarkInfo(lm.tag_id, lm.size_m) for lm in world.landmarks]
     )
-    sensor = LandmarkSensor(car.camera.model, cfg.mounting, registry)
+    sensor = LandmarkSensor(sim_camera(car).model, cfg.mounting, registry)
     car.mount.set_pan_tilt(0.3, 0.0)
     car.drive.apply(0.2, math.atan(cfg.wheelbase / 0.8))
     t_prev = 0.0
     n_obs = 0
     ids: set[int] = set()
     for _ in range(20):
-        car.clock.advance(0.5)
+        sim_clock(car).advance(0.5)
         frames = car.camera.frames_since(t_prev)
         t_prev = car.clock.now()
         step = sensor.process(frames, car.mount.pan, car.mount.tilt)
         assert step.frames_used == 20 and step.foreign_codes == 0
         for obs in step.observations:
-            pose = car.truth.pose_at(obs.stamp)
+            pose = sim_truth(car).pose_at(obs.stamp)
             z, _, _ = observe(pose, world.landmark(obs.landmark_id).xy, obs.sensor_offset)
             assert abs(obs.range_m / z[0] - 1.0) < RANGE_TOL, (obs, z)
             assert abs(math.remainder(obs.bearing_rad - z[1], 2 * math.pi)) < BEARING_TOL

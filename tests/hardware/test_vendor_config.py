@@ -56,10 +56,11 @@ def test_imported_trims_reproduce_the_vendors_pulses(tmp_path, clock: FakeClock)
     cfg = apply_vendor_calibration(CarConfig(), load_vendor_config(path))
     assert cfg.motors.left_forward_high is False and cfg.motors.right_forward_high is True
     bus = FakePCA9685Bus(clock=clock)
+    pins = FakePins([17, 27])  # the drive's own pins (make_picar keeps the object it is given)
     car = make_picar(
         cfg,
         bus=bus,
-        pins=FakePins([17, 27]),
+        pins=pins,
         camera=NullCamera(),
         sleep=clock.sleep,
         register_atexit=False,
@@ -76,7 +77,7 @@ def test_imported_trims_reproduce_the_vendors_pulses(tmp_path, clock: FakeClock)
         expected = 600 + 10 * (right_deg + vendor_ticks_to_degrees(-7))
         assert bus.pulse_us(0) == pytest.approx(expected, abs=HALF_TICK_US)
         car.drive.apply(0.1, 0.0)
-        assert car.drive.pins.levels == {17: False, 27: True}  # forward_A = 0, forward_B = 1
+        assert pins.levels == {17: False, 27: True}  # forward_A = 0, forward_B = 1
     finally:
         car.close()
 

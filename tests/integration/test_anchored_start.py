@@ -18,6 +18,7 @@ from server.anchor import START_OBSERVE_S
 from server.core import CoreSettings, RobotCore, StartCircle
 from server.state import LoopState
 from tests.integration.test_core_run import PERIOD, HandShell, _core
+from tests.simparts import sim_truth
 from vision.observation import Observation
 
 
@@ -37,13 +38,13 @@ def _shell(sensor: object | None = None, hold_s: float = START_OBSERVE_S) -> Han
 
 
 def _moved(car: Car, start: np.ndarray) -> float:
-    return float(np.hypot(*(car.truth.true_pose()[:2] - start[:2])))
+    return float(np.hypot(*(sim_truth(car).true_pose()[:2] - start[:2])))
 
 
 def test_the_car_stands_until_its_first_readings_are_fused_then_drives() -> None:
     shell = _shell()
     core, car = shell.core, shell.car
-    start = car.truth.true_pose().copy()
+    start = sim_truth(car).true_pose().copy()
     start_cov = core.ekf.pose_cov
     core.apply(StartCircle())
     states: list[LoopState] = []
@@ -70,7 +71,7 @@ def test_the_car_stands_until_its_first_readings_are_fused_then_drives() -> None
 def test_with_nothing_in_view_the_drive_is_cancelled_with_what_to_do() -> None:
     shell = _shell(CoveredCamera(), hold_s=2.0)
     core, car = shell.core, shell.car
-    start = car.truth.true_pose().copy()
+    start = sim_truth(car).true_pose().copy()
     core.apply(StartCircle())
     st = shell.step()
     assert st.mode == "circle" and "observing before driving" in (st.message or "")

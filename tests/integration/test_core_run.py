@@ -27,6 +27,7 @@ from server.records import StepRecord
 from server.replay import replay_records
 from server.state import GoalPose, LoopState
 from slam.geometry import wrap_angle
+from tests.simparts import sim_clock, sim_truth
 
 PERIOD = 0.5
 CIRCLE_STEPS = 360  # 3 simulated minutes
@@ -42,7 +43,7 @@ class HandShell:
         self.log: list[StepRecord] = []
 
     def step(self) -> LoopState:
-        self.car.clock.advance(PERIOD)
+        sim_clock(self.car).advance(PERIOD)
         now = self.car.clock.now()
         obs = self.sensor.observe(now)
         index = self.core.steps
@@ -75,7 +76,7 @@ def _core(world: World, car: Car, calibrate_odometry: bool = True) -> RobotCore:
         circle=DriveCommand(nav.circle_speed, nav.circle_steering),
         polygons=list(world.obstacles),
     )
-    pose = tuple(float(v) for v in car.truth.true_pose())  # the map frame = the world's
+    pose = tuple(float(v) for v in sim_truth(car).true_pose())  # the map frame = the world's
     settings = CoreSettings(period_s=PERIOD, calibrate_odometry=calibrate_odometry)
     return RobotCore(navigator, settings, g.wheelbase, pose, car.clock.now())
 
@@ -104,7 +105,7 @@ def test_the_core_maps_every_landmark_of_the_world(run) -> None:
     err = np.array([lm.mean - truth[lm.landmark_id] for lm in st.landmarks])
     rmse = float(np.sqrt(np.mean(np.sum(err**2, axis=1))))
     assert rmse < 0.10, f"landmark RMSE {rmse:.3f} m"
-    pose_err = shell.car.truth.true_pose() - st.pose
+    pose_err = sim_truth(shell.car).true_pose() - st.pose
     pose_err[2] = wrap_angle(pose_err[2])
     assert float(pose_err @ np.linalg.solve(st.pose_cov, pose_err)) < 16.3  # chi2(3) 99.9 %
     assert st.health["observations_new"] == len(truth)
@@ -125,9 +126,9 @@ def test_then_a_route_is_reached_and_a_stop_mid_route_cancels_the_next(run) -> N
             break
         st = shell.step()
     assert st.route is not None and st.route.state == "reached", st.route
-    true = car.truth.true_pose()
+    true = sim_truth(car).true_pose()
     assert np.hypot(true[0] - goal.x, true[1] - goal.y) < 0.12
-    assert car.truth.contact is None and st.command == (0.0, 0.0)
+    assert sim_truth(car).contact is None and st.command == (0.0, 0.0)
 
     back = GoalPose(-0.9, -0.4, 0.0)
     pose, view = core.plan_view()

@@ -26,6 +26,7 @@ from server.core import CoreSettings, RobotCore, StartCircle, StartRoute, StepIn
 from server.navigator import Navigator, follower_config
 from server.perception import Perceived
 from server.state import GoalPose
+from tests.simparts import sim_clock, sim_truth
 
 PERIOD = 0.5
 DELAY = 0.2  # s from the readings to the motors: a loaded Pi-class step
@@ -53,7 +54,7 @@ class Run:
             circle=DriveCommand(nav.circle_speed, nav.circle_steering),
             body=CarBody(g.radius, g.wheelbase / 2, limits.wheelbase, limits.max_steering),
         )
-        pose = tuple(float(v) for v in self.car.truth.true_pose())
+        pose = tuple(float(v) for v in sim_truth(self.car).true_pose())
         self.core = RobotCore(
             navigator, CoreSettings(period_s=PERIOD), g.wheelbase, pose, self.car.clock.now()
         )
@@ -62,13 +63,13 @@ class Run:
         self.message: str | None = None
 
     def step(self) -> None:
-        clock = self.car.clock
+        clock = sim_clock(self.car)
         clock.advance(PERIOD - DELAY)
         now = clock.now()
         perceived = Perceived(self.sensor.observe(now), newest_stamp=now)
         result = self.core.step(StepInputs(perceived, self.controls), now)
         assert result.fault is None, result.fault
-        assert self.car.truth.contact is None, self.car.truth.contact  # type: ignore[attr-defined]
+        assert sim_truth(self.car).contact is None, sim_truth(self.car).contact
         clock.advance(DELAY)  # the command reaches the motors a step's time later
         cmd = result.command
         applied = self.car.drive.apply(cmd.speed, cmd.steering)
@@ -98,7 +99,7 @@ class Run:
         return errors
 
     def _error(self, g: GoalPose) -> str:
-        x, y, th = self.car.truth.true_pose()  # type: ignore[attr-defined]
+        x, y, th = sim_truth(self.car).true_pose()
         d = math.hypot(x - g.x, y - g.y)
         h = (
             0.0
@@ -134,4 +135,4 @@ def test_the_issues_route_is_reached_and_the_card_says_so(mapped: Run, planner: 
     errors = mapped.drive_route(goals, planner, 400)
     assert len(errors) == 3
     assert mapped.message == "All 3 goals reached."
-    assert np.all(np.isfinite(mapped.car.truth.true_pose()))  # type: ignore[attr-defined]
+    assert np.all(np.isfinite(sim_truth(mapped.car).true_pose()))

@@ -12,6 +12,7 @@ import math
 import numpy as np
 import pytest
 
+from hardware.interfaces import Car
 from hardware.sim.car import make_sim_car
 from hardware.sim.config import SimConfig
 from hardware.sim.direct_sensor import DirectSensor
@@ -25,12 +26,13 @@ from server.config import NavigationSection
 from server.core import CircleRefusedError, CoreSettings, RobotCore, StartCircle, StepInputs
 from server.navigator import Navigator
 from server.perception import Perceived
+from tests.simparts import sim_clock, sim_truth
 
 PERIOD = 0.5
 STEPS = 120  # a simulated minute
 
 
-def _run(heading_deg: float, seed: int) -> tuple[list[str], str | None, object]:
+def _run(heading_deg: float, seed: int) -> tuple[list[str], str | None, Car]:
     start = (1.15, 0.21, math.radians(heading_deg))
     world = dataclasses.replace(default_world(), start=start)
     car = make_sim_car(world, SimConfig(render_frames=False), realtime=False, seed=seed)
@@ -48,7 +50,7 @@ def _run(heading_deg: float, seed: int) -> tuple[list[str], str | None, object]:
         circle=DriveCommand(nav.circle_speed, nav.circle_steering),
         body=CarBody(g.radius, g.wheelbase / 2, limits.wheelbase, limits.max_steering),
     )
-    pose = tuple(float(v) for v in car.truth.true_pose())
+    pose = tuple(float(v) for v in sim_truth(car).true_pose())
     core = RobotCore(navigator, CoreSettings(period_s=PERIOD), g.wheelbase, pose, car.clock.now())
     sensor = DirectSensor(world, car, seed=seed + 1)
     try:
@@ -58,7 +60,7 @@ def _run(heading_deg: float, seed: int) -> tuple[list[str], str | None, object]:
     controls = [(car.clock.now(), (0.0, 0.0))]
     reasons: list[str] = []
     for _ in range(STEPS):
-        car.clock.advance(PERIOD)
+        sim_clock(car).advance(PERIOD)
         now = car.clock.now()
         result = core.step(
             StepInputs(Perceived(sensor.observe(now), newest_stamp=now), controls), now
@@ -66,8 +68,8 @@ def _run(heading_deg: float, seed: int) -> tuple[list[str], str | None, object]:
         guard = result.state.health["guard"]
         if guard["reason"]:  # type: ignore[index]
             reasons.append(str(guard["reason"]))  # type: ignore[index]
-        if result.fault is not None or car.truth.contact is not None:
-            return reasons, result.fault or str(car.truth.contact), car
+        if result.fault is not None or sim_truth(car).contact is not None:
+            return reasons, result.fault or str(sim_truth(car).contact), car
         cmd = result.command
         applied = car.drive.apply(cmd.speed, cmd.steering)
         controls = [controls[-1], (now, (applied.speed, applied.steering))]
@@ -78,8 +80,8 @@ def _run(heading_deg: float, seed: int) -> tuple[list[str], str | None, object]:
 def test_a_circle_from_the_issues_stop_never_touches_a_stand(heading_deg: float) -> None:
     reasons, failure, car = _run(heading_deg, seed=5)
     assert failure is None, (failure, reasons[-3:])
-    assert car.truth.contact is None  # type: ignore[attr-defined]
+    assert sim_truth(car).contact is None
     for r in reasons:  # written for the dashboard: what and where, and what to do on a stop
         assert r.startswith(("slowed: ", "steered away from ", "stopped: ", "a new circle")), r
         assert "stand" in r or "wall" in r, r
-    assert np.all(np.isfinite(car.truth.true_pose()))  # type: ignore[attr-defined]
+    assert np.all(np.isfinite(sim_truth(car).true_pose()))

@@ -16,6 +16,7 @@ from server.api import state_out
 from server.config import ServiceConfig, with_overrides
 from server.service import build_service
 from slam.landmark_ids import TagFamily, split_key
+from tests.simparts import sim_clock
 
 STEPS = 200  # 100 simulated seconds at 0.5 s: a little over one lap of the circle
 
@@ -52,7 +53,7 @@ def test_the_circle_maps_all_eight_landmarks_of_both_families(tmp_path, world_pa
         svc.loop.start_circle()
         st = svc.loop.latest
         for _ in range(STEPS):
-            svc.car.clock.advance(cfg.loop.period_s)
+            sim_clock(svc.car).advance(cfg.loop.period_s)
             st = svc.loop.step_once()
     finally:
         svc.car.close()

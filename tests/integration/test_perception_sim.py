@@ -15,6 +15,7 @@ from hardware.sim.config import SimConfig
 from hardware.sim.world import default_world
 from server.perception import CameraPerception, SensorSetup
 from slam.observe import observe
+from tests.simparts import sim_camera, sim_clock, sim_truth
 from vision.registry import LandmarkInfo, LandmarkRegistry
 from vision.sensor import LandmarkSensor, SensorConfig
 
@@ -24,7 +25,9 @@ def _setup(car, world, budget_ms: float | None = None) -> SensorSetup:
         [LandmarkInfo(lm.tag_id, lm.size_m) for lm in world.landmarks]
     )
     cfg = SimConfig()
-    return SensorSetup(car.camera.model, cfg.mounting, registry, SensorConfig(budget_ms=budget_ms))
+    return SensorSetup(
+        sim_camera(car).model, cfg.mounting, registry, SensorConfig(budget_ms=budget_ms)
+    )
 
 
 def _drive(car) -> None:
@@ -46,7 +49,7 @@ def test_perception_renders_where_it_runs_and_sees_what_the_sensor_sees(in_proce
         since, n_obs = 0.0, 0
         for _ in range(4):
             for c in (car, twin):
-                c.clock.advance(0.5)
+                sim_clock(c).advance(0.5)
             p = perception.perceive(since, car.mount.pan, car.mount.tilt)
             frames = twin.camera.frames_since(since)
             step = sensor.process(frames, twin.mount.pan, twin.mount.tilt)
@@ -65,15 +68,20 @@ def test_perception_renders_where_it_runs_and_sees_what_the_sensor_sees(in_proce
             for a, b in zip(p.observations, step.observations, strict=True):
                 assert a.range_m == b.range_m and a.bearing_rad == b.bearing_rad
                 z, _, _ = observe(
-                    car.truth.pose_at(a.stamp), world.landmark(a.landmark_id).xy, a.sensor_offset
+                    sim_truth(car).pose_at(a.stamp),
+                    world.landmark(a.landmark_id).xy,
+                    a.sensor_offset,
                 )
                 assert abs(a.range_m / z[0] - 1.0) < 0.03
                 n_obs += 1
             assert p.cpu_ms > 0 and p.elapsed_ms > 0 and p.budget_ms is None
             assert p.degraded is None and not p.at_minimum
-            assert {d.tag_id for d in p.detections} <= {o.landmark_id for o in p.observations}
+            # Perceived.detections is typed Sequence[object] (server/perception.py); they are
+            # vision.sensor.Detection
+            tags = {d.tag_id for d in p.detections}  # type: ignore[attr-defined]
+            assert tags <= {o.landmark_id for o in p.observations}
         assert n_obs >= 4
-        assert car.camera.rendered == 0  # the loop's process rendered nothing
+        assert sim_camera(car).rendered == 0  # the loop's process rendered nothing
     finally:
         perception.close()
 
@@ -84,12 +92,12 @@ def test_a_tight_budget_degrades_the_step_and_reports_it() -> None:
     perception = CameraPerception(car.camera, _setup(car, world, budget_ms=1.0), 20)
     try:
         _drive(car)
-        car.clock.advance(0.5)
+        sim_clock(car).advance(0.5)
         p = perception.perceive(0.0, car.mount.pan, car.mount.tilt)
         assert p.budget_ms == 1.0 and p.elapsed_ms > 1.0
         assert (
             p.frames_used
-            == LandmarkSensor(car.camera.model, SimConfig().mounting).config.fewest_frames
+            == LandmarkSensor(sim_camera(car).model, SimConfig().mounting).config.fewest_frames
         )
         assert p.at_minimum and p.degraded is not None and "of 20 frames" in p.degraded
         assert p.image is not None  # the newest frame is always among those used

@@ -22,11 +22,18 @@ from server.mapfile import filter_from_json, map_json
 from server.recorder import Recorder
 from server.refine_run import REFINED_MAP, REFINED_TUM, run_problem
 from tests.integration.test_core_run import HandShell, _core
+from tests.simparts import sim_truth
 
 STEPS = 140  # 70 s: two laps of the circle
 
 
-def _record(directory: Path, shell: HandShell) -> None:
+class LoggedShell(HandShell):
+    """The hand shell, with the pose its log starts from."""
+
+    log_start: list[float]
+
+
+def _record(directory: Path, shell: LoggedShell) -> None:
     core = shell.core
     start = core.start
     meta = {
@@ -43,22 +50,22 @@ def _record(directory: Path, shell: HandShell) -> None:
     rec.close()
 
 
-def _drive(steps: int, seed: int) -> tuple[HandShell, dict[float, np.ndarray]]:
+def _drive(steps: int, seed: int) -> tuple[LoggedShell, dict[float, np.ndarray]]:
     world = default_world()
     car = make_sim_car(world, SimConfig(render_frames=False), realtime=False, seed=seed)
     core = _core(world, car)
-    shell = HandShell(world, car, core, DirectSensor(world, car, seed=seed + 1))
-    shell.log_start = [float(v) for v in core.ekf.pose]  # type: ignore[attr-defined]
+    shell = LoggedShell(world, car, core, DirectSensor(world, car, seed=seed + 1))
+    shell.log_start = [float(v) for v in core.ekf.pose]
     core.apply(StartCircle())
     truth: dict[float, np.ndarray] = {}
     for _ in range(steps):
         st = shell.step()
-        truth[round(st.stamp, 6)] = car.truth.true_pose().copy()
+        truth[round(st.stamp, 6)] = sim_truth(car).true_pose().copy()
     return shell, truth
 
 
 @pytest.fixture(scope="module")
-def recorded(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, HandShell, dict]:
+def recorded(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, LoggedShell, dict]:
     shell, truth = _drive(STEPS, seed=11)
     run = tmp_path_factory.mktemp("run")
     _record(run, shell)
