@@ -143,8 +143,8 @@ def test_the_hard_cases_defeat_the_plain_law():
 
 
 def test_hundred_starts_reach_the_goal_and_every_failure_has_a_reason():
-    outcomes = collections.Counter()
-    reasons = collections.Counter()
+    outcomes: collections.Counter[str] = collections.Counter()
+    reasons: collections.Counter[str] = collections.Counter()
     flips = collections.defaultdict(list)
     for i, (kind, start, goal) in enumerate(make_cases()):
         dt = 0.05 if i % 4 == 3 else 0.1

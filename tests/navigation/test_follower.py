@@ -108,7 +108,7 @@ def test_a_stalled_car_fails_with_a_reason_and_stops():
         t += 0.1
         st = f.step(pose, t)
     assert st.state == "failed"
-    assert st.reason.startswith("stalled")
+    assert (st.reason or "").startswith("stalled")
     assert st.command.speed == 0.0
     assert 2.0 < t < 3.0
 
@@ -127,8 +127,9 @@ def test_a_car_that_moves_but_gets_nowhere_fails_with_a_reason():
         if st.state != "driving":
             break
         t += 0.1
+    assert st is not None  # the loop ran
     assert st.state == "failed"
-    assert st.reason.split(":")[0] in ("no_progress", "timeout")
+    assert (st.reason or "").split(":")[0] in ("no_progress", "timeout")
     assert st.command.speed == 0.0
 
 
@@ -138,7 +139,7 @@ def test_bad_pose_fails_with_a_reason_and_stops(bad):
     f.go_to([1.0, 0.0, 0.0])
     f.step([0.0, 0.0, 0.0], 0.0)
     st = f.step(bad, 0.1)
-    assert st.state == "failed" and st.reason.startswith("bad_pose")
+    assert st.state == "failed" and (st.reason or "").startswith("bad_pose")
     assert st.command.speed == 0.0
 
 
@@ -158,7 +159,7 @@ def test_timeout_is_a_failure_with_a_reason():
     f.go_to([3.0, 0.0, 0.0])
     pose, log = drive(f, [0.0, 0.0, 0.0])
     st = log[-1][2]
-    assert st.state == "failed" and st.reason.startswith("timeout")
+    assert st.state == "failed" and (st.reason or "").startswith("timeout")
     assert log[-1][0] == pytest.approx(2.1, abs=0.11)
 
 
@@ -226,7 +227,7 @@ def test_circle_mode_keeps_the_bad_pose_reason_on_later_steps():
     first = c.step([math.nan, 0.0, 0.0], 0.1)
     later = c.step([0.0, 0.0, 0.0], 0.2)
     for st in (first, later):
-        assert st.state == "failed" and st.reason.startswith("bad_pose")
+        assert st.state == "failed" and (st.reason or "").startswith("bad_pose")
         assert st.command.speed == 0.0
 
 

@@ -131,9 +131,7 @@ def test_the_circle_after_the_issues_stop_clears_every_stand() -> None:
     c = np.array([[lm.x, lm.y] for lm in world.landmarks])
     ids = [lm.tag_id for lm in world.landmarks]
     covs = np.tile(np.eye(2) * 1e-4, (len(c), 1, 1))
-    scene = make_scene(
-        BODY, tuple(world.bounds), world.stand_radius, c, covs, ids, np.eye(3) * 1e-4
-    )
+    scene = make_scene(BODY, world.bounds, world.stand_radius, c, covs, ids, np.eye(3) * 1e-4)
     configured = DriveCommand(0.15, 0.175)
     blocked = 0
     for heading in np.radians(np.arange(-180.0, 180.0, 15.0)):

@@ -265,7 +265,7 @@ def test_voronoi_objectives_on_a_wall_with_a_gap() -> None:
     the shortest Voronoi path go through the gap (the Voronoi one midway, with all the room the
     gap has); the maximin Voronoi path goes round the end of the wall, where there is more."""
     xs = np.arange(1.0, 5.01, 0.5)
-    discs = [Disc((x, 2.5), 0.27) for x in xs if abs(x - 3.0) > 0.1]  # gap at x = 3
+    discs = [Disc(np.array((x, 2.5)), 0.27) for x in xs if abs(x - 3.0) > 0.1]  # gap at x = 3
     world = PlanningWorld((0.0, 0.0, 6.0, 5.0), discs)
     start, goal = np.array([3.0, 0.6]), np.array([1.5, 4.4])  # the straight line is blocked
     vis = plan(world, start, goal, "visibility")
@@ -325,7 +325,7 @@ def test_enclosed_goal_has_no_path(name: str) -> None:
 def test_reason_codes(name: str) -> None:
     world = PlanningWorld(
         (0.0, 0.0, 5.0, 5.0),
-        [Disc((2.5, 2.5), 0.4)],
+        [Disc(np.array((2.5, 2.5)), 0.4)],
         [np.array([[0.5, 3.5], [1.5, 3.5], [1.5, 4.5], [0.5, 4.5]])],
     )
     cases = [
@@ -353,7 +353,7 @@ def test_bad_requests_are_value_errors() -> None:
 
 
 def test_goal_heading_from_goal_pose_and_headings_along_path() -> None:
-    world = PlanningWorld((0.0, 0.0, 5.0, 5.0), [Disc((2.5, 2.5), 0.5)])
+    world = PlanningWorld((0.0, 0.0, 5.0, 5.0), [Disc(np.array((2.5, 2.5)), 0.5)])
     p = plan(world, (0.5, 2.5, 0.0), (4.5, 2.5, 3.0), "visibility")
     assert p.waypoints[-1, 2] == pytest.approx(3.0)
     seg = np.diff(p.xy, axis=0)
@@ -383,7 +383,7 @@ def test_start_equals_goal() -> None:
 
 def test_start_in_the_ring_between_disc_and_polygon() -> None:
     """A car hugging a disc (inside the circumscribing polygon, outside the disc) still plans."""
-    world = PlanningWorld((0.0, 0.0, 5.0, 5.0), [Disc((2.5, 2.5), 0.5)], disc_sides=8)
+    world = PlanningWorld((0.0, 0.0, 5.0, 5.0), [Disc(np.array((2.5, 2.5)), 0.5)], disc_sides=8)
     vertex = world.disc_polygons()[0][1]
     start = (np.array([2.5, 2.5]) + 0.5 * (vertex - 2.5) / np.linalg.norm(vertex - 2.5)) * 1.0
     start = np.array([2.5, 2.5]) + (start - 2.5) * 1.01  # just outside the disc

@@ -68,7 +68,7 @@ def test_semi_axes_agree_with_slam_ellipse() -> None:
 def test_world_from_map_rejects_bad_input() -> None:
     cfg = ObstacleConfig()
     with pytest.raises(ValueError, match="not finite"):
-        world_from_map([[0, 0]], [[[np.nan, 0], [0, 1]]], cfg, (0, 0, 3, 3))
+        world_from_map([[0, 0]], [[[np.nan, 0.0], [0.0, 1.0]]], cfg, (0, 0, 3, 3))
     with pytest.raises(ValueError, match="covariances"):
         world_from_map([[0, 0], [1, 1]], [np.eye(2)], cfg, (0, 0, 3, 3))
     with pytest.raises(ValueError, match="bounds"):
@@ -80,7 +80,7 @@ def test_world_from_map_rejects_bad_input() -> None:
     with pytest.raises(ValueError, match="polygon_sides"):
         ObstacleConfig(polygon_sides=2)
     with pytest.raises(ValueError, match="radius"):
-        Disc((0, 0), 0.0)
+        Disc(np.array((0, 0)), 0.0)
     with pytest.raises(ValueError, match="polygon 0"):
         PlanningWorld((0, 0, 1, 1), (), [np.array([[0, 0], [1, 1]])])
 
@@ -139,7 +139,7 @@ def test_segment_clearance_matches_dense_sampling() -> None:
         c = world.point_clearance(a + t * (b - a))
         if c.min() >= 0:
             step = np.linalg.norm(b - a) / 4000
-            assert c.min() == pytest.approx(g, abs=step)
+            assert c.min() == pytest.approx(g, abs=float(step))
             assert g <= c.min() + 1e-12
         else:
             assert g < 0  # an entering segment reports a negative clearance
@@ -147,7 +147,9 @@ def test_segment_clearance_matches_dense_sampling() -> None:
 
 def test_point_clearance_values() -> None:
     world = PlanningWorld(
-        (0.0, 0.0, 4.0, 4.0), [Disc((2.0, 2.0), 0.5)], [np.array([[3, 0.5], [3.5, 0.5], [3.5, 1]])]
+        (0.0, 0.0, 4.0, 4.0),
+        [Disc(np.array((2.0, 2.0)), 0.5)],
+        [np.array([[3, 0.5], [3.5, 0.5], [3.5, 1]])],
     )
     c = world.point_clearance(np.array([[2.0, 3.0], [2.0, 2.0], [0.1, 2.0], [5.0, 2.0]]))
     assert c == pytest.approx([0.5, -0.5, 0.1, -1.0])

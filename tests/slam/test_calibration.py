@@ -223,6 +223,7 @@ def test_calibration_converges_to_the_truth_with_shrinking_sigma(model, truth) -
         cal = ekf.calibration
         assert cal is not None
         sigmas.append(cal.std)
+    assert cal is not None  # the loop's last estimate
     err = cal.mean - np.asarray(truth)
     assert np.all(np.abs(err) <= 3.0 * cal.std), (err, cal.std)
     start = prior(model.calibration).std
@@ -238,9 +239,9 @@ def test_calibration_values_are_checked_and_round_trip() -> None:
     np.testing.assert_array_equal(again.cov, p.cov)
     assert again.parameters == SCALES
     with pytest.raises(CalibrationError, match="positive definite"):
-        OdometryCalibration(SCALES, [1.0, 1.0], np.zeros((2, 2)))
+        OdometryCalibration(SCALES, np.array([1.0, 1.0]), np.zeros((2, 2)))
     with pytest.raises(CalibrationError, match="needs a mean of 2"):
-        OdometryCalibration(SCALES, [1.0], np.eye(2))
+        OdometryCalibration(SCALES, np.array([1.0]), np.eye(2))
     with pytest.raises(CalibrationError, match="repeat"):
         OdometryCalibration(SCALES * 2, np.ones(4), np.eye(4))
     with pytest.raises(CalibrationError, match="parameters"):
@@ -249,6 +250,6 @@ def test_calibration_values_are_checked_and_round_trip() -> None:
         )
     with pytest.raises(KeyError):
         p.value(OdometryParameter.STEERING_OFFSET)
-    saved = OdometryCalibration(BICYCLE, [1.03, 1.0, 0.01], np.eye(3) * 1e-4)
+    saved = OdometryCalibration(BICYCLE, np.array([1.03, 1.0, 0.01]), np.eye(3) * 1e-4)
     assert prior_for(BICYCLE, saved) is saved
     assert prior_for(SCALES, saved).parameters == SCALES  # another model's: the default prior

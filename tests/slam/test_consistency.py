@@ -65,14 +65,14 @@ def _monte_carlo(batched: bool, noise_scale: float = 1.0, runs: int = M, laps: f
 @pytest.mark.parametrize("batched", [False, True], ids=["sequential", "batched"])
 def test_pose_and_map_nees_inside_95_percent_bounds(batched: bool) -> None:
     pose_nees, map_nees, lm_nees, L = _monte_carlo(batched)
-    lo, hi = chi2.ppf([0.025, 0.975], 3 * M) / M
+    lo, hi = np.asarray(chi2.ppf([0.025, 0.975], 3 * M)) / M
     anees = pose_nees.mean(axis=0)
     inside = np.mean((anees >= lo) & (anees <= hi))
     assert inside >= 0.90, f"only {inside:.0%} of steps inside [{lo:.2f}, {hi:.2f}]"
     assert lo <= anees.mean() <= hi
-    lo_m, hi_m = chi2.ppf([0.025, 0.975], 2 * L * M) / M
+    lo_m, hi_m = np.asarray(chi2.ppf([0.025, 0.975], 2 * L * M)) / M
     assert lo_m <= map_nees.mean() <= hi_m, (map_nees.mean(), lo_m, hi_m)
-    lo_l, hi_l = chi2.ppf([0.025, 0.975], 2 * M) / M
+    lo_l, hi_l = np.asarray(chi2.ppf([0.025, 0.975], 2 * M)) / M
     per_lm = lm_nees.mean(axis=0)
     assert np.sum((per_lm >= lo_l) & (per_lm <= hi_l)) >= L - 2, per_lm
 
@@ -80,7 +80,7 @@ def test_pose_and_map_nees_inside_95_percent_bounds(batched: bool) -> None:
 def test_an_overconfident_filter_fails_the_same_test() -> None:
     runs = 30
     pose_nees, map_nees, _, L = _monte_carlo(False, noise_scale=0.25, runs=runs, laps=1.0)
-    lo, hi = chi2.ppf([0.025, 0.975], 3 * runs) / runs
+    lo, hi = np.asarray(chi2.ppf([0.025, 0.975], 3 * runs)) / runs
     anees = pose_nees.mean(axis=0)
     assert np.mean((anees >= lo) & (anees <= hi)) < 0.2
     assert map_nees.mean() > chi2.ppf(0.975, 2 * L * runs) / runs

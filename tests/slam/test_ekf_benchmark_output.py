@@ -12,6 +12,7 @@ def test_ekf_scaling_json_has_the_issue_keys(capsys) -> None:
     spec = importlib.util.spec_from_file_location(
         "ekf_scaling_bench", ROOT / "benchmarks" / "ekf_scaling.py"
     )
+    assert spec is not None and spec.loader is not None, "benchmarks/ekf_scaling.py not found"
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     assert module.main(["--json", "--sizes", "10", "100", "150"]) == 0

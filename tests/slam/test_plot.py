@@ -67,7 +67,9 @@ def test_an_ellipse_is_the_95_percent_contour_of_its_landmark() -> None:
     k2 = -2.0 * math.log(0.05)  # chi-square, 2 dof, 95 %
     sx = (fig.width - 2 * plot.MARGIN_PX) / (map_panel.bounds[2] - map_panel.bounds[0])
     for poly, (xy, cov) in zip(ellipses, (run.landmarks[7], run.landmarks[9]), strict=True):
-        px = np.array([[float(v) for v in p.split(",")] for p in poly.get("points").split()])
+        px = np.array(
+            [[float(v) for v in p.split(",")] for p in (poly.get("points") or "").split()]
+        )
         xmin, ymax = map_panel.bounds[0], map_panel.bounds[3]
         data = np.column_stack(
             [(px[:, 0] - plot.MARGIN_PX) / sx + xmin, ymax - (px[:, 1] - plot.MARGIN_PX) / sx]
@@ -93,6 +95,7 @@ def test_the_png_decodes_at_the_layouts_size_with_the_landmarks_drawn(tmp_path: 
     fig = run_figure(run, width=700)
     path = plot.save(fig, tmp_path / "run.png")
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    assert img is not None, f"{path} does not decode"
     map_panel = fig.panels[0]
     xmin, ymin, xmax, ymax = map_panel.bounds
     sx = (700 - 2 * plot.MARGIN_PX) / (xmax - xmin)

@@ -143,7 +143,7 @@ def test_smoother_beats_the_filter_and_its_covariance_is_honest() -> None:
         f = problem.poses - truth
         err_f.append(np.sqrt(np.mean(np.sum(f[:, :2] ** 2, axis=1))))
     assert np.mean(err_s) < 0.85 * np.mean(err_f), (np.mean(err_s), np.mean(err_f))
-    lo, hi = chi2.ppf([0.025, 0.975], 3 * runs) / runs
+    lo, hi = np.asarray(chi2.ppf([0.025, 0.975], 3 * runs)) / runs
     assert lo <= np.mean(nees) <= hi, np.mean(nees)
 
 

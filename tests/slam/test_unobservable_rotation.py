@@ -131,12 +131,12 @@ def _monte_carlo(mode: Linearization, runs: int) -> tuple[np.ndarray, np.ndarray
 
 def test_monte_carlo_nees_inside_two_sided_bounds() -> None:
     runs = 40
-    lo, hi = chi2.ppf([0.025, 0.975], 3 * runs) / runs
+    lo, hi = np.asarray(chi2.ppf([0.025, 0.975], 3 * runs)) / runs
     nees, heading = _monte_carlo(Linearization.FIRST_ESTIMATES, runs)
     anees = nees.mean(axis=0)
     inside = np.mean((anees >= lo) & (anees <= hi))
     assert inside >= 0.90, f"only {inside:.0%} of steps inside [{lo:.2f}, {hi:.2f}]"
     back = slice(STEPS_SEE + STEPS_BLIND, None)
     assert lo <= anees[back].mean() <= hi, anees[back].mean()
-    lo1, hi1 = chi2.ppf([0.025, 0.975], runs) / runs
+    lo1, hi1 = np.asarray(chi2.ppf([0.025, 0.975], runs)) / runs
     assert lo1 <= heading[:, back].mean() <= hi1, heading[:, back].mean()
