@@ -152,7 +152,7 @@ def families_report(cam: CameraModel, n: int, steps: int, seed: int) -> dict[str
             render = scf.render(rng)
             if scf.tags[0].key not in render.corners:
                 continue  # the card is not wholly in view (never for these scenes)
-            gray = cv2.cvtColor(render.image, cv2.COLOR_BGR2GRAY)
+            gray = np.asarray(cv2.cvtColor(render.image, cv2.COLOR_BGR2GRAY), np.uint8)
             wrong[fam] += _score(buckets[fam][bi], scf, gray, readers[fam], cam)
     return {
         fam.value: {

@@ -64,7 +64,7 @@ def test_pyzbar_raw_points_differ_from_its_convex_hull() -> None:
     wrong = 0
     for roll in (0, 90, 180, 270):
         r = render_rolled(roll)
-        gray = cv2.cvtColor(r.image, cv2.COLOR_BGR2GRAY)
+        gray = np.asarray(cv2.cvtColor(r.image, cv2.COLOR_BGR2GRAY), np.uint8)
         hull = np.array([(p.x, p.y) for p in pyzbar.decode(gray)[0].polygon], dtype=float)
         if hull.shape == (4, 2):
             # zbar's order TL, BL, BR, TR would be hull order if the hull kept it
@@ -127,7 +127,7 @@ def test_zxing_roi_retry_reads_more_far_codes() -> None:
             blur_sigma=0.8,
             noise_sigma=4.0,
         )
-        gray = cv2.cvtColor(sc.render(rng).image, cv2.COLOR_BGR2GRAY)
+        gray = np.asarray(cv2.cvtColor(sc.render(rng).image, cv2.COLOR_BGR2GRAY), np.uint8)
         text = sc.tags[0].payload
         n_plain += any(d.text == text for d in plain.decode(gray))
         n_ours += any(d.text == text for d in ours.decode(gray))

@@ -77,7 +77,7 @@ def test_longest_payload_fits_version_1_and_decodes(ecc: str) -> None:
     assert modules.shape == (21, 21)
     img = np.full((29, 29), 255, np.uint8)
     img[4:25, 4:25] = np.where(modules, 0, 255)
-    img = cv2.resize(img, None, fx=8, fy=8, interpolation=cv2.INTER_NEAREST)
+    img = np.asarray(cv2.resize(img, None, fx=8, fy=8, interpolation=cv2.INTER_NEAREST), np.uint8)
     (res,) = zxingcpp.read_barcodes(img)
     assert res.text == text
     assert res.ec_level == ecc
@@ -90,6 +90,8 @@ def test_every_id_decodes_back_for_a_sample() -> None:
         text = encode_payload(int(tag_id), 0.1)
         img = np.full((29, 29), 255, np.uint8)
         img[4:25, 4:25] = np.where(qr_modules(text), 0, 255)
-        img = cv2.resize(img, None, fx=4, fy=4, interpolation=cv2.INTER_NEAREST)
+        img = np.asarray(
+            cv2.resize(img, None, fx=4, fy=4, interpolation=cv2.INTER_NEAREST), np.uint8
+        )
         (res,) = zxingcpp.read_barcodes(img)
         assert parse_payload(res.text) == TagPayload(int(tag_id), 0.1, 1)

@@ -147,7 +147,7 @@ def test_render_decode_refine_pnp_at_one_metre() -> None:
     checked = 0
     for _ in range(6):
         sc = tag_scene(1.0, float(rng.uniform(-0.8, 0.8)), rng, blur_sigma=0.7, noise_sigma=4.0)
-        gray = cv2.cvtColor(sc.render(rng).image, cv2.COLOR_BGR2GRAY)
+        gray = np.asarray(cv2.cvtColor(sc.render(rng).image, cv2.COLOR_BGR2GRAY), np.uint8)
         dets = dec.decode(gray)
         if not dets:
             continue
@@ -171,7 +171,7 @@ def test_render_with_pan_gives_base_link_bearing() -> None:
         3, t_bo[0] + 1.0 * math.cos(b), t_bo[1] + 1.0 * math.sin(b), 0.12, b + math.pi, 0.10
     )
     r = render_frame(cam, R_bo, t_bo, (tag,), np.random.default_rng(0), 0.5, 2.0)
-    gray = cv2.cvtColor(r.image, cv2.COLOR_BGR2GRAY)
+    gray = np.asarray(cv2.cvtColor(r.image, cv2.COLOR_BGR2GRAY), np.uint8)
     det = make_decoder("zxing").decode(gray)[0]
     ref = refine_corners(gray, det.corners, cam)
     rb = range_bearing(solve_tag_pose(ref.corners_undistorted, cam.K, 0.10), mount, pan, 0.0)

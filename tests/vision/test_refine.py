@@ -28,7 +28,7 @@ def _errors(camera: CameraModel, ranges, seed: int, decoder: str = "zxing"):
         )
         out = sc.render(rng)
         truth = out.corners[sc.tags[0].tag_id]
-        gray = cv2.cvtColor(out.image, cv2.COLOR_BGR2GRAY)
+        gray = np.asarray(cv2.cvtColor(out.image, cv2.COLOR_BGR2GRAY), np.uint8)
         dets = dec.decode(gray)
         if not dets:
             continue
@@ -58,7 +58,7 @@ def test_undistorted_corners_are_consistent_with_the_lens() -> None:
     rng = np.random.default_rng(2)
     sc = tag_scene(0.6, 0.3, rng, camera=cam, bearing_rad=math.radians(20))
     out = sc.render(rng)
-    gray = cv2.cvtColor(out.image, cv2.COLOR_BGR2GRAY)
+    gray = np.asarray(cv2.cvtColor(out.image, cv2.COLOR_BGR2GRAY), np.uint8)
     det = make_decoder("zxing").decode(gray)[0]
     res = refine_corners(gray, det.corners, cam)
     assert res.refined
@@ -73,7 +73,7 @@ def test_undistorted_corners_are_consistent_with_a_skewed_lens() -> None:
     rng = np.random.default_rng(2)
     sc = tag_scene(0.6, 0.3, rng, camera=cam, bearing_rad=math.radians(20))
     out = sc.render(rng)
-    gray = cv2.cvtColor(out.image, cv2.COLOR_BGR2GRAY)
+    gray = np.asarray(cv2.cvtColor(out.image, cv2.COLOR_BGR2GRAY), np.uint8)
     res = refine_corners(gray, make_decoder("zxing").decode(gray)[0].corners, cam)
     assert res.refined
     assert np.allclose(cam.undistort_pixels(res.corners), res.corners_undistorted, atol=1e-3)
@@ -100,7 +100,7 @@ def test_uneven_light_across_the_code() -> None:
         sc = tag_scene(r, float(rng.uniform(-0.8, 0.8)), rng, blur_sigma=0.7, noise_sigma=3.0)
         out = sc.render(rng)
         truth = out.corners[sc.tags[0].tag_id]
-        gray = cv2.cvtColor(out.image, cv2.COLOR_BGR2GRAY).astype(np.float64)
+        gray = np.asarray(cv2.cvtColor(out.image, cv2.COLOR_BGR2GRAY).astype(np.float64), np.uint8)
         c, side = truth.mean(axis=0), np.linalg.norm(truth[1] - truth[0])
         ramp = 1.0 + 0.5 * np.clip((np.arange(gray.shape[1]) - c[0]) / side, -1.0, 1.0)
         gray = np.clip(gray * ramp[None, :], 0, 255).astype(np.uint8)

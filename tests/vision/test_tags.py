@@ -193,7 +193,9 @@ def test_png_is_detected_at_the_stated_size_and_dpi(tmp_path: Path) -> None:
         ppm_x, ppm_y, unit = struct.unpack(">IIB", raw[k + 4 : k + 13])
         assert unit == 1 and ppm_x == ppm_y == round(200 / 0.0254)
         img = cv2.imread(str(png), cv2.IMREAD_GRAYSCALE)
-        small = cv2.resize(img, None, fx=0.25, fy=0.25, interpolation=cv2.INTER_AREA)
+        small = np.asarray(
+            cv2.resize(img, None, fx=0.25, fy=0.25, interpolation=cv2.INTER_AREA), np.uint8
+        )
         for det in MarkerDetector([AT]).detect(small):
             side = np.linalg.norm(np.roll(det.corners, -1, axis=0) - det.corners, axis=1)
             found[det.tag_id] = float(side.mean()) * 4.0  # back to sheet pixels
