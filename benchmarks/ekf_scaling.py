@@ -165,8 +165,10 @@ def main(argv: list[str] | None = None) -> int:
         rows.append(row)
     exponent = fit_exponent([r["n"] for r in rows], [r["ms_per_step"] for r in rows])
     if args.json:
-        out = {"rows": [{k: v for k, v in r.items() if not k.startswith("_")} for r in rows]}
-        out["exponent"] = exponent
+        out = {
+            "rows": [{k: v for k, v in r.items() if not k.startswith("_")} for r in rows],
+            "exponent": exponent,
+        }
         print(json.dumps(out))
         return 0
     print(
@@ -181,11 +183,11 @@ def main(argv: list[str] | None = None) -> int:
         d = r["dense_ms_per_step"]
         dtxt = f"{d:10.2f}" if d is not None else f"{'-':>10}"
         ratio = f"{d / r['ms_per_step']:8.1f}" if d is not None else f"{'-':>8}"
-        diff = f"{r['_max_diff']:9.1e}" if r["_max_diff"] is not None else f"{'-':>9}"
+        dx = f"{r['_max_diff']:9.1e}" if r["_max_diff"] is not None else f"{'-':>9}"
         per = 1e3 * r["ms_per_step"] / r["observations"]
         print(
             f"{r['n']:5d} {r['observations']:4d} {r['ms_per_step']:10.3f} {per:10.1f} {dtxt}"
-            f" {ratio} {diff}"
+            f" {ratio} {dx}"
         )
     per_reading = [r["ms_per_step"] / r["observations"] for r in rows]
     print(f"fitted growth exponent of ms/step vs N (N >= 100): {exponent:.2f}")

@@ -177,10 +177,11 @@ def draw_goal(
             continue
         if stands.size and np.min(np.hypot(*(stands - p).T)) < STAND_KEEP_M:
             continue
-        goal = {"x": round(float(p[0]), 3), "y": round(float(p[1]), 3), "heading": heading}
+        x, y = round(float(p[0]), 3), round(float(p[1]), 3)
+        goal = {"x": x, "y": y, "heading": heading}
         r = c.http.post("/api/plan", json={"goals": [goal]})
         if r.status_code == 200:
-            return goal["x"], goal["y"], heading
+            return x, y, heading
         run.plan_refusals.append(str(r.json().get("detail")))
     return None
 

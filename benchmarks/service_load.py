@@ -21,6 +21,7 @@ from typing import Any
 
 import httpx
 import websockets
+from websockets.typing import Subprotocol
 
 ROOT = Path(__file__).resolve().parents[1]
 TOKEN = "load-benchmark-token-0123456789"
@@ -140,7 +141,10 @@ async def viewer(url: str, v: Viewer, until: float) -> None:
 
     try:
         async with websockets.connect(
-            url, subprotocols=[f"viser-v{viser.__version__}"], max_size=None, compression=None
+            url,
+            subprotocols=[Subprotocol(f"viser-v{viser.__version__}")],
+            max_size=None,
+            compression=None,
         ) as ws:
             v.connected = True
             while time.monotonic() < until:
