@@ -94,7 +94,7 @@ def test_unplugged_camera_is_retried_until_it_comes_back(source, clock: FakeCloc
         assert cam.wait_for_frames(1, timeout=HANG)
         source.unplug()
         assert cam.wait_for(lambda s: s.open_attempts >= 4 and not s.connected, timeout=HANG)
-        assert "does not open" in cam.status().last_error
+        assert "does not open" in (cam.status().last_error or "")
         clock.advance(5.0)
         assert cam.is_stale()
         source.plug()
@@ -117,7 +117,7 @@ def test_a_factory_that_raises_is_reported_not_fatal(clock: FakeClock) -> None:
     cam = ThreadedCamera(broken, clock=clock, reconnect_delay_s=0.001)
     try:
         assert cam.wait_for(lambda s: s.open_attempts >= 2, timeout=HANG)
-        assert "no V4L2 device" in cam.status().last_error
+        assert "no V4L2 device" in (cam.status().last_error or "")
         assert cam.latest() is None
     finally:
         cam.close()
@@ -145,7 +145,7 @@ def test_opencv_factory_on_a_missing_device_is_reported(clock: FakeClock) -> Non
     try:
         assert cam.wait_for(lambda s: s.open_attempts >= 2, timeout=HANG)
         status = cam.status()
-        assert not status.connected and "does not open" in status.last_error
+        assert not status.connected and "does not open" in (status.last_error or "")
         assert cam.latest() is None and cam.staleness() == float("inf")
     finally:
         cam.close()

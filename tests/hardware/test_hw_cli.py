@@ -293,7 +293,7 @@ def test_battery_dying_right_after_init_is_reported_not_raised(bus, clock) -> No
 
 
 def test_an_i2c_glitch_mid_pulse_does_not_run_the_motor_pulse_again(bus, pins, clock) -> None:
-    glitches = []
+    glitches: list[float] = []
 
     def sleep(dt: float) -> None:
         clock.sleep(dt)

@@ -209,7 +209,11 @@ def test_the_decoder_cascade_starts_no_pass_past_the_budget() -> None:
     for budget in (0.025, 0.005):
         clock.t = 0.0
         bounded = CostlyZxing(clock, 0.010)
-        bounded.decode(gray, room=lambda b=budget: clock.t < b)
+
+        def room(b: float = budget) -> bool:
+            return clock.t < b
+
+        bounded.decode(gray, room=room)
         assert bounded.reads == math.ceil(budget / 0.010)  # the first pass always runs
         assert clock.t < budget + 0.010  # at most the pass that had started runs past it
     assert bounded.retries == 0  # no room left for a region retry after the first pass

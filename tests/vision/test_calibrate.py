@@ -85,8 +85,9 @@ def test_images_in_folder(tmp_path: Path, views: list[tuple[str, np.ndarray]]) -
     got = list(images_in(tmp_path))
     assert [n for n, _ in got] == ["broken.jpg", "view00.png", "view01.png"]
     assert got[0][1].size == 0
+    (tmp_path / "empty").mkdir()
     with pytest.raises(CalibrationError, match="no image files"):
-        list(images_in(tmp_path / "empty" if (tmp_path / "empty").mkdir() is None else tmp_path))
+        list(images_in(tmp_path / "empty"))
 
 
 def test_parse_pattern() -> None:
