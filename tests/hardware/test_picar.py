@@ -189,6 +189,7 @@ def test_installed_handler_stops_then_exits(bus, pins, clock, signum, exc) -> No
     try:
         car.drive.apply(0.3, 0.4)
         handler = signal.getsignal(signum)
+        assert callable(handler), handler  # the car's handler, not SIG_DFL / SIG_IGN
         with pytest.raises(exc) as info:
             handler(signum, None)
         assert_stopped(bus)
@@ -315,14 +316,16 @@ def test_signal_landing_mid_command_leaves_the_car_stopped(bus, pins, clock) -> 
         def set_then_signal(line: int, value: bool) -> None:
             original(line, value)
             if line == 27:  # between the right motor's direction pin and its PWM write
-                signal.getsignal(signal.SIGTERM)(signal.SIGTERM, None)
+                handler = signal.getsignal(signal.SIGTERM)
+                assert callable(handler), handler
+                handler(signal.SIGTERM, None)
 
-        pins.set = set_then_signal  # type: ignore[method-assign]
+        pins.set = set_then_signal
         with pytest.raises(DriveFault, match="halted"):
             car.drive.apply(0.3, 0.2)
         assert seen == [signal.SIGTERM]
         assert_stopped(bus)
-        pins.set = original  # type: ignore[method-assign]
+        pins.set = original
         with pytest.raises(DriveFault, match="halted"):
             car.drive.apply(0.1, 0.0)  # it stays halted
         assert_stopped(bus)
