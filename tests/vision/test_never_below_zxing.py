@@ -10,6 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
+from tests.images import read_gray
 from vision.decoders import ZxingDecoder, make_decoder, missed_reads, zxing_default_reads
 from vision.looks import Look
 from vision.scenes import tag_scene
@@ -50,8 +51,7 @@ def test_never_below_zxing_on_the_real_photos() -> None:
     assert len(images) > 100
     reference = 0
     for png in images:
-        gray = cv2.imread(str(png), cv2.IMREAD_GRAYSCALE)
-        assert gray is not None, png
+        gray = read_gray(png)
         ref = zxing_default_reads(gray)
         reference += len(ref)
         assert missed_reads(ref, dec.decode(gray)) == [], png

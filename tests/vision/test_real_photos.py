@@ -12,9 +12,9 @@ from __future__ import annotations
 from collections.abc import Callable
 from pathlib import Path
 
-import cv2
 import pytest
 
+from tests.images import read_gray
 from vision.decoders import DEFAULT_DECODER, make_decoder
 
 REAL = "qr_real"
@@ -45,8 +45,7 @@ def read_set(root: Path, name: str, decoder: str) -> tuple[int, int]:
     ok = total = 0
     for png in sorted((root / name).glob("*.png")):
         expected = png.with_suffix(".txt").read_bytes().decode("utf-8")
-        gray = cv2.imread(str(png), cv2.IMREAD_GRAYSCALE)
-        assert gray is not None, png
+        gray = read_gray(png)
         total += 1
         ok += any(d.text == expected for d in dec.decode(gray))
     return ok, total
@@ -73,6 +72,6 @@ def test_opencv_fallback_reads_real_photos_too(photos: tuple[str, Path]) -> None
 def test_multi_code_image(photos: tuple[str, Path]) -> None:
     root = photos[1] / "multi-qrcode-1"
     expected = (root / "expected.txt").read_text(encoding="utf-8").splitlines()
-    gray = cv2.imread(str(root / "1.png"), cv2.IMREAD_GRAYSCALE)
+    gray = read_gray(root / "1.png")
     texts = {d.text for d in make_decoder(DEFAULT_DECODER).decode(gray)}
     assert {e for e in expected if e} <= texts
