@@ -170,9 +170,10 @@ def never_below_zxing(real_dir: Path) -> dict[str, int]:
     dec = make_decoder()
     images = fewer = 0
     for png in sorted(real_dir.glob("*/*.png")):
-        gray = cv2.imread(str(png), cv2.IMREAD_GRAYSCALE)
-        if gray is None:
+        img = cv2.imread(str(png), cv2.IMREAD_GRAYSCALE)
+        if img is None:
             continue
+        gray = np.asarray(img, np.uint8)
         images += 1
         fewer += len(missed_reads(zxing_default_reads(gray), dec.decode(gray)))
     return {"images": images, "fewer": fewer}

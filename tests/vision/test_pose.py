@@ -119,7 +119,7 @@ def test_degenerate_and_edge_on_quads_are_refused() -> None:
     with pytest.raises(PoseError, match="area"):
         solve_tag_pose([[100, 100], [102, 100], [102, 101], [100, 101]], K, 0.1)
     with pytest.raises(PoseError, match="finite"):
-        solve_tag_pose([[0, 0], [np.nan, 0], [1, 1], [0, 1]], K, 0.1)
+        solve_tag_pose([[0.0, 0.0], [np.nan, 0.0], [1.0, 1.0], [0.0, 1.0]], K, 0.1)
     with pytest.raises(PoseError, match="size"):
         solve_tag_pose([[0, 0], [10, 0], [10, 10], [0, 10]], K, 0.0)
     # a tag turned 85 deg away: a thin sliver
