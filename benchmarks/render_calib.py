@@ -118,13 +118,12 @@ def main() -> int:
     args = ap.parse_args()
     cv2.setNumThreads(args.cv_threads)
 
-    out = {
-        "render": {
-            "pinhole": render_speed(CameraModel.default(), args.frames),
-            "wide_lens": render_speed(wide_lens(), args.frames),
-        },
-        "calibration": [calibration(s, args.views) for s in args.seeds],
+    render = {
+        "pinhole": render_speed(CameraModel.default(), args.frames),
+        "wide_lens": render_speed(wide_lens(), args.frames),
     }
+    calib = [calibration(s, args.views) for s in args.seeds]
+    out = {"render": render, "calibration": calib}
     if args.json:
         print(json.dumps(out))
         return 0
@@ -133,7 +132,7 @@ def main() -> int:
         f"{'camera':<10} {'median ms':>10} {'cpu ms':>8} {'p90 ms':>8} {'first ms':>9} "
         f"{'visible':>8}"
     )
-    for name, r in out["render"].items():
+    for name, r in render.items():
         print(
             f"{name:<10} {r['ms_per_frame']:>10.2f} {r['cpu_ms_per_frame']:>8.2f} "
             f"{r['ms_p90']:>8.2f} "
@@ -167,7 +166,7 @@ def main() -> int:
         "s",
     ]
     print(" ".join(f"{k:>9}" for k in short))
-    for row in out["calibration"]:
+    for row in calib:
         print(" ".join(f"{row[k]:>9}" for k in keys))
     return 0
 
