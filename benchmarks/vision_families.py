@@ -152,7 +152,7 @@ def families_report(cam: CameraModel, n: int, steps: int, seed: int) -> dict[str
             render = scf.render(rng)
             if scf.tags[0].key not in render.corners:
                 continue  # the card is not wholly in view (never for these scenes)
-            gray = cv2.cvtColor(render.image, cv2.COLOR_BGR2GRAY)
+            gray = np.asarray(cv2.cvtColor(render.image, cv2.COLOR_BGR2GRAY), np.uint8)
             wrong[fam] += _score(buckets[fam][bi], scf, gray, readers[fam], cam)
     return {
         fam.value: {
@@ -170,9 +170,10 @@ def never_below_zxing(real_dir: Path) -> dict[str, int]:
     dec = make_decoder()
     images = fewer = 0
     for png in sorted(real_dir.glob("*/*.png")):
-        gray = cv2.imread(str(png), cv2.IMREAD_GRAYSCALE)
-        if gray is None:
+        img = cv2.imread(str(png), cv2.IMREAD_GRAYSCALE)
+        if img is None:
             continue
+        gray = np.asarray(img, np.uint8)
         images += 1
         fewer += len(missed_reads(zxing_default_reads(gray), dec.decode(gray)))
     return {"images": images, "fewer": fewer}
