@@ -42,7 +42,6 @@ with a user-facing reason; the whole run under 15 minutes.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import signal
@@ -56,6 +55,7 @@ from typing import Any
 import httpx
 import numpy as np
 from pi_class import PI_CORE, START_TIMEOUT_S, pi_core_share
+from report import emit
 from service_load import TOKEN, start_service, stop_service
 
 from server.goal_reasons import wording_problems
@@ -428,11 +428,7 @@ def main() -> int:
     # a TERM ends the run as Ctrl-C does: the service is stopped on the way out
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     result = measure(args)
-    if args.json:
-        print(json.dumps({k: v for k, v in result.items() if not k.startswith("_")}))
-        print(table(result), file=sys.stderr)
-    else:
-        print(table(result))
+    emit(result, table(result), args.json)
     return 0
 
 

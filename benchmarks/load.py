@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import json
 import os
 import sys
 import tempfile
@@ -38,6 +37,7 @@ from typing import Any
 
 import httpx
 import numpy as np
+from report import emit
 from service_load import (
     MAX_IN_FLIGHT,
     Api,
@@ -170,11 +170,7 @@ def main() -> int:
     if not (0 < args.duration <= 600 and 0 <= args.viewers <= 50 and 0 < args.rate <= 200):
         ap.error("keep it bounded: duration 0..600 s, viewers 0..50, rate 0..200 per s")
     result = asyncio.run(run(args))
-    if args.json:  # the JSON on stdout, the table beside it on stderr
-        print(json.dumps({k: v for k, v in result.items() if not k.startswith("_")}))
-        print(table(result, args), file=sys.stderr)
-    else:
-        print(table(result, args))
+    emit(result, table(result, args), args.json)
     return 0
 
 

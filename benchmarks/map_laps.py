@@ -21,7 +21,6 @@ landmark_error_mean_m <= 0.02 m.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import tempfile
 import time
@@ -33,6 +32,8 @@ import numpy as np
 # the repository first: benchmarks/vision.py must not stand in for the vision package (here and
 # in the perception worker the service spawns, which inherits sys.path)
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from report import emit
 
 from server.config import ServiceConfig, with_overrides  # noqa: E402
 from server.service import build_service  # noqa: E402
@@ -117,11 +118,7 @@ def main() -> int:
     if not 0 < args.minutes <= 60:
         ap.error("--minutes: 0..60")
     result = figures(*drive(args.minutes, args.seed))
-    if args.json:
-        print(json.dumps({k: v for k, v in result.items() if not k.startswith("_")}))
-        print(table(result), file=sys.stderr)
-    else:
-        print(table(result))
+    emit(result, table(result), args.json)
     return 0
 
 

@@ -54,6 +54,7 @@ from typing import Any
 
 import httpx
 import numpy as np
+from report import emit
 from service_load import (
     HEALTH_POLL_S,
     ROOT,
@@ -363,11 +364,7 @@ def main() -> int:
     if not args.pi_core.is_file():
         ap.error(f"pi-core not found at {args.pi_core}: give its path with --pi-core")
     result = asyncio.run(run(args))
-    if args.json:  # the JSON on stdout, the table beside it on stderr
-        print(json.dumps({k: v for k, v in result.items() if not k.startswith("_")}))
-        print(table(result), file=sys.stderr)
-    else:
-        print(table(result))
+    emit(result, table(result), args.json)
     return 0
 
 

@@ -50,6 +50,7 @@ from common.config import (
     validate,
 )
 from common.tomlfile import read_toml
+from navigation.planner import PlannerName
 from server.anchor import START_OBSERVE_S
 from server.manual import MANUAL_MAX_SPEED
 from server.records import CALIBRATE_ODOMETRY
@@ -140,7 +141,7 @@ class SlamSection:
 
 @config_dataclass
 class NavigationSection:
-    planner: Literal["voronoi", "visibility"] = "voronoi"
+    planner: PlannerName = "voronoi"
     circle_speed: Float = 0.15
     circle_steering: Float = 0.175
     cruise_speed: PositiveFloat = 0.15

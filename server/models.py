@@ -8,10 +8,11 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, JsonValue, computed_field, field_validator
 
 from navigation.guard import GuardAction
+from navigation.planner import PLANNERS, PlannerName
 from server.manual import STICK_LIMIT
 from slam.landmark_ids import LandmarkIdError, split_key
 
-Planner = Literal["voronoi", "visibility"]
+Planner = PlannerName  # the planners defined once, in navigation.planner
 HEADING_LIMIT_RAD = 4 * math.pi  # a goal heading beyond this is surely degrees, not radians
 
 
@@ -253,7 +254,7 @@ class ConfigOut(BaseModel):
     auth_read: bool
     auth_required_for_actions: bool = True
     period_s: float
-    planners: list[str] = ["voronoi", "visibility"]
+    planners: list[str] = list(PLANNERS)
     default_planner: str
     simulated: bool
     camera: bool

@@ -209,15 +209,11 @@ class Navigator:
         return xmin, ymin, xmax, ymax
 
     def check_goal(self, goal: GoalPose) -> None:
-        """Refuse a goal outside :attr:`goal_area` with a message (before planning)."""
+        """Refuse a goal outside :attr:`goal_area` (before planning); the sentence the user
+        reads is :func:`server.goal_reasons.refusal`'s for the code ``outside_arena``."""
         xmin, ymin, xmax, ymax = self.goal_area
         if not (xmin <= goal.x <= xmax and ymin <= goal.y <= ymax):
-            raise NoPathError(
-                "outside_arena",
-                f"goal ({goal.x:.2f}, {goal.y:.2f}) m is outside the arena: a goal must lie "
-                f"within x {xmin:.2f}..{xmax:.2f}, y {ymin:.2f}..{ymax:.2f} m (the car's body "
-                "keeps off the walls); pick a goal inside",
-            )
+            raise NoPathError("outside_arena", f"goal ({goal.x:.2f}, {goal.y:.2f}) m")
 
     def plan_route(
         self, pose: NDArray[np.float64], goals: Sequence[GoalPose], planner: str, m: MapView
