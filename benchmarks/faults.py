@@ -18,10 +18,13 @@ car drives its circle, behind the interfaces a real car has:
   cut, and no process of the service may be left (its ``recovered``: trials that left none).
 
 ``stopped_s_max``: the longest from the injection to the motors commanded to stop (the drive's
-state, polled every 5 ms: the figure includes up to that much of polling). ``reason_shown``: the
-published state's fault names the fault. ``recovered``: after the fault ends on the car's side
-(the camera back, the bus answering, the new vision worker running, the CPU free), the user
-clears the fault and starts the circle, and the car drives within 5 s.
+first stop call after it, stamped in the caller's thread; or the drive's state polled every
+5 ms, when that saw the motors stopped first). ``reason_shown``: the
+published state's fault names the fault (or its message, for the CPU's hold: a starved loop
+stops the car and stands until the CPU is free, a fault only after a whole second).
+``recovered``: after the fault ends on the car's side (the camera back, the bus answering, the
+new vision worker running, the CPU free), the user clears the fault and starts the circle, and
+the car drives within 5 s.
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/faults.py [--trials 10] [--json]
 """
@@ -339,13 +342,30 @@ async def _trial(
     injected = await inject(injector)
     stopped = await _until(lambda: svc.car.drive.state.speed == 0.0, STOP_LIMIT_S)
     t0 = injected.t0
-    took = float("inf") if stopped is None or t0 is None else stopped - t0
-    shown = await _until(
-        lambda: any(w in (svc.loop.latest.fault or "") for w in injected.words), SHOWN_LIMIT_S
+    took = (
+        float("inf")
+        if stopped is None or t0 is None
+        else _stop_commanded(injector, t0, stopped) - t0
     )
+    shown = await _until(lambda: _shows(svc, injected.words), SHOWN_LIMIT_S)
     await injected.end()
     await asyncio.sleep(SETTLE_S)
     return took, shown is not None, await _recover(svc)
+
+
+def _stop_commanded(injector: Injector, t0: float, seen: float) -> float:
+    """When the motors were commanded to stop after ``t0``: the drive's first stop call, or
+    when the poll saw them stopped (a drive fault stops them without a call), the earlier."""
+    calls = [t for t in injector.drive.stop_times if t >= t0]
+    return min([seen, *calls])
+
+
+def _shows(svc: Service, words: tuple[str, ...]) -> bool:
+    """The dashboard names the fault: in its fault, or (a hold, which needs no clearing) in
+    its message."""
+    state = svc.loop.latest
+    shown = f"{state.fault or ''}\n{state.message or ''}"
+    return any(w in shown for w in words)
 
 
 async def _recover(svc: Service) -> bool:

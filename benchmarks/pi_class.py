@@ -14,6 +14,7 @@ Figures (keys of ``--json``):
 - ``steps``, ``overruns``: the loop's counters over the run; ``faults``: how many times
   ``/api/status`` (polled every 5 s) went from no fault to a fault - each fault is then cleared
   and the circle restarted (``POST /api/fault/clear``, ``/api/start``) so the run goes on;
+  ``cpu_holds``: how often the car stood for a loop thread starved of CPU (``server.starvation``);
 - ``jitter_p99_ms`` (step start lateness), ``perception_ms_p50/p99`` and
   ``step_cpu_ms_p50/p99``: per step, from health's chart of the last 60 steps (polled every 5 s,
   merged by step index). The chart's ``perception_ms`` and ``cpu_ms`` are used where the loop
@@ -262,6 +263,7 @@ def summarise(
         "steps": last - first,
         "overruns": int(h1["overruns"]) - int(h0["overruns"]),
         "faults": len(watch.faults),
+        "cpu_holds": int(h1.get("cpu_holds", 0)) - int(h0.get("cpu_holds", 0)),
         "period_ms": float(cfg["period_s"]) * 1e3,
         "perception_ms_p50": percentile(perception, 50),
         "perception_ms_p99": percentile(perception, 99),
@@ -314,6 +316,7 @@ def table(r: dict[str, Any]) -> str:
         f"{'overruns':<30}{r['overruns']:>10d}  <= 1 % ({steps // 100})  "
         f"{ok(r['overruns'] <= steps / 100)}",
         f"{'faults':<30}{r['faults']:>10d}  0  {ok(r['faults'] == 0)}",
+        f"{'CPU holds (car stood)':<30}{r['cpu_holds']:>10d}",
         f"{'perception p50 [ms]':<30}{_f(r['perception_ms_p50']):>10}",
         f"{'perception p99 [ms]':<30}{_f(p99):>10}  <= {0.4 * period:.0f}  "
         f"{'-' if p99 is None else ok(p99 <= 0.4 * period)}",

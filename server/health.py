@@ -47,6 +47,7 @@ class LoopHealth:
     overruns: int = 0
     overrun_streak: int = 0
     drive_faults: int = 0
+    cpu_holds: int = 0  # times the car stood for a loop thread starved of CPU (server.starvation)
     camera_staleness_s: float = float("inf")
     recent: deque[StepTiming] = field(default_factory=deque)
 
@@ -99,6 +100,7 @@ class LoopHealth:
             "overruns": self.overruns,
             "overrun_streak": self.overrun_streak,
             "drive_faults": self.drive_faults,
+            "cpu_holds": self.cpu_holds,
             "camera_staleness_s": None if stale == float("inf") else stale,
             "chart": chart,
         }

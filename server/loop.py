@@ -188,7 +188,9 @@ class ControlLoop:
         watches: list[Watch] = [self._watch_camera, self._watch_drive]
         if isinstance(perception, WatchedPerception):
             watches.insert(0, perception.watch)
-        watches.append(StarvationWatch(self._threads_to_watch))
+        # a starved loop thread holds the car (motors stopped) until the CPU is free again
+        self._cpu_hold: str | None = None
+        watches.append(StarvationWatch(self._threads_to_watch, hold=self._hold_for_cpu))
         self.supervisor = Supervisor(
             settings.stage_deadlines(self._real_time), self._supervised_fault, watches
         )
@@ -233,6 +235,9 @@ class ControlLoop:
         stops when none comes (:mod:`server.manual`). LoopFaultError in fault. Answers the
         guard's verdict (the command the motors got)."""
         now = self.car.clock.now()
+        held = self._cpu_hold
+        if held is not None:
+            raise LoopFaultError(f"{held}: drive again then")
         with self._lock:
             entering = self.navigator.mode != "manual"
             self.core.apply(ManualDrive(command, now))
@@ -361,6 +366,22 @@ class ControlLoop:
         self.latest = state
         self._publish(state)
 
+    def _hold_for_cpu(self, reason: str | None) -> None:
+        """The starvation watch (the supervisor's thread): a loop thread starved of CPU stops
+        the motors at once and the car stands, with the reason shown, until the CPU is free
+        again (``reason`` None); then the next step drives on. A starvation that lasts is the
+        watch's fault."""
+        self._cpu_hold = reason
+        if reason is None:
+            log.warning("cpu: free again; the car drives on")
+            return
+        log.warning("%s", reason)
+        self.health.cpu_holds += 1
+        self._stop_motors(wait_s=SUPERVISOR_LOCK_WAIT_S)
+        state = dataclasses.replace(self.latest, message=reason, command=(0.0, 0.0))
+        self.latest = state
+        self._publish(state)
+
     def _take_pending_fault(self) -> None:
         """Enter the fault the supervisor found while this step held the lock (the step's
         thread, before it could actuate)."""
@@ -402,6 +423,9 @@ class ControlLoop:
                 )
             )
             state = self._build_state(applied)
+            held = self._cpu_hold
+            if held is not None and state.fault is None:
+                state = dataclasses.replace(state, message=held)
             self.latest = state
             self._record(index, now, records, state)  # first: a kill -9 loses the least
             state = self.latest  # with the fault, if the log could not be written
@@ -503,7 +527,7 @@ class ControlLoop:
                 return (0.0, 0.0)
             if epoch != self._stop_epoch:  # a stop or a manual command came in while this
                 return self._applied  # step computed: it stands (what the motors have)
-            if self.navigator.mode == "idle":
+            if self.navigator.mode == "idle" or self._cpu_hold is not None:
                 if self._applied != (0.0, 0.0):
                     self.car.drive.stop()
                     self._set_applied((0.0, 0.0))
@@ -549,11 +573,10 @@ class ControlLoop:
         return None
 
     def _threads_to_watch(self) -> list[Watched]:
-        """The threads whose wait for a CPU the supervisor watches while a stage runs: the
-        step's, the worker's."""
+        """The threads whose wait for a CPU the supervisor watches: the step's, the worker's
+        (also between stages: a step that cannot start for want of a CPU is starved too, and
+        a thread asleep between steps waits on no run queue)."""
         out: list[Watched] = []
-        if self.supervisor.stage is None:
-            return out
         if self._step_tid is not None:
             out.append(Watched("control step", os.getpid(), self._step_tid))
         if isinstance(self.perception, WatchedPerception):

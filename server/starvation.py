@@ -1,13 +1,24 @@
 """CPU starvation as the supervisor sees it: a thread of the loop (the step's thread, the vision
-worker) that is ready to run but waits for a CPU most of the time, because other programs hold
-the processor. Linux counts that wait per thread (``/proc/PID/task/TID/schedstat``, its second
-field: nanoseconds spent runnable on a run queue); a thread that waited more than ``share`` of
-the last ``window_s`` is starved, well before its stage misses its deadline.
+worker) that wants to run but waits for a CPU most of that time, because other programs hold the
+processor. Linux counts both per thread (``/proc/PID/task/TID/schedstat``: nanoseconds run, and
+nanoseconds spent runnable on a run queue); a thread that waited more than ``share`` of the time
+it wanted the CPU (run + wait) is starved, well before its stage misses its deadline.
 
-A thread that sleeps (between steps, waiting for the worker) does not wait on a run queue, so
-this counts only what the loop wanted to run and could not, and the loop watches only while a
-stage of a step runs; sharing the CPU with other work (a build: a busy thread on a shared core
-waits about half the time) stays below the share.
+The kernel adds a wait to the count when the waiting thread gets the CPU, so the count comes in
+lumps: a thread kept off the CPU for half a second shows that half second at once when it runs
+again (and nothing before). The share is of the thread's *demand*, not of the wall time: a
+thread asleep (between steps, waiting for the worker) neither runs nor waits, so it dilutes
+nothing, and a loop whose step thread hands each frame to its worker and sleeps is seen starved
+as soon as the one that works is. Sharing the CPU with other work stays below the share (a busy
+thread on a core shared with one other waits half the time it wants, with two others two
+thirds: ``pi-core --share 3``).
+
+Two answers: a thread starved over its last ``hold_demand_s`` of demand (counted within the
+last ``hold_window_s``) *holds* the car (the motors stop at once and the car stands until every
+watched thread that ran within the last hold window waited less than ``release_share`` of what
+it wanted there, then drives on by itself: a busy moment of the machine costs a pause, not a
+fault); starved over a whole ``window_s`` (wanting the CPU most of it) it is a *fault* (a person
+clears it).
 """
 
 from __future__ import annotations
@@ -17,14 +28,33 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-# the window the wait is measured over: a full second, so that a busy moment of the machine (a
-# browser drawing the 3D view, a build starting) is not a fault - a shorter starvation shows as a
-# late stage, which the stages' deadlines and the frame shedding handle
+# the window the fault is judged over: a full second, so that a busy moment of the machine (a
+# browser drawing the 3D view, a build starting) is not a fault but at most a hold
 STARVED_WINDOW_S = 1.0
-# a thread that waited for a CPU more than this share of it is starved: it ran at a twentieth of
-# its speed at most (a machine loaded 4 times over its cores leaves a busy thread waiting 3/4 of
-# the time, and its steps late, which the stages' deadlines see)
+# a thread that waited for a CPU more than this share of the time it wanted one is starved: it
+# ran at a twentieth of its speed at most (a machine loaded 4 times over its cores leaves a busy
+# thread waiting 3/4 of the time, and its steps late, which the stages' deadlines see)
 STARVED_SHARE = 0.95
+# a fault needs the thread to have wanted the CPU this share of the window: it was starved the
+# whole time, not a moment of it (a moment is a hold)
+FAULT_DEMAND_SHARE = 0.8
+# the hold judges a thread by its last HOLD_DEMAND_S of demand within HOLD_WINDOW_S: a thread
+# starved from some moment on is held a tenth of a second later (the car then stops within the
+# issue's half second of a starvation starting, also when the step was asleep meanwhile). A
+# machine loaded so that the loop runs at a twentieth of its speed for that long holds the car
+# too (a browser starting beside a test run can): the car would not keep its period either
+HOLD_WINDOW_S = 0.25
+HOLD_DEMAND_S = 0.1
+# the hold ends once every watched thread that ran within the last hold window waited less than
+# this share of what it wanted there: it gets a fifth of a CPU at least, and a step (60 ms of CPU
+# on a Pi-class core, in a 0.5 s period) fits its period again; a thread that did not run tells
+# nothing (asleep, or kept off the CPU with its wait not counted yet)
+RELEASE_SHARE = 0.8
+
+# the hold's handler: the reason when a hold starts, None when it ends
+Hold = Callable[[str | None], None]
+# a thread's schedstat: (seconds run, seconds waited for a CPU) so far
+Schedstat = tuple[float, float]
 
 
 @dataclass(frozen=True)
@@ -36,27 +66,79 @@ class Watched:
     tid: int
 
 
-def run_queue_wait_s(pid: int, tid: int) -> float | None:
-    """Seconds thread ``tid`` of process ``pid`` has waited for a CPU so far (None: gone, or
-    no schedstat on this system)."""
+def run_and_wait_s(pid: int, tid: int) -> Schedstat | None:
+    """(seconds run, seconds waited for a CPU) by thread ``tid`` of process ``pid`` so far
+    (None: gone, or no schedstat on this system)."""
     try:
         with open(f"/proc/{pid}/task/{tid}/schedstat", encoding="ascii") as fh:
-            return int(fh.read().split()[1]) / 1e9
+            fields = fh.read().split()
+        return int(fields[0]) / 1e9, int(fields[1]) / 1e9
     except (OSError, IndexError, ValueError):
         return None
 
 
+@dataclass(frozen=True)
+class _Demand:
+    """What a thread wanted of the CPU over a span: seconds run, seconds wanted (run + wait),
+    the share of it waited."""
+
+    span_s: float
+    ran_s: float
+    wanted_s: float
+    share: float
+
+
+def _demand_since(
+    samples: deque[tuple[float, float, float]], now: float, run: float, wait: float, span_s: float
+) -> _Demand | None:
+    """The demand since the newest sample at least ``span_s`` old (None: none is)."""
+    for t, run0, wait0 in reversed(samples):
+        if now - t >= span_s:
+            return _demand(now - t, run - run0, wait - wait0)
+    return None
+
+
+def _last_demand(
+    samples: deque[tuple[float, float, float]],
+    now: float,
+    run: float,
+    wait: float,
+    wanted_s: float,
+    within_s: float,
+) -> _Demand | None:
+    """The demand since the newest sample after which the thread wanted at least ``wanted_s``
+    of the CPU, looking back ``within_s`` at most (None: it wanted less in that time)."""
+    for t, run0, wait0 in reversed(samples):
+        if now - t > within_s:
+            return None
+        if (run - run0) + (wait - wait0) >= wanted_s:
+            return _demand(now - t, run - run0, wait - wait0)
+    return None
+
+
+def _demand(span_s: float, ran_s: float, waited_s: float) -> _Demand:
+    wanted = ran_s + waited_s
+    return _Demand(span_s, ran_s, wanted, waited_s / wanted if wanted > 0 else 0.0)
+
+
 @dataclass
 class StarvationWatch:
-    """A supervisor watch (call it every tick): the first watched thread that waited for a CPU
-    more than ``share`` of the last ``window_s`` gives the fault, once per window."""
+    """A supervisor watch (call it every tick): the first watched thread starved over the last
+    ``window_s`` gives the fault, once per window. With ``hold``, a thread starved over the last
+    ``hold_window_s`` starts a hold (``hold(reason)``), which ends (``hold(None)``) once the
+    watched threads are fed again (see the module's docstring)."""
 
     threads: Callable[[], list[Watched]]
     window_s: float = STARVED_WINDOW_S
     share: float = STARVED_SHARE
-    read: Callable[[int, int], float | None] = run_queue_wait_s
+    read: Callable[[int, int], Schedstat | None] = run_and_wait_s
     clock: Callable[[], float] = time.monotonic
-    _samples: dict[tuple[int, int], deque[tuple[float, float]]] = field(default_factory=dict)
+    hold: Hold | None = None
+    hold_window_s: float = HOLD_WINDOW_S
+    hold_demand_s: float = HOLD_DEMAND_S
+    release_share: float = RELEASE_SHARE
+    _samples: dict[tuple[int, int], deque[tuple[float, float, float]]] = field(default_factory=dict)
+    _holding: bool = False
 
     def __call__(self) -> str | None:
         now = self.clock()
@@ -65,28 +147,74 @@ class StarvationWatch:
         for key in [k for k in self._samples if k not in keys]:
             del self._samples[key]  # a thread no longer watched (a replaced worker)
         found: str | None = None
+        recent: list[tuple[str, _Demand | None, _Demand | None]] = []  # (name, onset, lately)
         for w in watched:
-            wait = self.read(w.pid, w.tid)
-            if wait is None:
+            stat = self.read(w.pid, w.tid)
+            if stat is None:
                 continue
+            run, wait = stat
             samples = self._samples.setdefault((w.pid, w.tid), deque())
-            samples.append((now, wait))
+            samples.append((now, run, wait))
             while len(samples) > 2 and now - samples[1][0] >= self.window_s:
                 samples.popleft()  # the oldest kept is the newest at least a window old
-            t0, wait0 = samples[0]
-            span = now - t0
-            if found is None and span >= self.window_s and (wait - wait0) > self.share * span:
-                found = starved_fault(w.name, (wait - wait0) / span, span)
+            within = self.hold_window_s
+            recent.append(
+                (
+                    w.name,
+                    _last_demand(samples, now, run, wait, self.hold_demand_s, within),
+                    _demand_since(samples, now, run, wait, within),
+                )
+            )
+            long = _demand_since(samples, now, run, wait, self.window_s)
+            if (
+                found is None
+                and long is not None
+                and self._starved(long, FAULT_DEMAND_SHARE * self.window_s)
+            ):
+                found = starved_fault(w.name, long)
                 samples.clear()
+        self._decide_hold(recent)
         return found
 
+    def _starved(self, demand: _Demand, at_least_s: float) -> bool:
+        return demand.wanted_s >= at_least_s and demand.share > self.share
 
-def starved_fault(name: str, share: float, span_s: float) -> str:
-    """The dashboard's message (the share is read at tick times a little apart from the kernel's
-    count: shown at most 100 %)."""
+    def _decide_hold(self, recent: list[tuple[str, _Demand | None, _Demand | None]]) -> None:
+        """Start a hold on a thread starved over its last ``hold_demand_s`` of demand; end it
+        once every thread that wanted the CPU lately got it (nothing to judge by: the hold
+        stands)."""
+        if self.hold is None:
+            return
+        if not self._holding:
+            starved = [(n, d) for n, d, _ in recent if d is not None and d.share > self.share]
+            if starved:
+                self._holding = True
+                self.hold(held_message(*starved[0]))
+            return
+        judged = [d for _, _, d in recent if d is not None and d.ran_s > 0]
+        if judged and all(d.share < self.release_share for d in judged):
+            self._holding = False
+            self.hold(None)
+
+
+def _share(name: str, demand: _Demand) -> str:
+    # the share is read at tick times a little apart from the kernel's count: at most 100 %
+    return f"cpu: the {name} waited for a CPU {100 * min(demand.share, 1.0):.0f} % of the"
+
+
+def starved_fault(name: str, demand: _Demand) -> str:
+    """The dashboard's message for a starvation that lasted."""
     return (
-        f"cpu: the {name} waited for a CPU {100 * min(share, 1.0):.0f} % of the last "
-        f"{span_s:.2f} s "
-        "(other programs hold the processor); motors stopped. Stop what loads the CPU, then "
-        "clear the fault to drive again"
+        f"{_share(name, demand)} {demand.wanted_s:.2f} s it wanted to run in the last "
+        f"{demand.span_s:.2f} s (other programs hold the processor); motors stopped. Stop what "
+        "loads the CPU, then clear the fault to drive again"
+    )
+
+
+def held_message(name: str, demand: _Demand) -> str:
+    """The dashboard's message while the car is held for a starved thread."""
+    return (
+        f"{_share(name, demand)} {demand.wanted_s:.2f} s it last wanted to run (other programs "
+        "hold the processor); motors stopped, the car stands until the CPU is free again and "
+        "then drives on"
     )

@@ -179,7 +179,7 @@ function renderStatus(s) {
     `step ${fmt(h.step_ms_mean, 0)} ms mean · ${fmt(h.step_ms_max, 0)} ms max\n` +
     `frames ${h.frames_used} · observations ${h.observations_accepted} ok, ${h.observations_gated} gated, ${h.observations_new} new\n` +
     `perception ${fmt(p.cpu_ms, 0)} ms of ${p.budget_ms == null ? "no" : fmt(p.budget_ms, 0) + " ms"} budget · frames ${p.frames_decoded ?? 0} decoded, ${p.frames_tracked ?? 0} tracked\n` +
-    `camera staleness ${stale} · drive faults ${h.drive_faults}` +
+    `camera staleness ${stale} · drive faults ${h.drive_faults} · CPU holds ${h.cpu_holds ?? 0}` +
     (h.degraded ? `\ndegraded: ${h.degraded}` : "");
   drawChart(h.chart || []);
 }

@@ -18,6 +18,8 @@ import errno
 import logging
 import math
 import os
+import time
+from collections import deque
 
 from hardware.interfaces import DriveFault, DriveState
 from hardware.picar import i2c_fault_message
@@ -31,6 +33,7 @@ log = logging.getLogger(__name__)
 PCA9685_ADDRESS = 0x40  # where the real car's chip answers (the message names it)
 I2C_BUS = 1
 I2C_ATTEMPTS = 4  # the real drive's first try and its 3 retries (hardware.config: i2c.retries)
+STOP_TIMES_KEPT = 64  # the stops remembered (SimDrive.stop_times)
 
 
 class SimDrive:
@@ -48,6 +51,9 @@ class SimDrive:
         self._persistent = True
         self._closed = False
         self.applied = 0  # commands accepted (for tests)
+        # when stops were commanded (time.monotonic, in the caller's thread: the latest few), so
+        # a benchmark times the command itself, not when a poller, maybe starved, saw it
+        self.stop_times: deque[float] = deque(maxlen=STOP_TIMES_KEPT)
 
     # ------------------------------------------------------------------ Drive
     def apply(self, speed: float, steering: float) -> DriveState:
@@ -82,6 +88,7 @@ class SimDrive:
         return self._state
 
     def stop(self) -> None:
+        self.stop_times.append(time.monotonic())
         try:
             ph = self.physics
             with ph.lock:

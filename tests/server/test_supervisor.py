@@ -7,10 +7,11 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections.abc import Callable
 
 import pytest
 
-from server.starvation import StarvationWatch, Watched
+from server.starvation import HOLD_DEMAND_S, HOLD_WINDOW_S, StarvationWatch, Watched
 from server.supervisor import Supervisor
 
 DEADLINES = {"perception": 0.6, "core": 0.5, "actuation": 0.5, "publish": 0.5}
@@ -94,50 +95,125 @@ def test_the_thread_hands_a_fault_over_within_a_few_ticks() -> None:
 
 
 class FakeSchedstat:
-    """Wait seconds per (pid, tid) that a test moves by hand."""
+    """Run and wait seconds per (pid, tid), moved by hand."""
 
     def __init__(self) -> None:
-        self.wait: dict[tuple[int, int], float] = {}
+        self.stat: dict[tuple[int, int], tuple[float, float]] = {}
 
-    def __call__(self, pid: int, tid: int) -> float | None:
-        return self.wait.get((pid, tid))
+    def __call__(self, pid: int, tid: int) -> tuple[float, float] | None:
+        return self.stat.get((pid, tid))
+
+    def start(self, key: tuple[int, int]) -> None:
+        self.stat[key] = (3.0, 5.0)
+
+    def want(self, key: tuple[int, int], seconds: float, waiting: float) -> None:
+        """``key`` wanted the CPU for ``seconds`` and waited ``waiting`` of that time."""
+        run, wait = self.stat[key]
+        self.stat[key] = (run + (1 - waiting) * seconds, wait + waiting * seconds)
 
 
-def _watch(clock: FakeClock, stat: FakeSchedstat, threads: list[Watched]) -> StarvationWatch:
-    return StarvationWatch(lambda: threads, window_s=0.3, share=0.9, read=stat, clock=clock)
+STEP = ("control step", 10, 11)
+KEY = (10, 11)
+TICK = 0.02
 
 
-def test_a_thread_that_waits_for_a_cpu_most_of_the_window_is_starved() -> None:
-    clock, stat = FakeClock(), FakeSchedstat()
-    step = Watched("control step", 10, 11)
-    stat.wait[(10, 11)] = 5.0
-    watch = _watch(clock, stat, [step])
-    for _ in range(10):  # a busy but fed thread: it waits half the time
-        clock.t += 0.05
-        stat.wait[(10, 11)] += 0.025
-        assert watch() is None
-    found = None
+def _watch(
+    clock: FakeClock, stat: FakeSchedstat, threads: list[Watched], held: list[str | None]
+) -> StarvationWatch:
+    return StarvationWatch(lambda: threads, read=stat, clock=clock, hold=held.append)
+
+
+def _ticks(
+    watch: StarvationWatch,
+    clock: FakeClock,
+    stat: FakeSchedstat,
+    waiting: float | None,
+    until: Callable[[], bool],
+    limit: int = 200,
+) -> tuple[int, list[str]]:
+    """Ticks (the thread wanting the CPU all the time at ``waiting``; None: asleep) until
+    ``until()``: (ticks taken, faults found)."""
+    found: list[str] = []
     ticks = 0
-    while found is None and ticks < 20:  # starved: it waits 97 % of the time
-        clock.t += 0.05
-        stat.wait[(10, 11)] += 0.0485
-        found = watch()
+    while not until() and ticks < limit:
+        clock.t += TICK
+        if waiting is not None:
+            stat.want(KEY, TICK, waiting)
+        reason = watch()
+        if reason is not None:
+            found.append(reason)
         ticks += 1
-    assert found is not None and found.startswith("cpu: the control step waited")
-    assert ticks * 0.05 <= 0.3 + 0.05 + 1e-9, "found within a window (and a tick)"
-    assert watch() is None, "once per window"
+    return ticks, found
+
+
+def test_a_fed_or_sleeping_thread_is_not_starved() -> None:
+    clock, stat = FakeClock(), FakeSchedstat()
+    held: list[str | None] = []
+    stat.start(KEY)
+    watch = _watch(clock, stat, [Watched(*STEP)], held)
+    # busy on a core shared three ways (pi-core --share 3): it waits 2/3 of what it wants
+    assert _ticks(watch, clock, stat, 2 / 3, lambda: False, 100) == (100, [])
+    assert _ticks(watch, clock, stat, None, lambda: False, 100) == (100, []), "asleep"
+    assert held == []
+
+
+def test_a_starved_thread_holds_at_once_and_is_a_fault_after_a_window() -> None:
+    clock, stat = FakeClock(), FakeSchedstat()
+    held: list[str | None] = []
+    stat.start(KEY)
+    watch = _watch(clock, stat, [Watched(*STEP)], held)
+    _ticks(watch, clock, stat, None, lambda: False, 20)  # asleep a while (between steps)
+    ticks, found = _ticks(watch, clock, stat, 0.99, lambda: bool(held))
+    assert found == [] and ticks * TICK <= HOLD_DEMAND_S + TICK + 1e-9, "held: 0.1 s of demand"
+    assert (held[0] or "").startswith("cpu: the control step waited for a CPU 99 % of the")
+    assert "drives on" in (held[0] or "")
+    ticks, found = _ticks(watch, clock, stat, 0.99, lambda: False, 50)
+    assert len(found) == 1 and found[0].startswith("cpu: the control step waited")
+    assert "clear the fault" in found[0] and len(held) == 1, "held once"
+    _, again = _ticks(watch, clock, stat, 0.99, lambda: False, 25)
+    assert again == [], "once per window"
+
+
+def test_a_hold_ends_when_the_thread_is_fed_again() -> None:
+    clock, stat = FakeClock(), FakeSchedstat()
+    held: list[str | None] = []
+    stat.start(KEY)
+    watch = _watch(clock, stat, [Watched(*STEP)], held)
+    _ticks(watch, clock, stat, 0.99, lambda: bool(held))
+    assert _ticks(watch, clock, stat, None, lambda: False, 30)[1] == [] and len(held) == 1, (
+        "asleep: nothing to judge by, the hold stands"
+    )
+    _ticks(watch, clock, stat, 0.9, lambda: False, 30)
+    assert len(held) == 1, "it runs, but at a tenth of its speed: the hold stands"
+    ticks, _ = _ticks(watch, clock, stat, 0.05, lambda: len(held) == 2)
+    assert held[1] is None and ticks * TICK <= HOLD_WINDOW_S + TICK + 1e-9
 
 
 def test_a_gone_or_unwatched_thread_is_forgotten() -> None:
     clock, stat = FakeClock(), FakeSchedstat()
-    threads = [Watched("vision worker", 20, 20)]
-    watch = _watch(clock, stat, threads)
+    held: list[str | None] = []
+    threads = [Watched("vision worker", *KEY)]
+    watch = _watch(clock, stat, threads, held)
     assert watch() is None, "no schedstat: nothing to say"
-    stat.wait[(20, 20)] = 0.0
+    stat.start(KEY)
     watch()
     threads.clear()  # the worker was replaced
     clock.t += 1.0
-    stat.wait[(20, 20)] = 1.0
+    stat.want(KEY, 1.0, 1.0)
     assert watch() is None
-    threads.append(Watched("vision worker", 20, 20))
-    assert watch() is None, "its old samples were dropped: a new window starts"
+    threads.append(Watched("vision worker", *KEY))
+    assert watch() is None and held == [], "its old samples were dropped: a new window starts"
+
+
+def test_a_hold_ends_for_a_thread_that_wants_little_and_gets_it() -> None:
+    clock, stat = FakeClock(), FakeSchedstat()
+    held: list[str | None] = []
+    stat.start(KEY)
+    watch = _watch(clock, stat, [Watched(*STEP)], held)
+    _ticks(watch, clock, stat, 0.99, lambda: bool(held))
+    periods = 0
+    while len(held) == 1 and periods < 4:  # a quick step: 20 ms of CPU, hardly waited, per 0.5 s
+        _ticks(watch, clock, stat, 0.1, lambda: False, 1)
+        _ticks(watch, clock, stat, None, lambda: False, 24)
+        periods += 1
+    assert held[1:] == [None] and periods <= 2, "released within a period or two"
