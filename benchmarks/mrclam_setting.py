@@ -44,7 +44,7 @@ Run = tuple[str, MrclamSetting, tuple[float, float] | None, bool, bool]
 def _runs() -> list[Run]:
     d = MrclamSetting()
     plain = MrclamSetting.plain()
-    const_noise = {
+    const_noise: dict[str, object] = {
         "speed_noise_per_speed": 0.0,
         "speed_noise_floor": plain.speed_noise_floor,
         "yaw_noise_per_yaw_rate": 0.0,
@@ -86,6 +86,11 @@ def _runs() -> list[Run]:
     return runs
 
 
+def clean(v: float) -> float | None:
+    """A figure for JSON: NaN and infinity (no figure) as null."""
+    return None if isinstance(v, float) and not math.isfinite(v) else v
+
+
 def _fmt(x: float) -> str:
     return "     -" if not math.isfinite(x) else f"{x:6.3f}"
 
@@ -97,7 +102,7 @@ def main() -> int:
     parser.add_argument("--per-robot", action="store_true", help="print each robot's row too")
     args = parser.parse_args()
     dataset = load_dataset(args.dataset_dir)
-    rows = []
+    rows: list[dict[str, object]] = []
     if not args.json:
         print(f"MRCLAM {args.dataset_dir}, mean over robots {sorted(dataset.robots)}")
         print(
@@ -111,8 +116,13 @@ def main() -> int:
         if refined:
             results = [r.refined for r in results if r.refined is not None]
         mean = mean_result(results)
-        row = {"name": name, **mean, "robots": [r.as_dict() for r in results]}
-        rows.append(row)
+        rows.append(
+            {
+                "name": name,
+                **{k: clean(v) for k, v in mean.items()},
+                "robots": [{k: clean(v) for k, v in r.as_dict().items()} for r in results],
+            }
+        )
         if args.json:
             continue
         nees = "      -" if not math.isfinite(mean["nees_mean"]) else f"{mean['nees_mean']:7.2f}"
@@ -130,14 +140,6 @@ def main() -> int:
                     f" {r.readings_used:6d} {r.readings_gated:5d} {r.seconds:5.2f}"
                 )
     if args.json:
-
-        def clean(v: object) -> object:
-            return None if isinstance(v, float) and not math.isfinite(v) else v
-
-        for row in rows:
-            for key, value in list(row.items()):
-                row[key] = clean(value)
-            row["robots"] = [{k: clean(v) for k, v in r.items()} for r in row["robots"]]
         print(json.dumps({"rows": rows}))
     return 0
 

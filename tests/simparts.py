@@ -13,6 +13,7 @@ from hardware.interfaces import Car
 from hardware.sim.camera import SimCamera
 from hardware.sim.car import SimTruth
 from hardware.sim.clock import SimClock
+from hardware.sim.drive import SimDrive
 
 Part = TypeVar("Part")
 
@@ -30,6 +31,11 @@ def sim_clock(car: Car) -> SimClock:
 def sim_camera(car: Car) -> SimCamera:
     """The car's camera as the :class:`SimCamera` (its model, its frame infos)."""
     return _simulated(car.camera, SimCamera)
+
+
+def sim_drive(car: Car) -> SimDrive:
+    """The car's drive as the :class:`SimDrive` (the one that can inject and clear a fault)."""
+    return _simulated(car.drive, SimDrive)
 
 
 def sim_truth(car: Car) -> SimTruth:

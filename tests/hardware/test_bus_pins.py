@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import sys
 import types
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -30,29 +31,44 @@ def test_probe_with_a_config_reports_the_missing_bus() -> None:
         probe_picar(CarConfig().replace("i2c", bus=MISSING_BUS))
 
 
-def test_missing_gpiod_names_the_pi_extra(monkeypatch) -> None:
+def test_missing_gpiod_names_the_pi_extra(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setitem(sys.modules, "gpiod", None)  # import gpiod -> ImportError
     pins = GpiodPins([17, 27])
     with pytest.raises(PinsUnavailableError, match=r"picar-slam\[pi\]"):
         pins.set(17, True)
 
 
-def test_missing_chip_mentions_the_pi5_rename(monkeypatch) -> None:
+class FakeGpiodLine(types.ModuleType):
+    """``gpiod.line``'s names that GpiodPins uses."""
+
+    Direction = types.SimpleNamespace(OUTPUT="output")
+    Value = types.SimpleNamespace(ACTIVE=1, INACTIVE=0)
+
+
+class FakeGpiod(types.ModuleType):
+    """A stand-in for the gpiod module: settings are their keywords, ``request_lines`` given."""
+
+    def __init__(self, line: FakeGpiodLine, request_lines: Callable[..., object]) -> None:
+        super().__init__("gpiod")
+        self.line = line
+        self.request_lines = request_lines
+
+    @staticmethod
+    def LineSettings(**kw: object) -> dict[str, object]:  # noqa: N802 (gpiod's name)
+        return kw
+
+
+def test_missing_chip_mentions_the_pi5_rename(monkeypatch: pytest.MonkeyPatch) -> None:
     # a stand-in for the gpiod module whose request_lines fails the way libgpiod does for a
     # chip path that does not exist (FileNotFoundError, checked against gpiod 2.5)
-    gpiod = types.ModuleType("gpiod")
-    line = types.ModuleType("gpiod.line")
-    line.Direction = types.SimpleNamespace(OUTPUT="output")
-    line.Value = types.SimpleNamespace(ACTIVE=1, INACTIVE=0)
-    gpiod.line = line
-    gpiod.LineSettings = lambda **kw: kw
-    requested = []
+    requested: list[tuple[str, str, object]] = []
 
-    def request_lines(path, consumer, config):
+    def request_lines(path: str, consumer: str, config: object) -> object:
         requested.append((path, consumer, config))
         raise FileNotFoundError(2, "No such file or directory")
 
-    gpiod.request_lines = request_lines
+    line = FakeGpiodLine("gpiod.line")
+    gpiod = FakeGpiod(line, request_lines)
     monkeypatch.setitem(sys.modules, "gpiod", gpiod)
     monkeypatch.setitem(sys.modules, "gpiod.line", line)
     pins = GpiodPins([17, 27], chip="gpiochip0")

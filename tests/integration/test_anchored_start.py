@@ -17,7 +17,7 @@ from hardware.sim.world import default_world
 from server.anchor import START_OBSERVE_S
 from server.core import CoreSettings, RobotCore, StartCircle
 from server.state import LoopState
-from tests.integration.test_core_run import PERIOD, HandShell, _core
+from tests.integration.test_core_run import PERIOD, HandShell, Sensor, _core
 from tests.simparts import sim_truth
 from vision.observation import Observation
 
@@ -29,12 +29,12 @@ class CoveredCamera:
         return []
 
 
-def _shell(sensor: object | None = None, hold_s: float = START_OBSERVE_S) -> HandShell:
+def _shell(sensor: Sensor | None = None, hold_s: float = START_OBSERVE_S) -> HandShell:
     world = default_world()
     car: Car = make_sim_car(world, SimConfig(render_frames=False), realtime=False, seed=5)
     core = _core(world, car)
     core.settings = CoreSettings(period_s=PERIOD, start_observe_s=hold_s)
-    return HandShell(world, car, core, sensor or DirectSensor(world, car, seed=6))  # type: ignore[arg-type]
+    return HandShell(world, car, core, sensor or DirectSensor(world, car, seed=6))
 
 
 def _moved(car: Car, start: np.ndarray) -> float:

@@ -6,6 +6,7 @@ JSON and read back, replay to bitwise the same estimates."""
 from __future__ import annotations
 
 import json
+from typing import Protocol
 
 import numpy as np
 import pytest
@@ -28,16 +29,23 @@ from server.replay import replay_records
 from server.state import GoalPose, LoopState
 from slam.geometry import wrap_angle
 from tests.simparts import sim_clock, sim_truth
+from vision.observation import Observation
 
 PERIOD = 0.5
 CIRCLE_STEPS = 360  # 3 simulated minutes
+
+
+class Sensor(Protocol):
+    """What the shell reads: the readings at clock time ``t`` (the direct sensor, or a fake)."""
+
+    def observe(self, t: float) -> list[Observation]: ...
 
 
 class HandShell:
     """The least a shell does, by hand: advance the clock, read the sensor, step the core, apply
     its command, keep the control history and the step records."""
 
-    def __init__(self, world: World, car: Car, core: RobotCore, sensor: DirectSensor) -> None:
+    def __init__(self, world: World, car: Car, core: RobotCore, sensor: Sensor) -> None:
         self.world, self.car, self.core, self.sensor = world, car, core, sensor
         self.controls: list[tuple[float, tuple[float, float]]] = [(car.clock.now(), (0.0, 0.0))]
         self.log: list[StepRecord] = []
@@ -62,7 +70,7 @@ def _core(world: World, car: Car, calibrate_odometry: bool = True) -> RobotCore:
     nav = NavigationSection()
     g = car.geometry
     navigator = Navigator(
-        bounds=tuple(float(b) for b in world.bounds),  # type: ignore[arg-type]
+        bounds=world.bounds,
         obstacles=ObstacleConfig(
             stand_radius=world.stand_radius,
             car_radius=g.radius + g.wheelbase / 2,

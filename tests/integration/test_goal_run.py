@@ -43,7 +43,7 @@ class Run:
         g, nav = self.car.geometry, NavigationSection()
         limits = CarLimits.from_geometry(g)
         navigator = Navigator(
-            bounds=tuple(float(b) for b in world.bounds),  # type: ignore[arg-type]
+            bounds=world.bounds,
             obstacles=ObstacleConfig(
                 stand_radius=world.stand_radius,
                 car_radius=g.radius + g.wheelbase / 2,

@@ -39,7 +39,7 @@ def _run(heading_deg: float, seed: int) -> tuple[list[str], str | None, Car]:
     g, nav = car.geometry, NavigationSection()
     limits = CarLimits.from_geometry(g)
     navigator = Navigator(
-        bounds=tuple(float(b) for b in world.bounds),  # type: ignore[arg-type]
+        bounds=world.bounds,
         obstacles=ObstacleConfig(
             stand_radius=world.stand_radius,
             car_radius=g.radius + g.wheelbase / 2,
@@ -66,8 +66,9 @@ def _run(heading_deg: float, seed: int) -> tuple[list[str], str | None, Car]:
             StepInputs(Perceived(sensor.observe(now), newest_stamp=now), controls), now
         )
         guard = result.state.health["guard"]
-        if guard["reason"]:  # type: ignore[index]
-            reasons.append(str(guard["reason"]))  # type: ignore[index]
+        assert isinstance(guard, dict)
+        if guard["reason"]:
+            reasons.append(str(guard["reason"]))
         if result.fault is not None or sim_truth(car).contact is not None:
             return reasons, result.fault or str(sim_truth(car).contact), car
         cmd = result.command

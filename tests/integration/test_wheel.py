@@ -138,7 +138,7 @@ def load_in_browser(url: str, tmp: Path) -> list[str]:
     """Load the dashboard in headless Chromium until its script has shown the car's mode; the
     page's script errors and its failed requests."""
     os.environ.setdefault("PLAYWRIGHT_SKIP_BROWSER_DOWNLOAD", "1")
-    from playwright.sync_api import sync_playwright
+    from playwright.sync_api import Response, sync_playwright
 
     problems: list[str] = []
     with sync_playwright() as p:
@@ -150,10 +150,13 @@ def load_in_browser(url: str, tmp: Path) -> list[str]:
         )
         try:
             page = ctx.new_page()
+
+            def failed(response: Response) -> None:
+                if response.status >= 400:
+                    problems.append(f"{response.status} {response.url}")
+
             page.on("pageerror", lambda e: problems.append(str(e)))
-            page.on(
-                "response", lambda r: r.status >= 400 and problems.append(f"{r.status} {r.url}")
-            )
+            page.on("response", failed)
             page.goto(url)
             page.wait_for_function("document.getElementById('mode').textContent === 'idle'")
         finally:

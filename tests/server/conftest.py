@@ -23,6 +23,7 @@ with warnings.catch_warnings():  # starlette nags about httpx vs httpx2; the cli
 from server.api import create_app
 from server.config import ServiceConfig, with_overrides
 from server.service import Service, build_service
+from tests.simparts import sim_clock, sim_truth
 
 TOKEN = "test-token-0123456789abcdef"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
@@ -43,13 +44,13 @@ class Harness:
         period = self.svc.config.loop.period_s if dt is None else dt
         state = None
         for _ in range(n):
-            self.svc.car.clock.advance(period)
+            sim_clock(self.svc.car).advance(period)
             state = self.svc.loop.step_once()
             self.steps += 1
         return state
 
     def true_pose(self) -> np.ndarray:
-        return np.asarray(self.svc.car.truth.true_pose(), dtype=float)
+        return np.asarray(sim_truth(self.svc.car).true_pose(), dtype=float)
 
     def get(self, path: str, **kw: Any) -> Any:
         return self.client.get(path, **kw)
@@ -59,6 +60,12 @@ class Harness:
         if auth:
             headers.update(AUTH)
         return self.client.post(path, headers=headers, **kw)
+
+
+def no_service() -> Service:
+    """The service factory of an app whose lifespan never runs (its OpenAPI spec, its
+    middleware): building a service there is a test's mistake."""
+    raise AssertionError("this app's lifespan is not run: no service is built")
 
 
 def service_config(tmp_path: Path, sensor: str = "direct", **service: Any) -> ServiceConfig:

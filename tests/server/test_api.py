@@ -16,6 +16,9 @@ import pytest
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
+from server.perception import Perceived
+from tests.server.conftest import no_service
+
 Harness = Any  # tests/server/conftest.py: client, svc, step(n), post(path, auth=True), token
 TOKEN = "test-token-0123456789abcdef"  # = conftest.TOKEN (conftest cannot be imported here)
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
@@ -166,12 +169,14 @@ def test_figures_show_every_landmark_where_it_is(h: Harness) -> None:
         assert str(lm["id"]) in labels
         x, y, _ = _px(bounds, (lm["x"], lm["y"]))
         assert any(
-            abs(float(c.get("cx")) - x) < 0.2 and abs(float(c.get("cy")) - y) < 0.2 for c in dots
+            abs(float(c.get("cx", "nan")) - x) < 0.2 and abs(float(c.get("cy", "nan")) - y) < 0.2
+            for c in dots
         ), lm["id"]
 
     png = h.get("/api/map/figure.png")
     assert png.status_code == 200 and png.headers["content-type"] == "image/png"
     img = cv2.imdecode(np.frombuffer(png.content, np.uint8), cv2.IMREAD_COLOR)
+    assert img is not None, "not a PNG"
     _, _, height = _px(bounds, (0, 0))
     assert img.shape == (height, 900, 3)
     for lm in state["landmarks"]:
@@ -195,6 +200,7 @@ def test_camera_jpeg_with_the_rendered_camera(make_harness: Callable[..., Harnes
     assert r.status_code == 200 and r.headers["content-type"] == "image/jpeg"
     assert r.headers["cache-control"] == "no-store"
     img = cv2.imdecode(np.frombuffer(r.content, np.uint8), cv2.IMREAD_COLOR)
+    assert img is not None, "not a JPEG"
     assert img.shape == (480, 640, 3)
     assert 20 < float(img.mean()) < 235 and float(img.std()) > 10  # a scene, not a blank frame
 
@@ -205,9 +211,14 @@ def test_the_camera_image_is_encoded_once_per_step(
     import server.api as api
 
     h = make_harness(sensor="camera")
-    encoded: list[object] = []
+    encoded: list[Perceived] = []
     real = api._camera_jpeg
-    monkeypatch.setattr(api, "_camera_jpeg", lambda p: encoded.append(p) or real(p))
+
+    def counted(p: Perceived) -> bytes | None:
+        encoded.append(p)
+        return real(p)
+
+    monkeypatch.setattr(api, "_camera_jpeg", counted)
     h.step(1)
     shots = [h.get("/api/camera.jpg").content for _ in range(3)]  # three viewers, one step
     assert len(encoded) == 1 and shots[0] == shots[1] == shots[2]
@@ -690,7 +701,7 @@ def operations(spec: dict[str, Any]) -> list[tuple[str, str, dict[str, Any] | No
 def spec() -> dict[str, Any]:
     from server.api import create_app
 
-    return create_app(lambda: None, with_viser=False, run_loop=False).openapi()  # type: ignore
+    return create_app(no_service, with_viser=False, run_loop=False).openapi()
 
 
 def test_the_property_walk_covers_every_endpoint(spec: dict[str, Any]) -> None:
@@ -711,7 +722,7 @@ def api_calls(draw: st.DrawFn, spec: dict[str, Any]) -> tuple[str, str, dict[str
     elif auth == "query":
         kw["params"] = {"token": TOKEN}
     elif auth == "wrong":
-        text = st.text(st.characters(max_codepoint=255, exclude_categories=("Cc",)), max_size=20)
+        text = st.text(st.characters(max_codepoint=255, exclude_categories=["Cc"]), max_size=20)
         kw["headers"] = {
             "Authorization": draw(text.map(lambda t: ("Bearer " + t).encode("latin-1")))
         }

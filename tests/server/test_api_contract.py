@@ -12,6 +12,7 @@ from typing import Any
 import pytest
 
 from server.http_guard import HostAllowList, host_name, machine_addresses
+from tests.server.conftest import no_service
 
 Harness = Any  # tests/server/conftest.py (conftest cannot be imported here)
 TOKEN = "test-token-0123456789abcdef"  # = conftest.TOKEN
@@ -144,7 +145,7 @@ def test_a_map_at_an_implausible_pose_is_refused_and_the_car_keeps_its_own(h: Ha
 def spec() -> dict[str, Any]:
     from server.api import create_app
 
-    return create_app(lambda: None, with_viser=False, run_loop=False).openapi()  # type: ignore
+    return create_app(no_service, with_viser=False, run_loop=False).openapi()
 
 
 def _ops(spec: dict[str, Any]) -> Iterator[tuple[str, str, dict[str, Any]]]:

@@ -15,6 +15,7 @@ import uvicorn
 
 from server.api import create_app
 from server.auth import load_or_create_token, redact_token
+from tests.server.conftest import no_service
 
 SECRET = "s3cret-token-0123456789"
 
@@ -66,7 +67,7 @@ class _Lines(logging.Handler):
 
 
 def test_a_token_in_the_url_never_reaches_uvicorns_access_log() -> None:
-    app = create_app(lambda: None, with_viser=False, run_loop=False)  # type: ignore[arg-type]
+    app = create_app(no_service, with_viser=False, run_loop=False)
     port = _free_port()
     # configured as `picar-slam serve` does: uvicorn's own logging config, after create_app
     config = uvicorn.Config(app, host="127.0.0.1", port=port, lifespan="off", log_level="info")

@@ -202,7 +202,9 @@ def canvas_pixels(page: Any, frame: Any) -> np.ndarray:
         png = page.locator("#viser").screenshot()
     finally:
         tag.evaluate("t => t.remove()")
-    return cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR).astype(int)
+    img = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
+    assert img is not None, "the screenshot is not a PNG"
+    return img.astype(int)
 
 
 def blobs(mask: np.ndarray, min_pixels: int = 6, join_px: int = 11) -> list[tuple[float, float]]:

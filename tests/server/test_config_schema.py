@@ -8,6 +8,7 @@ import json
 import re
 import tomllib
 from pathlib import Path
+from typing import Any
 
 import jsonschema_rs
 import pytest
@@ -34,7 +35,7 @@ def schema_of(capsys: pytest.CaptureFixture[str], *args: str) -> jsonschema_rs.V
     return jsonschema_rs.validator_for(schema)
 
 
-def uncommented_init_config() -> dict[str, object]:
+def uncommented_init_config() -> dict[str, Any]:
     """``picar-slam init``'s file with every key uncommented (each at its default)."""
     lines = [re.sub(r"^# (\w+ = )", r"\1", line) for line in template().splitlines()]
     return tomllib.loads("\n".join(line for line in lines if "(unset)" not in line))
@@ -49,7 +50,7 @@ def test_the_service_schema_accepts_the_init_config_and_refuses_unknown_keys(
     assert len(full["loop"]) > 3 and schema.is_valid(full)
     assert schema.is_valid({"sim": {"camera_fps": 16.0, "mounting": {"x": 0.1}}})
     assert schema.is_valid({"sensor": {"decoder": "pyzbar", "fusion": {"min_frames": 2}}})
-    for bad in (
+    bad_files: tuple[dict[str, dict[str, object]], ...] = (
         {"wheels": {}},
         {"loop": {"period": 0.5}},
         {"sim": {"camera_fpz": 16.0}},
@@ -60,7 +61,8 @@ def test_the_service_schema_accepts_the_init_config_and_refuses_unknown_keys(
         {"service": {"port": 70000}},
         {"car": {"kind": "tank"}},
         {"navigation": {"arena": [0, 0]}},
-    ):
+    )
+    for bad in bad_files:
         assert not schema.is_valid(bad), bad
 
 

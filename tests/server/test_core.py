@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import threading
 import time
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -43,7 +44,9 @@ WHEELBASE = 0.14
 CIRCLE = DriveCommand(0.15, 0.175)
 
 
-def make_core(**settings: object) -> RobotCore:
+def make_core(
+    *, start_observe_s: float = 0.0, overrun_streak: int = CoreSettings.overrun_streak
+) -> RobotCore:
     nav = Navigator(
         bounds=(-3.0, -3.0, 3.0, 3.0),
         obstacles=ObstacleConfig(stand_radius=0.1, car_radius=0.15, margin=0.03, k_sigma=2.0),
@@ -51,8 +54,8 @@ def make_core(**settings: object) -> RobotCore:
         circle=CIRCLE,
     )
     # the anchored start's hold is off unless asked for (tests/server/test_anchor.py)
-    settings = {"start_observe_s": 0.0, **settings}
-    return RobotCore(nav, CoreSettings(**settings), WHEELBASE)  # type: ignore[arg-type]
+    settings = CoreSettings(start_observe_s=start_observe_s, overrun_streak=overrun_streak)
+    return RobotCore(nav, settings, WHEELBASE)
 
 
 def reading(core: RobotCore, lid: int, xy: tuple[float, float], stamp: float) -> Observation:
@@ -61,9 +64,10 @@ def reading(core: RobotCore, lid: int, xy: tuple[float, float], stamp: float) ->
     return Observation(lid, float(z[0]), float(z[1]), np.diag([1e-4, 1e-4]), stamp=stamp)
 
 
-def still(*obs: Observation, **figures: object) -> StepInputs:
-    """Inputs of a step standing still since time 0."""
-    return StepInputs(Perceived(list(obs), **figures), [(0.0, (0.0, 0.0))])  # type: ignore[arg-type]
+def still(*obs: Observation, figures: Perceived | None = None) -> StepInputs:
+    """Inputs of a step standing still since time 0 (``figures``: the perception's figures)."""
+    perceived = Perceived([]) if figures is None else figures
+    return StepInputs(replace(perceived, observations=list(obs)), [(0.0, (0.0, 0.0))])
 
 
 def test_a_step_reads_no_clock_and_starts_no_thread(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -91,11 +95,8 @@ def test_prediction_integrates_the_applied_control_history_piece_by_piece() -> N
     history = [(0.0, (0.2, 0.1)), (0.3, (0.0, 0.0)), (0.4, (-0.1, -0.2))]
     result = core.step(StepInputs(Perceived([]), history), 0.5)
     predicts = [r for r in result.records if isinstance(r, Predict)]
-    assert [(p.dt, p.u) for p in predicts] == [
-        (pytest.approx(0.3), (0.2, 0.1)),
-        (pytest.approx(0.1), (0.0, 0.0)),
-        (pytest.approx(0.1), (-0.1, -0.2)),
-    ]
+    assert [p.dt for p in predicts] == pytest.approx([0.3, 0.1, 0.1])
+    assert [p.u for p in predicts] == [(0.2, 0.1), (0.0, 0.0), (-0.1, -0.2)]
     model = BicycleModel(WHEELBASE)
     pose = np.zeros(3)
     for dt, u in ((0.3, (0.2, 0.1)), (0.1, (0.0, 0.0)), (0.1, (-0.1, -0.2))):
@@ -232,11 +233,14 @@ def test_perception_shedding_frames_shows_degraded_with_its_figures() -> None:
     core.apply(StartCircle())
     r = core.step(
         still(
-            frames_decoded=2,
-            frames_tracked=6,
-            cpu_ms=120.0,
-            budget_ms=200.0,
-            degraded="8 of 20 frames used to fit the budget",
+            figures=Perceived(
+                [],
+                frames_decoded=2,
+                frames_tracked=6,
+                cpu_ms=120.0,
+                budget_ms=200.0,
+                degraded="8 of 20 frames used to fit the budget",
+            )
         ),
         0.5,
     )
@@ -251,7 +255,8 @@ def test_perception_shedding_frames_shows_degraded_with_its_figures() -> None:
         200.0,
     )
     assert r.command == CIRCLE  # degraded, still driving
-    assert core.step(still(budget_ms=200.0), 1.0).state.degraded is None  # back to normal
+    back = core.step(still(figures=Perceived([], budget_ms=200.0)), 1.0)
+    assert back.state.degraded is None  # back to normal
 
 
 def test_an_overrun_streak_degrades_while_perception_can_shed_and_faults_at_its_minimum() -> None:
@@ -306,6 +311,7 @@ def test_every_step_publishes_the_guards_verdict() -> None:
     core.apply(StartCircle())
     r = core.step(still(), 0.5)
     guard = r.state.health["guard"]
+    assert isinstance(guard, dict)
     assert guard["action"] == "clear" and guard["reason"] is None  # an empty, open arena
     assert r.command == CIRCLE  # untouched
 

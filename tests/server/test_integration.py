@@ -17,8 +17,10 @@ from server.replay import replay
 from server.service import Service, build_service
 from server.state import GoalPose, LoopState
 from slam.geometry import wrap_angle
+from tests.simparts import sim_clock, sim_truth
 
 CIRCLE_STEPS = 360  # 3 simulated minutes at 0.5 s
+Mapped = tuple[Service, list[float], LoopState]  # the service after the circle, its NEES, state
 
 
 def _pose_nees(st: LoopState) -> float:
@@ -29,7 +31,7 @@ def _pose_nees(st: LoopState) -> float:
 
 
 @pytest.fixture(scope="module")
-def mapped(tmp_path_factory: pytest.TempPathFactory) -> tuple[Service, list[float], LoopState]:
+def mapped(tmp_path_factory: pytest.TempPathFactory) -> Mapped:
     d = tmp_path_factory.mktemp("run")
     cfg = with_overrides(
         ServiceConfig(),
@@ -47,18 +49,19 @@ def mapped(tmp_path_factory: pytest.TempPathFactory) -> tuple[Service, list[floa
     nees = []
     st = svc.loop.latest
     for _ in range(CIRCLE_STEPS):
-        svc.car.clock.advance(cfg.loop.period_s)
+        sim_clock(svc.car).advance(cfg.loop.period_s)
         st = svc.loop.step_once()
         nees.append(_pose_nees(st))
     return svc, nees, st
 
 
-def test_circle_maps_every_landmark_consistently(mapped) -> None:
+def test_circle_maps_every_landmark_consistently(mapped: Mapped) -> None:
     svc, nees, st = mapped
     assert st.fault is None
     assert st.truth is not None
     assert sorted(lm.landmark_id for lm in st.landmarks) == sorted(st.truth.landmarks)
-    assert st.health["frames_used"] > CIRCLE_STEPS * 4  # the camera pipeline really ran
+    frames_used = st.health["frames_used"]
+    assert isinstance(frames_used, int) and frames_used > CIRCLE_STEPS * 4  # the camera ran
 
     err = np.array([lm.mean - st.truth.landmarks[lm.landmark_id] for lm in st.landmarks])
     rmse = float(np.sqrt(np.mean(np.sum(err**2, axis=1))))
@@ -69,7 +72,7 @@ def test_circle_maps_every_landmark_consistently(mapped) -> None:
     joint = sum(
         float(e @ np.linalg.solve(lm.cov, e)) for e, lm in zip(err, st.landmarks, strict=True)
     )
-    lo, hi = chi2.ppf([0.025, 0.975], 2 * n)
+    lo, hi = float(chi2.ppf(0.025, 2 * n)), float(chi2.ppf(0.975, 2 * n))
     assert lo <= joint <= hi, f"landmark NEES {joint:.1f} outside [{lo:.1f}, {hi:.1f}]"
 
     # Pose NEES: successive steps are strongly correlated, so the per-step test is used: the
@@ -81,7 +84,7 @@ def test_circle_maps_every_landmark_consistently(mapped) -> None:
     assert 1.0 <= float(nees_arr.mean()) <= 6.0, f"mean pose NEES {nees_arr.mean():.2f}"
 
 
-def test_then_plans_and_reaches_goals_across_the_arena_without_contact(mapped) -> None:
+def test_then_plans_and_reaches_goals_across_the_arena_without_contact(mapped: Mapped) -> None:
     svc, _, _ = mapped
     loop = svc.loop
     loop.stop("mapping done")
@@ -93,7 +96,7 @@ def test_then_plans_and_reaches_goals_across_the_arena_without_contact(mapped) -
         assert legs[0].clearance_m > 0.0
         st = loop.latest
         for _ in range(240):
-            svc.car.clock.advance(0.5)
+            sim_clock(svc.car).advance(0.5)
             st = loop.step_once()
             if st.mode == "idle":
                 break
@@ -102,17 +105,20 @@ def test_then_plans_and_reaches_goals_across_the_arena_without_contact(mapped) -
         assert np.hypot(st.truth.pose[0] - goal.x, st.truth.pose[1] - goal.y) < 0.12
         if goal.heading is not None:
             assert abs(wrap_angle(st.truth.pose[2] - goal.heading)) < np.radians(20)
-        assert svc.car.truth.contact is None, svc.car.truth.contact
+        contact = sim_truth(svc.car).contact
+        assert contact is None, contact
         assert st.command == (0.0, 0.0)
 
 
-def test_the_recorded_log_replays_to_the_same_estimates(mapped) -> None:
+def test_the_recorded_log_replays_to_the_same_estimates(mapped: Mapped) -> None:
     svc, _, _ = mapped
     svc.loop.reset_map()  # a reset is a recorded filter call too
-    svc.car.clock.advance(0.5)
+    sim_clock(svc.car).advance(0.5)
     svc.loop.step_once()
-    svc.recorder.close()
-    result = replay(svc.recorder.directory)
+    recorder = svc.recorder
+    assert recorder is not None
+    recorder.close()
+    result = replay(recorder.directory)
     assert result.steps >= CIRCLE_STEPS
     assert result.max_pose_diff == 0.0 and result.max_landmark_diff == 0.0
-    assert Path(svc.recorder.directory, "trajectory.tum").read_text().count("\n") == result.steps
+    assert Path(recorder.directory, "trajectory.tum").read_text().count("\n") == result.steps

@@ -8,10 +8,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from numpy.typing import NDArray
 
+from navigation.command import DriveCommand
 from server.config import ServiceConfig, with_overrides
 from server.loop import LoopFaultError
+from server.navigator import MapView
+from server.perception import Perceived
 from server.service import Service, build_service
+from server.state import LoopState
+from tests.simparts import sim_camera, sim_clock, sim_drive
 
 
 def make(tmp_path: Path, sensor: str = "direct", **loop: object) -> Service:
@@ -28,7 +34,7 @@ def make(tmp_path: Path, sensor: str = "direct", **loop: object) -> Service:
 
 def run_steps(svc: Service, n: int) -> None:
     for _ in range(n):
-        svc.car.clock.advance(svc.config.loop.period_s)
+        sim_clock(svc.car).advance(svc.config.loop.period_s)
         svc.loop.step_once()
 
 
@@ -37,7 +43,7 @@ def test_drive_fault_stops_the_car_and_holds_until_cleared(tmp_path: Path) -> No
     svc.loop.start_circle()
     run_steps(svc, 4)
     assert svc.car.drive.state.speed > 0
-    svc.car.drive.inject_fault("I2C error 121 (simulated)")
+    sim_drive(svc.car).inject_fault("I2C error 121 (simulated)")
     run_steps(svc, 1)
     st = svc.loop.latest
     assert st.fault is not None and "121" in st.fault and st.mode == "idle"
@@ -46,7 +52,7 @@ def test_drive_fault_stops_the_car_and_holds_until_cleared(tmp_path: Path) -> No
         svc.loop.start_circle()
     svc.loop.stop("user")  # stop is always accepted, also in fault
     assert svc.loop.latest.fault is not None
-    svc.car.drive.clear_fault()
+    sim_drive(svc.car).clear_fault()
     svc.loop.clear_fault()
     svc.loop.start_circle()
     run_steps(svc, 3)
@@ -58,7 +64,7 @@ def test_a_dropped_camera_stops_the_car_with_the_reason(tmp_path: Path) -> None:
     svc.loop.start_circle()
     run_steps(svc, 4)
     assert svc.loop.latest.fault is None
-    svc.car.camera.drop_frames()
+    sim_camera(svc.car).drop_frames()
     run_steps(svc, 4)
     st = svc.loop.latest
     assert st.fault is not None and st.fault.startswith("camera: no frame for")
@@ -86,13 +92,13 @@ def test_a_stop_during_a_step_wins_over_its_command(tmp_path: Path) -> None:
     run_steps(svc, 2)
     original = svc.loop.navigator.step
 
-    def step_then_stop(*args: object) -> object:
-        cmd = original(*args)
+    def step_then_stop(pose: NDArray[np.float64], t: float, m: MapView) -> DriveCommand:
+        cmd = original(pose, t, m)
         svc.loop.stop("pressed during the step")  # what the API thread does
         return cmd
 
     svc.loop.navigator.step = step_then_stop  # type: ignore[method-assign]
-    svc.car.clock.advance(0.5)
+    sim_clock(svc.car).advance(0.5)
     st = svc.loop.step_once()
     assert st.command == (0.0, 0.0) and svc.car.drive.state.speed == 0.0 and st.mode == "idle"
 
@@ -103,11 +109,11 @@ def test_deadlines_are_absolute_and_overruns_counted(tmp_path: Path) -> None:
     starts: list[float] = []
     original = loop.step_once
 
-    def timed(lateness: float = 0.0, deadline: float | None = None):
+    def timed(lateness_s: float = 0.0, deadline: float | None = None) -> LoopState:
         starts.append(svc.car.clock.now())
         if len(starts) == 5:  # one slow step: 0.35 s of a 0.1 s period
-            svc.car.clock.advance(0.35)
-        return original(lateness, deadline)
+            sim_clock(svc.car).advance(0.35)
+        return original(lateness_s, deadline)
 
     loop.step_once = timed  # type: ignore[method-assign]
 
@@ -124,14 +130,19 @@ def test_deadlines_are_absolute_and_overruns_counted(tmp_path: Path) -> None:
 
 
 def test_a_bad_observation_is_refused_and_counted_not_a_fault(tmp_path: Path) -> None:
-    from server.perception import Perceived
     from vision.observation import Observation
 
     svc = make(tmp_path)
     good = Observation(3, 1.0, 0.1, np.diag([1e-4, 1e-4]), stamp=0.5)
     bad = Observation(4, float("nan"), 0.0, np.diag([1e-4, 1e-4]), stamp=0.5)
-    svc.loop.perception.perceive = lambda *_: Perceived([good, bad], newest_stamp=0.5)  # type: ignore[method-assign]
-    svc.car.clock.advance(0.5)
+
+    def perceive(
+        since: float, pan: float, tilt: float, deadline_s: float | None = None
+    ) -> Perceived:
+        return Perceived([good, bad], newest_stamp=0.5)
+
+    svc.loop.perception.perceive = perceive  # type: ignore[method-assign]
+    sim_clock(svc.car).advance(0.5)
     st = svc.loop.step_once()
     assert st.fault is None
     assert [lm.landmark_id for lm in st.landmarks] == [3]
@@ -139,14 +150,14 @@ def test_a_bad_observation_is_refused_and_counted_not_a_fault(tmp_path: Path) ->
 
 
 def test_steps_running_long_degrade_first_and_fault_only_at_the_minimum(tmp_path: Path) -> None:
-    from server.perception import Perceived
-
     svc = make(tmp_path, period_s=0.1, overrun_streak=3)
     loop = svc.loop
     at_minimum = [False]
     steps = [0]
 
-    def perceive(*_: object) -> Perceived:
+    def perceive(
+        since: float, pan: float, tilt: float, deadline_s: float | None = None
+    ) -> Perceived:
         return Perceived(
             [],
             newest_stamp=svc.car.clock.now(),
@@ -161,10 +172,10 @@ def test_steps_running_long_degrade_first_and_fault_only_at_the_minimum(tmp_path
     loop.perception.perceive = perceive  # type: ignore[method-assign]
     original = loop.step_once
 
-    def slow(lateness: float = 0.0, deadline: float | None = None):
+    def slow(lateness_s: float = 0.0, deadline: float | None = None) -> LoopState:
         steps[0] += 1
-        svc.car.clock.advance(0.15)  # every step ends after the next deadline
-        return original(lateness, deadline)
+        sim_clock(svc.car).advance(0.15)  # every step ends after the next deadline
+        return original(lateness_s, deadline)
 
     loop.step_once = slow  # type: ignore[method-assign]
     loop.start_circle()
@@ -190,7 +201,7 @@ def test_a_perception_failure_faults_and_the_step_still_counts(tmp_path: Path) -
     svc.loop.start_circle()
     run_steps(svc, 2)
 
-    def broken(*_: object) -> None:
+    def broken(since: float, pan: float, tilt: float, deadline_s: float | None = None) -> Perceived:
         raise RuntimeError("perception process died")
 
     svc.loop.perception.perceive = broken  # type: ignore[method-assign]
@@ -206,18 +217,20 @@ def test_the_health_chart_has_each_steps_perception_time_and_cpu(tmp_path: Path)
     that burns 120 ms while this thread waits)."""
     import time
 
-    from server.perception import Perceived
-
     svc = make(tmp_path)
 
-    def perceive(*_: object) -> Perceived:
+    def perceive(
+        since: float, pan: float, tilt: float, deadline_s: float | None = None
+    ) -> Perceived:
         time.sleep(0.03)  # waiting on the child: time passes, this thread's CPU does not
         return Perceived([], newest_stamp=0.5, cpu_ms=120.0)
 
     svc.loop.perception.perceive = perceive  # type: ignore[method-assign]
-    svc.car.clock.advance(0.5)
+    sim_clock(svc.car).advance(0.5)
     st = svc.loop.step_once()
-    (last,) = [c for c in st.health["chart"] if c["i"] == st.step]  # type: ignore[union-attr]
+    chart = st.health["chart"]
+    assert isinstance(chart, list)
+    (last,) = [c for c in chart if c["i"] == st.step]
     assert last["perception_ms"] >= 30.0
     assert 120.0 <= last["cpu_ms"] < 120.0 + last["step_ms"]
 
@@ -225,14 +238,16 @@ def test_the_health_chart_has_each_steps_perception_time_and_cpu(tmp_path: Path)
 def test_a_replaced_vision_worker_stops_the_car_says_so_and_drives_after_a_clear(
     tmp_path: Path,
 ) -> None:
-    from server.perception import Perceived, PerceptionFault
+    from server.perception import PerceptionFault
 
     svc = make(tmp_path, start_observe_s=0.0)  # a blind perception: no anchored start's hold
     loop = svc.loop
     answers: list[Perceived | str] = []
     deadlines: list[float | None] = []
 
-    def perceive(since: float, pan: float, tilt: float, deadline_s: float | None = None):
+    def perceive(
+        since: float, pan: float, tilt: float, deadline_s: float | None = None
+    ) -> Perceived:
         deadlines.append(deadline_s)
         a = answers.pop(0) if answers else Perceived([], newest_stamp=svc.car.clock.now())
         if isinstance(a, str):

@@ -29,8 +29,9 @@ from server.manual import (
 from server.perception import Perceived
 from server.service import build_service
 from server.state import GoalPose
-from tests.server.conftest import service_config
+from tests.server.conftest import no_service, service_config
 from tests.server.test_core import make_core, reading, still
+from tests.simparts import sim_truth
 
 Harness = Any  # tests/server/conftest.py
 FORWARD = DriveCommand(0.2, 0.0)
@@ -273,7 +274,7 @@ def test_a_car_in_fault_is_not_driven(h: Harness) -> None:
 def test_drive_is_documented_with_its_bounds_and_refusals() -> None:
     from server.api import create_app
 
-    spec = create_app(lambda: None, with_viser=False, run_loop=False).openapi()  # type: ignore
+    spec = create_app(no_service, with_viser=False, run_loop=False).openapi()
     op = spec["paths"]["/api/drive"]["post"]
     assert {"200", "400", "401", "409", "413", "422"} <= set(op["responses"])
     body = spec["components"]["schemas"]["DriveRequest"]
@@ -305,7 +306,7 @@ def test_driven_by_hand_at_a_stand_the_car_is_stopped_short_of_it(h: Harness) ->
     landmark 8: the guard slows and stops it before its body touches the stand, and says why."""
     from hardware.sim.physics import body_contact
 
-    world, geometry = h.svc.car.truth.world, h.svc.car.geometry  # type: ignore[union-attr]
+    world, geometry = sim_truth(h.svc.car).world, h.svc.car.geometry
     stand = next(lm for lm in world.landmarks if lm.tag_id == 8)
     x, y, theta = h.true_pose()  # the default world's start: landmark 8 is dead ahead
     assert abs(math.atan2(stand.y - y, stand.x - x) - theta) < math.radians(5.0)

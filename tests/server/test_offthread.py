@@ -8,11 +8,22 @@ import threading
 import time
 from dataclasses import dataclass, field
 
+import numpy as np
 import pytest
 
 from server.offthread import OffThread
+from server.state import LoopState
 
-STATES = [object() for _ in range(50)]  # stand-ins: OffThread only passes references on
+
+def state(step: int) -> LoopState:
+    """A small state (OffThread only passes references on: each is told apart by identity)."""
+    z = np.zeros(3)
+    return LoopState(
+        step, 0.5 * step, "idle", None, True, z, np.eye(3), (), z[None], None, None, (0.0, 0.0), {}
+    )
+
+
+STATES = [state(i) for i in range(50)]
 
 
 @dataclass
@@ -31,11 +42,11 @@ class Slow:
 
 def test_publish_returns_at_once_and_the_newest_state_wins() -> None:
     target = Slow()
-    worker = OffThread("test-publisher", [target])  # type: ignore[arg-type]
+    worker = OffThread("test-publisher", [target])
     try:
         t = time.perf_counter()
         for s in STATES:
-            worker.publish(s)  # type: ignore[arg-type]
+            worker.publish(s)
         handover = time.perf_counter() - t
         assert handover < 0.05, handover  # 50 hand-overs while the target is blocked
         target.gate.set()
@@ -56,11 +67,11 @@ def test_a_failing_publisher_keeps_the_worker_alive(caplog: pytest.LogCaptureFix
             if state is STATES[0]:
                 raise RuntimeError("viewer gone")
 
-    worker = OffThread("flaky", [Flaky()])  # type: ignore[arg-type]
+    worker = OffThread("flaky", [Flaky()])
     try:
-        worker.publish(STATES[0])  # type: ignore[arg-type]
+        worker.publish(STATES[0])
         assert worker.flush(5.0)
-        worker.publish(STATES[1])  # type: ignore[arg-type]
+        worker.publish(STATES[1])
         assert worker.flush(5.0)
         assert seen == STATES[:2]
         assert "viewer gone" in caplog.text
@@ -69,7 +80,7 @@ def test_a_failing_publisher_keeps_the_worker_alive(caplog: pytest.LogCaptureFix
 
 
 def test_close_ends_the_thread() -> None:
-    worker = OffThread("closing", [Slow(gate=threading.Event())])  # type: ignore[arg-type]
+    worker = OffThread("closing", [Slow(gate=threading.Event())])
     worker.close()
     assert not any(t.name == "closing" for t in threading.enumerate())
     assert worker.flush(0.1)  # nothing left to wait for once closed
@@ -85,10 +96,10 @@ def test_publishers_run_in_the_order_they_were_added() -> None:
         def publish(self, state: object) -> None:
             order.append((self.name, state))
 
-    worker = OffThread("ordered", [Named("api")])  # type: ignore[list-item]
+    worker = OffThread("ordered", [Named("api")])
     try:
-        worker.add(Named("view"))  # type: ignore[arg-type]
-        worker.publish(STATES[0])  # type: ignore[arg-type]
+        worker.add(Named("view"))
+        worker.publish(STATES[0])
         assert worker.flush(5.0)
         assert order == [("api", STATES[0]), ("view", STATES[0])]
     finally:

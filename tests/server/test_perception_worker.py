@@ -10,10 +10,12 @@ import subprocess
 import sys
 import textwrap
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 
+from hardware.interfaces import Car
 from hardware.sim.car import make_sim_car
 from hardware.sim.config import SimConfig
 from hardware.sim.world import default_world
@@ -25,6 +27,7 @@ from server.perception import (
     PerceptionFault,
     SensorSetup,
 )
+from tests.simparts import sim_camera, sim_clock
 from vision.registry import LandmarkInfo, LandmarkRegistry
 from vision.sensor import SensorConfig
 
@@ -44,26 +47,29 @@ def _alive(pid: int) -> bool:
         return False
 
 
+Setup = tuple[Car, CameraPerception]  # the simulated car, its camera's perception
+
+
 @pytest.fixture
-def perception():
+def perception() -> Iterator[Setup]:
     world = default_world()
     car = make_sim_car(world, SimConfig(), realtime=False, seed=3)
     registry = LandmarkRegistry.from_infos(
         [LandmarkInfo(lm.tag_id, lm.size_m) for lm in world.landmarks]
     )
-    setup = SensorSetup(car.camera.model, SimConfig().mounting, registry, SensorConfig())
+    setup = SensorSetup(sim_camera(car).model, SimConfig().mounting, registry, SensorConfig())
     p = CameraPerception(car.camera, setup, 4, in_process=False)
     yield car, p
     p.close()
 
 
-def _step(car, p: CameraPerception) -> Perceived:
+def _step(car: Car, p: CameraPerception) -> Perceived:
     since = car.clock.now()
-    car.clock.advance(0.5)
+    sim_clock(car).advance(0.5)
     return p.perceive(since, car.mount.pan, car.mount.tilt, DEADLINE_S)
 
 
-def _until_back(car, p: CameraPerception, limit_s: float = 90.0) -> tuple[Perceived, int]:
+def _until_back(car: Car, p: CameraPerception, limit_s: float = 90.0) -> tuple[Perceived, int]:
     """Steps until the new worker answers; each refused step returns at once."""
     t_end = time.monotonic() + limit_s
     refused = 0
@@ -80,7 +86,9 @@ def _until_back(car, p: CameraPerception, limit_s: float = 90.0) -> tuple[Percei
 
 
 @pytest.mark.parametrize("fault", ["hung", "killed"])
-def test_a_hung_or_dead_worker_is_replaced_within_the_deadline(perception, fault) -> None:
+def test_a_hung_or_dead_worker_is_replaced_within_the_deadline(
+    perception: Setup, fault: str
+) -> None:
     car, p = perception
     first = _step(car, p)
     assert first.frames_used > 0 and first.notice is None
@@ -109,7 +117,9 @@ def test_a_hung_or_dead_worker_is_replaced_within_the_deadline(perception, fault
 
 
 @pytest.mark.parametrize(("fault", "what"), [("hung", "is stopped"), ("killed", "died")])
-def test_the_heartbeat_finds_a_hung_or_dead_worker_between_steps(perception, fault, what) -> None:
+def test_the_heartbeat_finds_a_hung_or_dead_worker_between_steps(
+    perception: Setup, fault: str, what: str
+) -> None:
     car, p = perception
     _step(car, p)
     assert p.watch() is None, "a live worker beats"

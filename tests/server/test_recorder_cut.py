@@ -22,6 +22,7 @@ from server.recorder import read_recording
 from server.records import FilterStart
 from server.replay import replay, replay_records
 from server.service import Service, build_service
+from tests.simparts import sim_clock
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -44,7 +45,7 @@ def _recorded_run(tmp_path: Path, n: int) -> tuple[Path, list[int]]:
     svc.loop.start_circle()
     sizes = []
     for _ in range(n):
-        svc.car.clock.advance(0.5)
+        sim_clock(svc.car).advance(0.5)
         svc.loop.step_once()
         sizes.append(svc.recorder.path.stat().st_size)
     return svc.recorder.path, sizes
@@ -94,7 +95,7 @@ def test_a_closed_log_is_not_cut_and_an_empty_or_foreign_file_is_refused(tmp_pat
     assert svc.recorder is not None
     svc.loop.start_circle()
     for _ in range(5):
-        svc.car.clock.advance(0.5)
+        sim_clock(svc.car).advance(0.5)
         svc.loop.step_once()
     svc.recorder.close()
     closed = read_recording(svc.recorder.path)

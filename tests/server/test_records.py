@@ -10,6 +10,7 @@ import pytest
 
 from server.mapfile import map_json
 from server.records import (
+    FilterRecord,
     FilterStart,
     Load,
     Predict,
@@ -22,7 +23,7 @@ from server.records import (
 from slam.motion import BicycleModel
 
 START = FilterStart(0.001, 0.002, 13.8155)
-RECORDS = [
+RECORDS: list[FilterRecord] = [
     Predict((0.15, 0.175), ((0.0001, 0.0), (0.0, 0.0025)), 0.125, 0.14),
     Update(7, (1.234, -0.3), ((1e-4, 1e-6), (1e-6, 4e-5)), (0.1, 0.01)),
     Reset((0.5, -0.25, 1.0)),
@@ -31,13 +32,13 @@ RECORDS = [
 
 
 @pytest.mark.parametrize("record", RECORDS, ids=lambda r: r.op)
-def test_every_record_survives_its_json_text(record) -> None:
+def test_every_record_survives_its_json_text(record: FilterRecord) -> None:
     text = json.dumps(record.to_json())
     assert record_from_json(json.loads(text)) == record
 
 
 def test_the_log_shape_written_before_the_types_still_reads() -> None:
-    old = [
+    old: list[dict[str, object]] = [
         {"op": "predict", "u": [0.15, 0.1], "U": [[1e-4, 0], [0, 2.5e-3]], "dt": 0.5}
         | {"wheelbase": 0.14},
         {"op": "update", "id": 3, "z": [1.0, 0.1], "R": [[1e-4, 0], [0, 1e-4]], "offset": [0.1, 0]},
@@ -46,7 +47,8 @@ def test_the_log_shape_written_before_the_types_still_reads() -> None:
     ]
     kinds = [type(record_from_json(d)) for d in old]
     assert kinds == [Predict, Update, Reset, Load]
-    assert record_from_json(old[1]).landmark_id == 3
+    update = record_from_json(old[1])
+    assert isinstance(update, Update) and update.landmark_id == 3
 
 
 @pytest.mark.parametrize(
@@ -59,7 +61,7 @@ def test_the_log_shape_written_before_the_types_still_reads() -> None:
         ({"op": "reset"}, "bad 'reset' record"),
     ],
 )
-def test_a_bad_record_says_what_is_wrong(bad: dict, match: str) -> None:
+def test_a_bad_record_says_what_is_wrong(bad: dict[str, object], match: str) -> None:
     with pytest.raises(ValueError, match=match):
         record_from_json(bad)
 

@@ -11,6 +11,7 @@ import pytest
 
 from server.config import ServiceConfig, with_overrides
 from server.service import build_service
+from tests.simparts import sim_clock
 
 
 def test_a_full_disk_on_the_logs_close_still_stops_and_closes_the_car(tmp_path: Path) -> None:
@@ -24,7 +25,7 @@ def test_a_full_disk_on_the_logs_close_still_stops_and_closes_the_car(tmp_path: 
     assert svc.recorder is not None
     svc.loop.start_circle()
     for _ in range(3):
-        svc.car.clock.advance(0.5)
+        sim_clock(svc.car).advance(0.5)
         svc.loop.step_once()
     assert svc.car.drive.state.speed > 0
     order: list[str] = []

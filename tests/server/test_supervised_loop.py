@@ -13,10 +13,16 @@ import threading
 from pathlib import Path
 from typing import IO, Any
 
+import numpy as np
+from numpy.typing import NDArray
+
+from navigation.command import DriveCommand
 from server.config import ServiceConfig, with_overrides
+from server.navigator import MapView
 from server.recorder import open_file, read_recording
 from server.replay import replay
 from server.service import Service, build_service
+from tests.simparts import sim_clock, sim_drive
 
 
 class FakeClock:
@@ -39,7 +45,7 @@ def make(tmp_path: Path, record: bool = False, **kw: Any) -> Service:
 
 def run_steps(svc: Service, n: int) -> None:
     for _ in range(n):
-        svc.car.clock.advance(svc.config.loop.period_s)
+        sim_clock(svc.car).advance(svc.config.loop.period_s)
         svc.loop.step_once()
 
 
@@ -66,23 +72,23 @@ def test_a_hung_core_stage_is_stopped_from_outside_and_named(tmp_path: Path) -> 
     svc.loop.start_circle()
     run_steps(svc, 3)
     assert svc.car.drive.state.speed > 0
-    seen: dict[str, object] = {}
+    in_stage: list[tuple[list[str], float, str | None]] = []  # found, speed, published
     original = svc.loop.navigator.step
 
-    def hangs(*args: object) -> object:
+    def hangs(pose: NDArray[np.float64], t: float, m: MapView) -> DriveCommand:
         clock.t += 0.51  # the core stage runs past its deadline (one period)
-        seen["found"] = tick_from_another_thread(svc)  # the loop's lock is held by this stage
-        seen["speed"] = svc.car.drive.state.speed
-        seen["published"] = svc.loop.latest.fault
-        return original(*args)
+        found = tick_from_another_thread(svc)  # the loop's lock is held by this stage
+        in_stage.append((found, svc.car.drive.state.speed, svc.loop.latest.fault))
+        return original(pose, t, m)
 
     svc.loop.navigator.step = hangs  # type: ignore[method-assign]
-    svc.car.clock.advance(0.5)
+    sim_clock(svc.car).advance(0.5)
     state = svc.loop.step_once()
-    (found,) = seen["found"]  # type: ignore[misc]
+    ((found_then, speed_then, published_then),) = in_stage
+    (found,) = found_then
     assert "the core stage of step 3" in found and "past its deadline of 0.50 s" in found
-    assert seen["speed"] == 0.0, "stopped while the stage still ran"
-    assert seen["published"] == found, "shown at once, from the last state"
+    assert speed_then == 0.0, "stopped while the stage still ran"
+    assert published_then == found, "shown at once, from the last state"
     assert state.fault == found and state.command == (0.0, 0.0), "the late command is refused"
     assert svc.car.drive.state.speed == 0.0 and state.mode == "idle"
     svc.loop.navigator.step = original  # type: ignore[method-assign]
@@ -96,7 +102,7 @@ def test_a_drive_fault_between_steps_stops_the_car_within_a_tick(tmp_path: Path)
     svc = make(tmp_path)
     svc.loop.start_circle()
     run_steps(svc, 3)
-    svc.car.drive.inject_i2c_error()  # type: ignore[attr-defined]
+    sim_drive(svc.car).inject_i2c_error()
     (found,) = tick_from_another_thread(svc)
     assert found.startswith("drive: I2C error 121") and "battery" in found
     assert svc.loop.latest.fault == found and svc.car.drive.state.speed == 0.0

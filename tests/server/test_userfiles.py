@@ -24,6 +24,7 @@ from server.initfile import template
 from server.systemd import UNIT_NAME
 from server.userfiles import discover
 from server.version import package_version
+from tests.server.conftest import no_service
 
 
 @pytest.fixture
@@ -192,7 +193,7 @@ def test_an_install_without_the_dashboard_files_refuses_to_start(
     monkeypatch.setattr(web, "files", lambda _name: tmp_path)  # an empty package folder
     every = ", ".join(web.FILES).replace(".", r"\.")
     with pytest.raises(web.WebFilesMissingError, match=every):
-        create_app(lambda: None)  # type: ignore[arg-type,return-value]
+        create_app(no_service)
 
 
 @pytest.mark.slow

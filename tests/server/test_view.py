@@ -4,11 +4,13 @@ viewer holding the token."""
 from __future__ import annotations
 
 import socket
+from collections.abc import Iterator
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 import pytest
 import viser
+from viser.infra import Message
 
 from server.state import LandmarkEstimate, LoopState, Truth
 from server.view import ViserMap, ground_hit
@@ -53,6 +55,8 @@ class FakeClient:
 
 @dataclass
 class FakeClick:
+    """What the view reads of viser's SceneClickEvent (passed for one: ``ignore[arg-type]``)."""
+
     client: FakeClient
     ray_origin: tuple[float, float, float]
     ray_direction: tuple[float, float, float]
@@ -62,8 +66,11 @@ class FakeClick:
         return self.client.client_id
 
 
+View = tuple[ViserMap, list[Message], list[tuple[float, float]]]  # the map, sent, goals
+
+
 @pytest.fixture
-def view():
+def view() -> Iterator[View]:
     server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
     goals: list[tuple[float, float]] = []
 
@@ -71,10 +78,10 @@ def view():
         goals.append((x, y))
         return "ok"
 
-    sent: list[object] = []
+    sent: list[Message] = []
     original = server._websock_server.queue_message
 
-    def counting(message: object) -> None:
+    def counting(message: Message) -> None:
         sent.append(message)
         original(message)
 
@@ -84,7 +91,7 @@ def view():
     server.stop()
 
 
-def test_only_changed_items_are_sent(view) -> None:
+def test_only_changed_items_are_sent(view: View) -> None:
     v, sent, _ = view
     v.publish(state(1))
     first = len(sent)
@@ -102,7 +109,7 @@ def test_only_changed_items_are_sent(view) -> None:
     assert any("/landmarks/7" in getattr(m, "name", "") for m in sent)
 
 
-def test_the_trail_is_sent_in_frozen_chunks(view) -> None:
+def test_the_trail_is_sent_in_frozen_chunks(view: View) -> None:
     v, sent, _ = view
     v.publish(state(1, n_trail=450))
     sent.clear()
@@ -130,7 +137,7 @@ def two_viewers(v: ViserMap) -> tuple[FakeClient, FakeClient]:
     return a, b
 
 
-def test_a_click_sets_a_goal_only_with_the_token(view) -> None:
+def test_a_click_sets_a_goal_only_with_the_token(view: View) -> None:
     v, _, goals = view
     a, b = two_viewers(v)
     v._clicked(FakeClick(b, (0.0, 0.0, 1.0), (0.5, 0.25, -1.0)))  # type: ignore[arg-type]
@@ -141,6 +148,8 @@ def test_a_click_sets_a_goal_only_with_the_token(view) -> None:
 
 @dataclass
 class FakeToggle:
+    """What the view reads of viser's GuiEvent (passed for one: ``ignore[arg-type]``)."""
+
     client: FakeClient
 
     @property
@@ -148,7 +157,7 @@ class FakeToggle:
         return self.client.client_id
 
 
-def test_show_truth_flips_for_everyone_only_with_the_token(view) -> None:
+def test_show_truth_flips_for_everyone_only_with_the_token(view: View) -> None:
     v, _, _ = view
     a, b = two_viewers(v)
     v.show_truth._impl.value = False  # what viser does with a viewer's click, before callbacks

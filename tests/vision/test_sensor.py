@@ -4,10 +4,12 @@ foreign codes, bad frames, an edge-on tag, and drawing."""
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import pytest
+from numpy.typing import NDArray
 
 from vision.camera import CameraModel
 from vision.draw import draw_detections
@@ -15,8 +17,8 @@ from vision.fusion import FusionConfig
 from vision.mounting import R_BASE_OPTICAL0, CameraMounting
 from vision.payload import encode_payload
 from vision.registry import LandmarkInfo, LandmarkRegistry
-from vision.render import TagPlacement, render_frame
-from vision.scenes import CAMERA_HEIGHT, tag_scene
+from vision.render import Render, TagPlacement, render_frame
+from vision.scenes import CAMERA_HEIGHT, Scene, tag_scene
 from vision.sensor import LandmarkSensor, SensorConfig, SensorConfigError
 
 CAM = CameraModel.default()
@@ -26,15 +28,25 @@ MOUNT = CameraMounting(x=0.0, y=0.0, z=CAMERA_HEIGHT, lens_offset=0.0)  # the sc
 @dataclass
 class F:
     stamp: float
+    image: NDArray[np.uint8]
+
+
+@dataclass
+class BadFrame:
+    """A frame as a broken camera might hand it over: any image (or none), any stamp."""
+
+    stamp: float
     image: object
 
 
-def frames_of(scene, n: int, seed: int) -> list[F]:
+def frames_of(scene: Scene, n: int, seed: int) -> list[F]:
     rng = np.random.default_rng(seed)
     return [F(0.025 * i, scene.render(rng).image) for i in range(n)]
 
 
-def render_tags(tags, seed=0, blur=0.6, noise=3.0):
+def render_tags(
+    tags: Sequence[TagPlacement], seed: int = 0, blur: float = 0.6, noise: float = 3.0
+) -> Render:
     return render_frame(
         CAM,
         R_BASE_OPTICAL0,
@@ -58,6 +70,7 @@ def test_one_step_is_accurate() -> None:
     assert obs.sensor_offset == pytest.approx((0.0, 0.0))
     assert obs.tag_size_m == 0.10
     facing_truth = sc.tags[0].facing
+    assert obs.facing_rad is not None
     assert abs(math.remainder(obs.facing_rad - facing_truth, 2 * math.pi)) < math.radians(5)
     assert obs.covariance.shape == (2, 2) and np.all(np.linalg.eigvalsh(obs.covariance) > 0)
     assert obs.stamp == pytest.approx(np.median([0.025 * i for i in range(20)]), abs=0.1)
@@ -100,15 +113,17 @@ def test_bad_frames_are_reported_not_raised() -> None:
     good = frames_of(sc, 3, 0)
     rng = np.random.default_rng(3)
     bad = [
-        F(1.0, np.zeros((0, 0, 3), np.uint8)),  # empty
-        F(1.1, np.zeros((240, 320, 3), np.uint8)),  # wrong size
-        F(1.2, np.zeros((480, 640, 3), np.float32)),  # wrong dtype
-        F(1.3, None),  # no image at all
-        F(1.4, np.zeros((480, 640, 5), np.uint8)),  # wrong channel count
-        F(float("nan"), good[0].image),  # broken stamp
-        F(1.5, rng.integers(0, 256, (480, 640, 3), dtype=np.uint8)),  # corrupt: pure noise
+        BadFrame(1.0, np.zeros((0, 0, 3), np.uint8)),  # empty
+        BadFrame(1.1, np.zeros((240, 320, 3), np.uint8)),  # wrong size
+        BadFrame(1.2, np.zeros((480, 640, 3), np.float32)),  # wrong dtype
+        BadFrame(1.3, None),  # no image at all
+        BadFrame(1.4, np.zeros((480, 640, 5), np.uint8)),  # wrong channel count
+        BadFrame(float("nan"), good[0].image),  # broken stamp
+        BadFrame(1.5, rng.integers(0, 256, (480, 640, 3), dtype=np.uint8)),  # corrupt: noise
     ]
-    step = LandmarkSensor(CAM, MOUNT).process(good + bad)
+    frames: list[F | BadFrame] = [*good, *bad]
+    # the wrong images on purpose: the sensor reports each, it does not raise
+    step = LandmarkSensor(CAM, MOUNT).process(frames)  # type: ignore[arg-type]
     reasons = " | ".join(r.reason for r in step.rejected)
     for word in ("empty", "320x240", "float32", "NoneType", "shape", "stamp"):
         assert word in reasons

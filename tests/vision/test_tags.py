@@ -14,6 +14,7 @@ import cv2
 import numpy as np
 import pytest
 import zxingcpp
+from numpy.typing import NDArray
 
 from server.cli import main as cli_main
 from slam.landmark_ids import TagFamily
@@ -22,11 +23,25 @@ from vision.payload import encode_payload, parse_payload, qr_modules
 from vision.tags import MM_PER_PT, layout_sheet, render_page_png, write_sheet
 
 
+def _search(pattern: bytes, data: bytes) -> re.Match[bytes]:
+    """``re.search``, failing the test when the PDF lacks the pattern."""
+    m = re.search(pattern, data)
+    assert m is not None, f"{pattern!r} not in the PDF"
+    return m
+
+
+def _read_grey(path: Path) -> NDArray[np.uint8]:
+    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    assert img is not None, f"{path} is not an image"
+    return np.asarray(img, np.uint8)
+
+
 def _pdf_objects(data: bytes) -> dict[int, bytes]:
     """Objects by number, checked against the xref table's byte offsets."""
-    start = int(re.search(rb"startxref\s+(\d+)", data).group(1))
+    start = int(_search(rb"startxref\s+(\d+)", data).group(1))
     assert data[start:].startswith(b"xref")
     m = re.match(rb"xref\s+0 (\d+)\s+", data[start:])
+    assert m is not None, "no xref table at startxref"
     n = int(m.group(1))
     table = data[start + m.end() :].split(b"\n")[:n]
     objs = {}
@@ -39,7 +54,7 @@ def _pdf_objects(data: bytes) -> dict[int, bytes]:
 
 
 def _stream(obj: bytes) -> bytes:
-    length = int(re.search(rb"/Length (\d+)", obj).group(1))
+    length = int(_search(rb"/Length (\d+)", obj).group(1))
     s = obj.index(b"stream\n") + len(b"stream\n")
     return obj[s : s + length]
 
@@ -56,10 +71,10 @@ def test_pdf_code_is_the_requested_size_in_points(tmp_path: Path, size_mm: float
     expected_pt = size_mm / 25.4 * 72.0
     seen = []
     for page in pages:
-        box = [float(v) for v in re.search(rb"/MediaBox \[([^\]]+)\]", page).group(1).split()]
+        box = [float(v) for v in _search(rb"/MediaBox \[([^\]]+)\]", page).group(1).split()]
         assert box[2] == pytest.approx(210 / 25.4 * 72, abs=1e-3)  # A4
         assert box[3] == pytest.approx(297 / 25.4 * 72, abs=1e-3)
-        content = _stream(objs[int(re.search(rb"/Contents (\d+) 0 R", page).group(1))])
+        content = _stream(objs[int(_search(rb"/Contents (\d+) 0 R", page).group(1))])
         xobjects = dict(re.findall(rb"/(Im\d+) (\d+) 0 R", page))
         for a, b, c, d, _x, _y, name in re.findall(
             rb"q ([\d.]+) ([\d.-]+) ([\d.-]+) ([\d.]+) ([\d.]+) ([\d.]+) cm /(Im\d+) Do Q", content
@@ -88,7 +103,7 @@ def test_png_decodes_to_the_payload_at_the_stated_dpi(tmp_path: Path) -> None:
         k = raw.index(b"pHYs")
         ppm_x, ppm_y, unit = struct.unpack(">IIB", raw[k + 4 : k + 13])
         assert unit == 1 and ppm_x == ppm_y == round(300 / 0.0254)
-        img = cv2.imread(str(png), cv2.IMREAD_GRAYSCALE)
+        img = _read_grey(png)
         assert img.shape == (round(297 / 25.4 * 300), round(210 / 25.4 * 300))
         for res in zxingcpp.read_barcodes(img):
             p = parse_payload(res.text)
@@ -167,7 +182,7 @@ def test_pdf_marker_is_the_requested_size_in_points(tmp_path: Path, size_mm: flo
     expected_pt = size_mm / 25.4 * 72.0
     seen = []
     for page in (o for o in objs.values() if b"/Type /Page " in o):
-        content = _stream(objs[int(re.search(rb"/Contents (\d+) 0 R", page).group(1))])
+        content = _stream(objs[int(_search(rb"/Contents (\d+) 0 R", page).group(1))])
         xobjects = dict(re.findall(rb"/(Im\d+) (\d+) 0 R", page))
         for a, _b, _c, d, name in re.findall(
             rb"q ([\d.]+) ([\d.-]+) ([\d.-]+) ([\d.]+) [\d.]+ [\d.]+ cm /(Im\d+) Do Q", content
@@ -186,18 +201,19 @@ def test_pdf_marker_is_the_requested_size_in_points(tmp_path: Path, size_mm: flo
 
 def test_png_is_detected_at_the_stated_size_and_dpi(tmp_path: Path) -> None:
     files = write_sheet(tmp_path, [3, 40, 501], 0.06, dpi=200, family=AT)
-    found = {}
+    found: dict[int, float] = {}
     for png in files.pngs:
         raw = png.read_bytes()
         k = raw.index(b"pHYs")
         ppm_x, ppm_y, unit = struct.unpack(">IIB", raw[k + 4 : k + 13])
         assert unit == 1 and ppm_x == ppm_y == round(200 / 0.0254)
-        img = cv2.imread(str(png), cv2.IMREAD_GRAYSCALE)
+        img = _read_grey(png)
         small = np.asarray(
             cv2.resize(img, None, fx=0.25, fy=0.25, interpolation=cv2.INTER_AREA), np.uint8
         )
         for det in MarkerDetector([AT]).detect(small):
             side = np.linalg.norm(np.roll(det.corners, -1, axis=0) - det.corners, axis=1)
+            assert det.tag_id is not None
             found[det.tag_id] = float(side.mean()) * 4.0  # back to sheet pixels
     assert sorted(found) == [3, 40, 501]
     for side_px in found.values():  # 60 mm at 200 dpi = 472.4 px (corners of a 4x smaller copy)
