@@ -28,6 +28,7 @@ from common.errors import PicarSlamError
 from hardware.interfaces import Camera
 from vision.budget import spread
 from vision.camera import CameraModel
+from vision.detection import Detection
 from vision.mounting import CameraMounting
 from vision.observation import Observation
 from vision.registry import LandmarkRegistry
@@ -74,7 +75,7 @@ class Perceived:
     foreign_codes: int = 0
     newest_stamp: float | None = None
     image: NDArray[np.uint8] | None = None
-    detections: Sequence[object] = field(default_factory=tuple)
+    detections: Sequence[Detection] = field(default_factory=tuple)  # the newest frame's tags
     # bounded perception (the loop issue): how the step's frames were spent and what it cost
     frames_decoded: int = 0  # frames given a full-frame decode
     frames_tracked: int = 0  # frames where only the known tags were followed in small regions

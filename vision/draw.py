@@ -3,22 +3,23 @@
 from __future__ import annotations
 
 from collections.abc import Iterable
-from typing import Any
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
+
+from vision.detection import Detection
 
 OUTLINE_BGR = (0, 220, 0)
 TL_BGR = (0, 0, 255)
 TEXT_BGR = (255, 255, 0)
 
 
-def draw_detections(image: NDArray[np.uint8], detections: Iterable[Any]) -> NDArray[np.uint8]:
+def draw_detections(image: NDArray[np.uint8], detections: Iterable[Detection]) -> NDArray[np.uint8]:
     """A BGR copy of ``image`` (grey images are converted) with each detection drawn.
 
-    A detection is anything with ``tag_id`` and ``corners`` (4, 2) pixels in TL, TR, BR, BL
-    order (``vision.sensor.Detection``). Detections with non-finite corners are skipped.
+    A detection's ``corners`` are (4, 2) pixels in TL, TR, BR, BL order; detections with
+    corners of another shape or not finite are skipped.
     """
     img = np.asarray(image)
     if img.dtype != np.uint8 or img.ndim not in (2, 3) or img.size == 0:
@@ -34,14 +35,14 @@ def draw_detections(image: NDArray[np.uint8], detections: Iterable[Any]) -> NDAr
     scale = max(out.shape[0], out.shape[1]) / 640.0
     thick = max(1, round(2 * scale))
     for det in detections:
-        c = np.asarray(getattr(det, "corners", None), dtype=float)
+        c = np.asarray(det.corners, dtype=float)
         if c.shape != (4, 2) or not np.all(np.isfinite(c)):
             continue
         pts = np.round(c).astype(np.int32).reshape(-1, 1, 2)
         cv2.polylines(out, [pts], True, OUTLINE_BGR, thick, cv2.LINE_AA)
         cv2.circle(out, (int(pts[0, 0, 0]), int(pts[0, 0, 1])), thick + 2, TL_BGR, -1, cv2.LINE_AA)
         centre = c.mean(axis=0)
-        label = str(getattr(det, "tag_id", "?"))
+        label = str(det.tag_id)
         cv2.putText(
             out,
             label,

@@ -90,6 +90,7 @@ from vision.decoders import (
     as_gray,
     make_decoder,
 )
+from vision.detection import Detection
 from vision.fusion import FusionConfig, fuse_readings
 from vision.markers import (
     DEFAULT_FAMILIES,
@@ -193,17 +194,6 @@ class SensorConfig:
         """From a config-file section; unknown keys and bad values raise :class:`ConfigError`
         naming the key."""
         return validate(cls, data)
-
-
-@dataclass(frozen=True)
-class Detection:
-    """One of our tags in one frame, for drawing: id, corners (4, 2) image pixels TL TR BR BL."""
-
-    tag_id: int
-    corners: NDArray[np.float64]
-    stamp: float
-    refined: bool = False
-    text: str = ""
 
 
 @dataclass(frozen=True)

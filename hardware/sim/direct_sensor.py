@@ -40,6 +40,7 @@ from hardware.sim.world import World
 from slam.geometry import to_world, wrap_angle
 from slam.observe import observe
 from vision.camera import CameraModel
+from vision.detection import Detection
 from vision.mounting import CameraMounting
 from vision.observation import Observation
 
@@ -83,7 +84,7 @@ class DirectStep:
     """The direct sensor's answer for one loop step (the fields the loop reads of a SensorStep)."""
 
     observations: list[Observation]
-    detections: list[Any] = field(default_factory=list)
+    detections: list[Detection] = field(default_factory=list)  # none: no images
     frames_used: int = 0
     foreign_codes: int = 0
 

@@ -76,9 +76,7 @@ def test_perception_renders_where_it_runs_and_sees_what_the_sensor_sees(in_proce
                 n_obs += 1
             assert p.cpu_ms > 0 and p.elapsed_ms > 0 and p.budget_ms is None
             assert p.degraded is None and not p.at_minimum
-            # Perceived.detections is typed Sequence[object] (server/perception.py); they are
-            # vision.sensor.Detection
-            tags = {d.tag_id for d in p.detections}  # type: ignore[attr-defined]
+            tags = {d.tag_id for d in p.detections}
             assert tags <= {o.landmark_id for o in p.observations}
         assert n_obs >= 4
         assert sim_camera(car).rendered == 0  # the loop's process rendered nothing
