@@ -161,6 +161,9 @@ def _unknown(container: object, name: str, where: str | None) -> str:
 
 def _value_problem(err: ErrorDetails, place: _Place, same: list[ErrorDetails]) -> str:
     kind, value = err["type"], err.get("input")
+    item = bool(err["loc"]) and isinstance(err["loc"][-1], int)  # a list's item, not a key
+    if kind == "missing" and not item:
+        return "is required: give it a value"
     if kind in _LENGTH_ERRORS and get_origin(place.tp) is tuple:
         n = len(get_args(place.tp))
         return f"must be a list of {n} values (got {shown(value)})"
@@ -176,8 +179,6 @@ def _value_problem(err: ErrorDetails, place: _Place, same: list[ErrorDetails]) -
     if kind in _NOUNS:
         nouns = dict.fromkeys(_NOUNS[e["type"]] for e in same if e["type"] in _NOUNS)
         return f"{shown(value)} is not {' or '.join(nouns)}"
-    if kind == "missing":
-        return "is required: give it a value"
     return f"{err['msg']} (got {shown(value)})"
 
 
@@ -188,7 +189,7 @@ def config_error(
     errors = exc.errors(include_url=False)
     err = errors[0]
     loc: Loc = tuple(err["loc"])
-    if err["type"] in _LENGTH_ERRORS and loc and isinstance(loc[-1], int):
+    if err["type"] == "missing" and loc and isinstance(loc[-1], int):
         loc = loc[:-1]  # a list of the wrong length: the list's key, not the missing item's
     place = _place(root, loc)
     key = join_key(prefix, _dotted(place.path))

@@ -32,25 +32,21 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from common.config import Bool, NonNegativeFloat, PositiveFloat, PositiveInt, config_dataclass
 from slam.geometry import wrap_angle
 
 MAD_TO_SIGMA = 1.4826
 
 
-@dataclass(frozen=True)
+@config_dataclass
 class NoiseModel:
-    """Measurement noise of one fused reading (see the module docstring for the formulas)."""
+    """Measurement noise of one fused reading (see the module docstring for the formulas); the
+    config's ``[sensor.fusion.noise]``, checked by :mod:`common.config`."""
 
-    range_floor_m: float = 0.01
-    bearing_floor_rad: float = math.radians(0.5)
-    corner_sigma_px: float = 0.5
-    range_gain: float = 2.0  # k_px: all four corners and the solve, beyond one pixel's noise
-
-    def __post_init__(self) -> None:
-        for name in ("range_floor_m", "bearing_floor_rad", "corner_sigma_px", "range_gain"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v >= 0):
-                raise ValueError(f"NoiseModel.{name} must be a finite number >= 0, got {v}")
+    range_floor_m: NonNegativeFloat = 0.01
+    bearing_floor_rad: NonNegativeFloat = math.radians(0.5)
+    corner_sigma_px: NonNegativeFloat = 0.5
+    range_gain: NonNegativeFloat = 2.0  # k_px: the four corners and the solve, beyond one pixel
 
     def range_var(self, range_m: float, focal_px: float, size_m: float) -> float:
         pix = self.range_gain * self.corner_sigma_px * range_m**2 / (focal_px * size_m)
@@ -60,23 +56,18 @@ class NoiseModel:
         return self.bearing_floor_rad**2 + (self.corner_sigma_px / focal_px) ** 2
 
 
-@dataclass(frozen=True)
+@config_dataclass
 class FusionConfig:
-    """How per-frame readings of one tag are combined."""
+    """How per-frame readings of one tag are combined: the config's ``[sensor.fusion]``,
+    checked by :mod:`common.config` (a bad key raises its ConfigError, naming the key)."""
 
-    min_frames: int = 3
-    outlier_k: float = 3.5
-    range_spread_floor_frac: float = 0.003  # MAD floor, as a fraction of the range
-    bearing_spread_floor_rad: float = math.radians(0.05)
-    detrend: bool = True  # take a robust linear trend in time out first (car moving)
-    detrend_min_frames: int = 5
+    min_frames: PositiveInt = 3
+    outlier_k: PositiveFloat = 3.5
+    range_spread_floor_frac: NonNegativeFloat = 0.003  # MAD floor, as a fraction of the range
+    bearing_spread_floor_rad: NonNegativeFloat = math.radians(0.05)
+    detrend: Bool = True  # take a robust linear trend in time out first (car moving)
+    detrend_min_frames: PositiveInt = 5
     noise: NoiseModel = field(default_factory=NoiseModel)
-
-    def __post_init__(self) -> None:
-        if self.min_frames < 1:
-            raise ValueError(f"FusionConfig.min_frames must be >= 1, got {self.min_frames}")
-        if not self.outlier_k > 0:
-            raise ValueError(f"FusionConfig.outlier_k must be > 0, got {self.outlier_k}")
 
 
 @dataclass(frozen=True)

@@ -26,11 +26,13 @@ import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Annotated
 
 import numpy as np
+from annotated_types import Interval
 from numpy.typing import NDArray
 
-from common.errors import PicarSlamError
+from common.config import Bool, Float, NonNegativeFloat, PositiveFloat, config_dataclass
 from slam.landmark_ids import TagFamily
 from vision.camera import CameraModel
 from vision.decoders import DecoderError, RawDetection
@@ -39,11 +41,7 @@ from vision.refine import RefinedCorners, refine_corners
 FloatArray = NDArray[np.float64]
 
 
-class TrackConfigError(PicarSlamError, ValueError):
-    """A tracking setting is unusable; the message names the key."""
-
-
-@dataclass(frozen=True)
+@config_dataclass
 class TrackConfig:
     """How codes are followed between full-frame decodes (see the module doc).
 
@@ -53,30 +51,18 @@ class TrackConfig:
     every frame while there is nothing to follow.
     ``max_gap_s``: tracks whose last frame is older than this are dropped (decode instead).
     ``region_margin``: the re-decoded region extends this fraction of the code's size beyond it.
+
+    The config's ``[sensor.track]``, checked by :mod:`common.config` (a bad key raises its
+    ConfigError, naming the key).
     """
 
-    enabled: bool = True
-    decode_period_s: float = 0.25
-    max_gap_s: float = 0.2
-    max_line_rms_px: float = 0.5
-    min_points_frac: float = 0.6
-    max_jump_modules: float = 1.0
-    region_margin: float = 0.6
-
-    def __post_init__(self) -> None:
-        positive = ("decode_period_s", "max_gap_s", "max_line_rms_px", "max_jump_modules")
-        for name in positive:
-            v = getattr(self, name)
-            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
-                raise TrackConfigError(f"key 'track.{name}': must be a number > 0, got {v!r}")
-        if not 0.0 <= self.min_points_frac <= 1.0:
-            raise TrackConfigError(
-                f"key 'track.min_points_frac': must be in [0, 1], got {self.min_points_frac!r}"
-            )
-        if not self.region_margin >= 0.0:
-            raise TrackConfigError(
-                f"key 'track.region_margin': must be >= 0, got {self.region_margin!r}"
-            )
+    enabled: Bool = True
+    decode_period_s: PositiveFloat = 0.25
+    max_gap_s: PositiveFloat = 0.2
+    max_line_rms_px: PositiveFloat = 0.5
+    min_points_frac: Annotated[Float, Interval(ge=0, le=1)] = 0.6
+    max_jump_modules: PositiveFloat = 1.0
+    region_margin: NonNegativeFloat = 0.6
 
 
 @dataclass

@@ -51,7 +51,10 @@ Keys (top level; unknown keys are refused):
     bounds. They stop the simulated car; they are not drawn into camera frames and do not hide
     codes.
 
-Validation errors are :class:`WorldFileError` and name the offending key (``landmarks[2].x``).
+A world file is checked by the one config validator (:mod:`common.config`, :class:`WorldFile`):
+an unknown key is refused with a "did you mean", a wrong value with what is allowed, and the
+world's geometry (bounds, stands, obstacles) by :func:`validate_world`; every error is one
+:class:`~common.config.ConfigError` naming the file and the key (``w.json: landmarks[2].x: ...``).
 """
 
 from __future__ import annotations
@@ -59,7 +62,6 @@ from __future__ import annotations
 import json
 import math
 import tomllib
-from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -68,7 +70,16 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from common.errors import PicarSlamError
+from common.config import (
+    ConfigError,
+    Float,
+    Int,
+    NonNegativeFloat,
+    PositiveFloat,
+    Str,
+    config_dataclass,
+    validate,
+)
 from slam.landmark_ids import DEFAULT_FAMILY, LandmarkIdError, TagFamily, landmark_key, parse_family
 
 WORLD_FORMAT = "picar-slam-world"
@@ -77,31 +88,7 @@ DEFAULT_STAND_RADIUS = 0.15
 DEFAULT_TAG_SIZE = 0.20
 DEFAULT_TAG_HEIGHT = 0.22
 
-_TOP_KEYS = {
-    "format",
-    "version",
-    "name",
-    "bounds",
-    "stand_radius",
-    "tag_size_m",
-    "tag_height",
-    "start",
-    "landmarks",
-    "obstacles",
-}
-_LANDMARK_KEYS = {"id", "family", "x", "y", "facing", "facing_deg", "size_m", "height"}
-_START_KEYS = {"x", "y", "theta", "theta_deg"}
-
-
-class WorldFileError(PicarSlamError, ValueError):
-    """A world file or world value is invalid. ``key`` names the offending entry."""
-
-    def __init__(self, key: str, message: str, source: str | None = None) -> None:
-        self.key = key
-        self.problem = message
-        self.source = source
-        where = f"world file {source}: " if source else "world: "
-        super().__init__(f"{where}{key}: {message}")
+WorldFileError = ConfigError  # the one config error (common.config), by its old name
 
 
 @dataclass(frozen=True)
@@ -153,7 +140,7 @@ class World:
 
     def __post_init__(self) -> None:
         if len(self.bounds) != 4:
-            raise WorldFileError("bounds", f"must be (xmin, ymin, xmax, ymax), got {self.bounds}")
+            raise ConfigError("bounds", f"must be (xmin, ymin, xmax, ymax), got {self.bounds}")
         object.__setattr__(self, "bounds", tuple(float(b) for b in self.bounds))
         object.__setattr__(self, "start", tuple(float(v) for v in self.start))
         obstacles = []
@@ -161,9 +148,7 @@ class World:
             try:
                 obstacles.append(np.asarray(poly, dtype=float))
             except (TypeError, ValueError):
-                raise WorldFileError(
-                    f"obstacles[{k}]", "must be a list of [x, y] vertices"
-                ) from None
+                raise ConfigError(f"obstacles[{k}]", "must be a list of [x, y] vertices") from None
         object.__setattr__(self, "obstacles", obstacles)
         validate_world(self)
 
@@ -235,46 +220,46 @@ def point_in_polygon(p: NDArray[np.float64], poly: NDArray[np.float64]) -> bool:
 
 
 def validate_world(world: World) -> None:
-    """Check a world's consistency; raises :class:`WorldFileError` naming the key."""
+    """Check a world's geometry; raises :class:`~common.config.ConfigError` naming the key."""
     xmin, ymin, xmax, ymax = world.bounds
     if not (xmin < xmax and ymin < ymax):
-        raise WorldFileError("bounds", f"need xmin < xmax and ymin < ymax, got {world.bounds}")
+        raise ConfigError("bounds", f"need xmin < xmax and ymin < ymax, got {world.bounds}")
     r = world.stand_radius
     if not (math.isfinite(r) and r >= 0.0):
-        raise WorldFileError("stand_radius", f"must be a finite number >= 0, got {r}")
+        raise ConfigError("stand_radius", f"must be a finite number >= 0, got {r}")
     seen: dict[int, int] = {}
     for i, lm in enumerate(world.landmarks):
         key = f"landmarks[{i}]"
         try:
             lm_key = lm.key
         except LandmarkIdError as exc:
-            raise WorldFileError(f"{key}.id", str(exc)) from None
+            raise ConfigError(f"{key}.id", str(exc)) from None
         if lm_key in seen:
-            raise WorldFileError(
+            raise ConfigError(
                 f"{key}.id", f"{lm.label} is used twice (also landmarks[{seen[lm_key]}])"
             )
         seen[lm_key] = i
         if not (lm.size_m > 0.0 and math.isfinite(lm.size_m)):
-            raise WorldFileError(f"{key}.size_m", f"must be > 0, got {lm.size_m}")
+            raise ConfigError(f"{key}.size_m", f"must be > 0, got {lm.size_m}")
         if not (lm.height >= lm.size_m / 2.0 and math.isfinite(lm.height)):
-            raise WorldFileError(
+            raise ConfigError(
                 f"{key}.height",
                 f"the code's centre height {lm.height} m puts its lower edge below the ground "
                 f"(size {lm.size_m} m): use a height >= {lm.size_m / 2.0}",
             )
         if not (xmin + r <= lm.x <= xmax - r):
-            raise WorldFileError(
+            raise ConfigError(
                 f"{key}.x", f"{lm.x} puts the stand (radius {r}) outside the bounds {xmin}..{xmax}"
             )
         if not (ymin + r <= lm.y <= ymax - r):
-            raise WorldFileError(
+            raise ConfigError(
                 f"{key}.y", f"{lm.y} puts the stand (radius {r}) outside the bounds {ymin}..{ymax}"
             )
         for j in range(i):
             other = world.landmarks[j]
             d = math.hypot(lm.x - other.x, lm.y - other.y)
             if d < 2.0 * r:
-                raise WorldFileError(
+                raise ConfigError(
                     key,
                     f"stand of {lm.label} overlaps the stand of {other.label} "
                     f"(centres {d:.3f} m apart, need >= {2.0 * r:.3f} m)",
@@ -283,143 +268,139 @@ def validate_world(world: World) -> None:
         key = f"obstacles[{k}]"
         p = np.asarray(poly, dtype=float)
         if p.ndim != 2 or p.shape[0] < 3 or p.shape[1] != 2 or not np.all(np.isfinite(p)):
-            raise WorldFileError(key, "must be a list of at least three finite [x, y] vertices")
+            raise ConfigError(key, "must be a list of at least three finite [x, y] vertices")
         if (
             p[:, 0].min() < xmin
             or p[:, 0].max() > xmax
             or p[:, 1].min() < ymin
             or (p[:, 1].max() > ymax)
         ):
-            raise WorldFileError(key, f"has vertices outside the bounds {world.bounds}")
+            raise ConfigError(key, f"has vertices outside the bounds {world.bounds}")
         for i, lm in enumerate(world.landmarks):
             if point_polygon_distance(lm.xy, p) < r:
-                raise WorldFileError(
-                    f"landmarks[{i}]", f"stand of {lm.label} overlaps obstacles[{k}]"
-                )
+                raise ConfigError(f"landmarks[{i}]", f"stand of {lm.label} overlaps obstacles[{k}]")
     sx, sy, _ = world.start
     if not (xmin < sx < xmax and ymin < sy < ymax):
-        raise WorldFileError("start", f"({sx}, {sy}) is outside the bounds {world.bounds}")
+        raise ConfigError("start", f"({sx}, {sy}) is outside the bounds {world.bounds}")
 
 
 # ----------------------------------------------------------------------------- parsing
 
 
-def _number(value: Any, key: str, source: str | None) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise WorldFileError(key, f"must be a number, got {value!r}", source)
-    v = float(value)
-    if not math.isfinite(v):
-        raise WorldFileError(key, f"must be finite, got {value!r}", source)
-    return v
-
-
-def _angle(d: Mapping[str, Any], name: str, key: str, source: str | None, default: float | None):
-    rad, deg = name, f"{name}_deg"
-    if rad in d and deg in d:
-        raise WorldFileError(f"{key}.{rad}", f"give either {rad} or {deg}, not both", source)
-    if rad in d:
-        return _number(d[rad], f"{key}.{rad}", source)
-    if deg in d:
-        return math.radians(_number(d[deg], f"{key}.{deg}", source))
+def _one_angle(rad: float | None, deg: float | None, name: str, default: float | None) -> float:
+    """An angle given in radians (``name``) or degrees (``name_deg``), not both."""
+    if rad is not None and deg is not None:
+        raise ConfigError(name, f"give either {name} or {name}_deg, not both")
+    if rad is not None:
+        return rad
+    if deg is not None:
+        return math.radians(deg)
     if default is None:
-        raise WorldFileError(f"{key}.{rad}", f"missing (give {rad} in rad or {deg})", source)
+        raise ConfigError(name, f"missing (give {name} in rad or {name}_deg)")
     return default
 
 
-def _check_keys(d: Any, allowed: set[str], key: str, source: str | None) -> None:
-    if not isinstance(d, Mapping):
-        raise WorldFileError(key or "(top level)", "must be an object / table", source)
-    unknown = sorted(set(d) - allowed)
-    if unknown:
-        where = f"{key}." if key else ""
-        raise WorldFileError(
-            f"{where}{unknown[0]}",
-            f"unknown key (allowed: {', '.join(sorted(allowed))})",
-            source,
-        )
+@config_dataclass
+class StartEntry:
+    """The world file's ``start``: the car's initial true pose."""
+
+    x: Float = 0.0
+    y: Float = 0.0
+    theta: Float | None = None
+    theta_deg: Float | None = None
+
+    def __post_init__(self) -> None:
+        self.pose()  # theta or theta_deg, not both
+
+    def pose(self) -> tuple[float, float, float]:
+        return (self.x, self.y, _one_angle(self.theta, self.theta_deg, "theta", 0.0))
 
 
-def world_from_dict(data: Any, source: str | None = None) -> World:
-    """Build and validate a :class:`World` from a parsed world file."""
-    _check_keys(data, _TOP_KEYS, "", source)
-    if "format" in data and data["format"] != WORLD_FORMAT:
-        raise WorldFileError(
-            "format", f"expected {WORLD_FORMAT!r}, got {data['format']!r}: not a world file", source
-        )
-    if "version" in data and data["version"] != WORLD_VERSION:
-        raise WorldFileError(
-            "version", f"version {data['version']!r} is not supported (this reads 1)", source
-        )
-    name = data.get("name", "")
-    if not isinstance(name, str):
-        raise WorldFileError("name", f"must be text, got {name!r}", source)
-    if "bounds" not in data:
-        raise WorldFileError("bounds", "missing: give [xmin, ymin, xmax, ymax] in metres", source)
-    b = data["bounds"]
-    if not isinstance(b, Sequence) or isinstance(b, str) or len(b) != 4:
-        raise WorldFileError("bounds", f"must be [xmin, ymin, xmax, ymax], got {b!r}", source)
-    bounds = tuple(_number(v, f"bounds[{i}]", source) for i, v in enumerate(b))
-    stand_radius = _number(data.get("stand_radius", DEFAULT_STAND_RADIUS), "stand_radius", source)
-    size_default = _number(data.get("tag_size_m", DEFAULT_TAG_SIZE), "tag_size_m", source)
-    height_default = _number(data.get("tag_height", DEFAULT_TAG_HEIGHT), "tag_height", source)
-    if size_default <= 0:
-        raise WorldFileError("tag_size_m", f"must be > 0, got {size_default}", source)
+@config_dataclass
+class LandmarkEntry:
+    """One entry of the world file's ``landmarks`` (``size_m``, ``height``: the file's
+    ``tag_size_m`` and ``tag_height`` when not given)."""
 
-    start = (0.0, 0.0, 0.0)
-    if "start" in data:
-        s = data["start"]
-        _check_keys(s, _START_KEYS, "start", source)
-        start = (
-            _number(s.get("x", 0.0), "start.x", source),
-            _number(s.get("y", 0.0), "start.y", source),
-            _angle(s, "theta", "start", source, 0.0),
-        )
+    id: Int
+    x: Float
+    y: Float
+    family: Str = DEFAULT_FAMILY.value
+    facing: Float | None = None
+    facing_deg: Float | None = None
+    size_m: PositiveFloat | None = None
+    height: Float | None = None
 
-    raw_lms = data.get("landmarks", [])
-    if not isinstance(raw_lms, Sequence) or isinstance(raw_lms, str):
-        raise WorldFileError("landmarks", "must be a list of landmark objects", source)
-    landmarks = []
-    for i, d in enumerate(raw_lms):
-        key = f"landmarks[{i}]"
-        _check_keys(d, _LANDMARK_KEYS, key, source)
-        for req in ("id", "x", "y"):
-            if req not in d:
-                raise WorldFileError(f"{key}.{req}", "missing", source)
-        tag_id = d["id"]
-        if isinstance(tag_id, bool) or not isinstance(tag_id, int):
-            raise WorldFileError(f"{key}.id", f"must be an integer, got {tag_id!r}", source)
+    def __post_init__(self) -> None:
         try:
-            family = parse_family(d.get("family", DEFAULT_FAMILY))
+            parse_family(self.family)
         except LandmarkIdError as exc:
-            raise WorldFileError(f"{key}.family", str(exc), source) from None
-        landmarks.append(
-            WorldLandmark(
-                tag_id=tag_id,
-                x=_number(d["x"], f"{key}.x", source),
-                y=_number(d["y"], f"{key}.y", source),
-                facing=_angle(d, "facing", key, source, None),
-                size_m=_number(d.get("size_m", size_default), f"{key}.size_m", source),
-                height=_number(d.get("height", height_default), f"{key}.height", source),
-                family=family,
-            )
+            raise ConfigError("family", str(exc)) from None
+        self.facing_rad()  # facing or facing_deg, exactly one
+
+    def facing_rad(self) -> float:
+        return _one_angle(self.facing, self.facing_deg, "facing", None)
+
+    def landmark(self, size_m: float, height: float) -> WorldLandmark:
+        return WorldLandmark(
+            tag_id=self.id,
+            x=self.x,
+            y=self.y,
+            facing=self.facing_rad(),
+            size_m=size_m if self.size_m is None else self.size_m,
+            height=height if self.height is None else self.height,
+            family=parse_family(self.family),
         )
 
-    raw_obs = data.get("obstacles", [])
-    if not isinstance(raw_obs, Sequence) or isinstance(raw_obs, str):
-        raise WorldFileError("obstacles", "must be a list of polygons", source)
-    try:
+
+Vertex = tuple[Float, Float]
+
+
+@config_dataclass
+class WorldFile:
+    """A world file as read (the module doc lists the keys), checked by :mod:`common.config`:
+    unknown keys are refused with a "did you mean", every error names its key
+    (``landmarks[3].size_m``); :meth:`world` builds the :class:`World` and checks its geometry."""
+
+    bounds: tuple[Float, Float, Float, Float]
+    format: Str = WORLD_FORMAT
+    version: Int = WORLD_VERSION
+    name: Str = ""
+    stand_radius: NonNegativeFloat = DEFAULT_STAND_RADIUS
+    tag_size_m: PositiveFloat = DEFAULT_TAG_SIZE
+    tag_height: Float = DEFAULT_TAG_HEIGHT
+    start: StartEntry = field(default_factory=StartEntry)
+    landmarks: tuple[LandmarkEntry, ...] = ()
+    obstacles: tuple[tuple[Vertex, ...], ...] = ()  # World checks each has three vertices
+
+    def __post_init__(self) -> None:
+        if self.format != WORLD_FORMAT:
+            raise ConfigError(
+                "format", f"expected {WORLD_FORMAT!r}, got {self.format!r}: not a world file"
+            )
+        if self.version != WORLD_VERSION:
+            raise ConfigError(
+                "version", f"version {self.version!r} is not supported (this reads {WORLD_VERSION})"
+            )
+
+    def world(self) -> World:
+        """The world; :class:`ConfigError` naming the key when its geometry is wrong."""
         return World(
-            bounds=bounds,  # type: ignore[arg-type]
-            landmarks=landmarks,
-            obstacles=list(raw_obs),  # World makes them arrays and checks them
-            stand_radius=stand_radius,
-            start=start,
-            name=name,
+            bounds=self.bounds,
+            landmarks=[lm.landmark(self.tag_size_m, self.tag_height) for lm in self.landmarks],
+            obstacles=[np.array(poly, dtype=float).reshape(-1, 2) for poly in self.obstacles],
+            stand_radius=self.stand_radius,
+            start=self.start.pose(),
+            name=self.name,
         )
-    except WorldFileError as e:
-        if source is None or e.source is not None:
-            raise
-        raise WorldFileError(e.key, e.problem, source) from None
+
+
+def world_from_dict(data: object, source: str | None = None) -> World:
+    """Build and validate a :class:`World` from a parsed world file (``source``: the file)."""
+    checked = validate(WorldFile, data, source=source)
+    try:
+        return checked.world()
+    except ConfigError as exc:
+        raise exc.within(source) from None
 
 
 def load_world(path: str | Path) -> World:
@@ -429,7 +410,7 @@ def load_world(path: str | Path) -> World:
     try:
         raw = p.read_bytes()
     except OSError as e:
-        raise WorldFileError("(file)", f"cannot read: {e.strerror or e}", src) from None
+        raise ConfigError("(file)", f"cannot read: {e.strerror or e}", src) from None
     try:
         if p.suffix.lower() == ".toml":
             data = tomllib.loads(raw.decode("utf-8"))
@@ -437,7 +418,7 @@ def load_world(path: str | Path) -> World:
             data = json.loads(raw.decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError, tomllib.TOMLDecodeError) as e:
         kind = p.suffix.lstrip(".") or "JSON"
-        raise WorldFileError("(file)", f"not valid {kind}: {e}", src) from None
+        raise ConfigError("(file)", f"not valid {kind}: {e}", src) from None
     return world_from_dict(data, src)
 
 

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from common.config import ConfigError
 from hardware.sim.world import (
     World,
     WorldFileError,
@@ -86,6 +87,33 @@ def test_invalid_world_names_the_key(data: dict, key: str) -> None:
         world_from_dict(data, "w.json")
     assert err.value.key == key
     assert f"w.json: {key}:" in str(err.value)
+
+
+@pytest.mark.parametrize(
+    ("data", "message"),
+    [
+        (_lm(1, size_m=-0.1), "landmarks[1].size_m: must be > 0 (got -0.1)"),
+        (_lm(1, size=0.1), "landmarks[1].size: unknown key; did you mean 'size_m'?"),
+        (_with(landmark=[]), "landmark: unknown key; did you mean 'landmarks'?"),
+        (_with(start={"theta_dg": 90}), "start.theta_dg: unknown key; did you mean 'theta_deg'?"),
+        ({"landmarks": []}, "bounds: is required: give it a value"),
+        (_with(bounds=[1, 2, 3]), "bounds: must be a list of 4 values (got [1, 2, 3])"),
+        (_lm(0, id=True), "landmarks[0].id: True is not an integer (a whole number)"),
+        (_lm(0, x=float("nan")), "landmarks[0].x: nan is not a number: use a finite value"),
+        (_with(obstacles=[[[0, 0, 1], [1, 0], [1, 1]]]), "obstacles[0][0]: must be a list of 2"),
+    ],
+)
+def test_a_bad_entry_is_one_config_error_naming_file_and_key(
+    tmp_path: Path, data: dict[str, object], message: str
+) -> None:
+    """The world file is read by the one config validator: the same error as a config file's,
+    the whole key path, a "did you mean" for a near miss (then the keys the table knows)."""
+    path = tmp_path / "w.json"
+    path.write_text(json.dumps(data))
+    with pytest.raises(ConfigError) as err:
+        load_world(path)
+    assert str(err.value).startswith(f"{path}: {message}")
+    assert "\n" not in str(err.value)
 
 
 def test_load_json_and_toml_and_bad_files(tmp_path: Path) -> None:

@@ -94,6 +94,39 @@ def test_the_sensor_table_is_checked_by_the_sensor(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize(
+    ("text", "problem"),
+    [
+        ("[sensor.fusion]\nmin_frames = 0\n", "sensor.fusion.min_frames: must be >= 1 (got 0)"),
+        (
+            "[sensor.fusion]\nmin_frame = 3\n",
+            "sensor.fusion.min_frame: unknown key; did you mean 'min_frames'?",
+        ),
+        (
+            "[sensor.fusion.noise]\nrange_floor_m = -0.01\n",
+            "sensor.fusion.noise.range_floor_m: must be >= 0 (got -0.01)",
+        ),
+        ('[sensor.track]\nenabled = "no"\n', "sensor.track.enabled: 'no' is not true or false"),
+        (
+            "[sensor.track]\nmax_gap = 0.2\n",
+            "sensor.track.max_gap: unknown key; did you mean 'max_gap_s'?",
+        ),
+        (
+            "[sensor.track]\nmin_points_frac = 1.5\n",
+            "sensor.track.min_points_frac: must be in 0..1 (got 1.5)",
+        ),
+        ("[sensor]\ntrack = 3\n", "sensor.track: expected a table [sensor.track], not 3"),
+    ],
+)
+def test_the_sensors_nested_tables_are_checked_with_the_whole_key(
+    tmp_path: Path, text: str, problem: str
+) -> None:
+    path = write(tmp_path, text)
+    with pytest.raises(ConfigError) as err:
+        load_config(path)
+    assert str(err.value).startswith(f"{path}: {problem}")  # (unknown keys: then the known)
+
+
+@pytest.mark.parametrize(
     ("content", "expected"),
     [
         (b"[loop]\nperiod_s = 0.5\n# caf\xe9\n", r"not UTF-8 text \(byte 0xe9 at line 3\)"),

@@ -55,6 +55,10 @@ def test_the_service_schema_accepts_the_init_config_and_refuses_unknown_keys(
         {"loop": {"period": 0.5}},
         {"sim": {"camera_fpz": 16.0}},
         {"sensor": {"fusion": {"noise": {"range_flor_m": 0.02}}}},
+        {"sensor": {"fusion": {"min_frames": 0}}},  # the nested tables' ranges too
+        {"sensor": {"fusion": {"noise": {"corner_sigma_px": -1.0}}}},
+        {"sensor": {"track": {"min_points_frac": 1.5}}},
+        {"sensor": {"track": {"enabled": "yes"}}},
         {"sensor": {"frames_per_step": 3}},  # set as loop.frames_per_step
         {"loop": {"period_s": "fast"}},
         {"loop": {"period_s": -1}},

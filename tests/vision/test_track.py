@@ -11,6 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
+from common.config import ConfigError
 from slam.landmark_ids import landmark_key
 from vision.camera import CameraModel
 from vision.decoders import make_decoder
@@ -19,7 +20,7 @@ from vision.refine import refine_corners
 from vision.render import TagPlacement, render_frame
 from vision.scenes import CAMERA_HEIGHT
 from vision.sensor import LandmarkSensor, SensorConfig
-from vision.track import TrackConfig, TrackConfigError, follow, renew_track
+from vision.track import TrackConfig, follow, renew_track
 
 CAM = CameraModel.default()
 MOUNT = CameraMounting(x=0.0, y=0.0, z=CAMERA_HEIGHT, lens_offset=0.0)
@@ -128,10 +129,12 @@ def test_a_covered_tag_is_dropped_not_followed() -> None:
 
 
 def test_track_config_errors_name_the_key() -> None:
-    with pytest.raises(TrackConfigError, match="track.decode_period_s"):
+    with pytest.raises(ConfigError, match=r"TrackConfig: decode_period_s: must be > 0 \(got 0\)"):
         TrackConfig(decode_period_s=0)
-    with pytest.raises(TrackConfigError, match="track.min_points_frac"):
+    with pytest.raises(ConfigError, match=r"min_points_frac: must be in 0\.\.1 \(got 1\.5\)"):
         TrackConfig(min_points_frac=1.5)
+    with pytest.raises(ConfigError, match="enabled: 'yes' is not true or false"):
+        TrackConfig(enabled="yes")  # type: ignore[arg-type]  # the wrong type on purpose
 
 
 def test_frames_with_nothing_to_follow_are_decoded_in_full() -> None:
