@@ -17,9 +17,20 @@ from server.state import LoopState
 
 def state(step: int) -> LoopState:
     """A small state (OffThread only passes references on: each is told apart by identity)."""
-    z = np.zeros(3)
     return LoopState(
-        step, 0.5 * step, "idle", None, True, z, np.eye(3), (), z[None], None, None, (0.0, 0.0), {}
+        step=step,
+        stamp=0.5 * step,
+        mode="idle",
+        fault=None,
+        simulated=True,
+        pose=np.zeros(3),
+        pose_cov=np.eye(3),
+        landmarks=(),
+        trail=np.zeros((1, 3)),
+        path=None,
+        route=None,
+        command=(0.0, 0.0),
+        health={},
     )
 
 
