@@ -67,12 +67,14 @@ class Server:
         while viser_port == self.port:
             viser_port = free_port()
         cfg = tmp / "picar.toml"
-        # overrun_streak: two shared cores also run a software-WebGL browser here; an overrun
-        # streak must not fault the car in the middle of the test (the API tests cover faults)
+        # overrun_streak and the deadlines: two shared cores also run a software-WebGL browser
+        # here; an overrun streak or a late vision worker must not fault the car in the middle
+        # of the test (the API, supervisor and fault tests cover faults)
         cfg.write_text(
             f'[service]\ntoken = "{TOKEN}"\ntoken_file = "{tmp / "token"}"\n'
             '[car]\nkind = "sim"\nsensor = "camera"\n'
             "[loop]\nframes_per_step = 8\noverrun_streak = 1000\n"
+            "perception_deadline_s = 3.0\nstage_deadline_s = 3.0\nheartbeat_timeout_s = 3.0\n"
         )
         self.log_path = tmp / "serve.log"
         env = {**os.environ, "HOME": str(tmp), "PYTHONUNBUFFERED": "1"}
