@@ -21,6 +21,7 @@ landmark_error_mean_m <= 0.02 m.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import tempfile
 import time
@@ -33,24 +34,48 @@ import numpy as np
 # in the perception worker the service spawns, which inherits sys.path)
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from filter_probe import FilterProbe
 from report import emit
 
+from hardware.sim.car import SimTruth  # noqa: E402
 from server.config import ServiceConfig, with_overrides  # noqa: E402
-from server.service import build_service  # noqa: E402
+from server.core import StepInputs, StepResult  # noqa: E402
+from server.service import Service, build_service  # noqa: E402
 from server.state import LoopState  # noqa: E402
 from tests.simparts import sim_clock
 
 
-def drive(minutes: float, seed: int) -> tuple[LoopState, int, float]:
-    """The state after ``minutes`` of the circle, the faults seen and the wall time."""
+def follow(svc: Service) -> FilterProbe:
+    """A probe that follows the service's filter: each step's records go to it as well."""
+    core = svc.loop.core
+    truth = svc.car.truth
+    assert isinstance(truth, SimTruth)
+    probe = FilterProbe(core.ekf, core.start, truth, core.t_last)
+    step = core.step
+
+    def probed(inputs: StepInputs, now: float) -> StepResult:
+        marks = len(core._lap_marks)
+        result = step(inputs, now)
+        probe.step(result.records, now, len(core._lap_marks) > marks)
+        return result
+
+    core.step = probed  # type: ignore[method-assign]
+    return probe
+
+
+def drive(
+    minutes: float, seed: int, sensor: str, settings: dict[str, dict[str, Any]] | None = None
+) -> tuple[LoopState, int, float, FilterProbe]:
+    """The state after ``minutes`` of the circle, the faults seen, the wall time and the
+    probe that followed the filter. ``settings``: config keys by section (``--set``)."""
     with tempfile.TemporaryDirectory(prefix="picar-map-laps-") as d:
-        cfg = with_overrides(
-            ServiceConfig(),
-            car={"kind": "sim", "sensor": "camera", "realtime": False, "seed": seed},
-            record={"enabled": False},
-            service={"token": "m" * 24, "token_file": str(Path(d) / "token")},
-        )
+        sections: dict[str, dict[str, Any]] = {k: dict(v) for k, v in (settings or {}).items()}
+        sections.setdefault("car", {}).update(kind="sim", sensor=sensor, realtime=False, seed=seed)
+        sections["record"] = {"enabled": False}
+        sections["service"] = {"token": "m" * 24, "token_file": str(Path(d) / "token")}
+        cfg = with_overrides(ServiceConfig(), **sections)
         svc = build_service(cfg)
+        probe = follow(svc)
         started = time.perf_counter()
         faults = 0
         try:
@@ -67,10 +92,10 @@ def drive(minutes: float, seed: int) -> tuple[LoopState, int, float]:
         finally:
             svc.loop.shutdown()
             svc.car.close()
-    return state, faults, time.perf_counter() - started
+    return state, faults, time.perf_counter() - started, probe
 
 
-def figures(state: LoopState, faults: int, seconds: float) -> dict[str, Any]:
+def figures(state: LoopState, faults: int, seconds: float, probe: FilterProbe) -> dict[str, Any]:
     marks = [m for m in state.laps.marks if m.semi_major_mean_m is not None]
     truth = state.reference_landmarks
     errors = [
@@ -87,6 +112,7 @@ def figures(state: LoopState, faults: int, seconds: float) -> dict[str, Any]:
         "landmark_error_mean_m": float(np.mean(errors)) if errors else None,
         "faults": faults,
         "seconds": seconds,
+        "probe": probe.summary(),
         "_marks": [(m.lap, m.step, m.semi_major_mean_m) for m in marks],
     }
 
@@ -105,19 +131,95 @@ def table(r: dict[str, Any]) -> str:
         f"semi-major last / lap 1: {ratio} (goal <= 0.33); last {f(last)} m (goal <= 0.03)",
         f"landmarks mapped {r['landmarks_mapped']}, landmark error mean "
         f"{f(r['landmark_error_mean_m'])} m (goal <= 0.02)",
+        "",
+        *probe_table(r["probe"]),
     ]
     return "\n".join(lines)
+
+
+PROBE_COLUMNS = (
+    ("fused", "readings_fused", "d"),
+    ("gated", "readings_gated", "d"),
+    ("refus", "readings_refused", "d"),
+    ("rz rms", "range_z_rms", ".2f"),
+    ("rz mean", "range_z_mean", ".2f"),
+    ("bz rms", "bearing_z_rms", ".2f"),
+    ("bz mean", "bearing_z_mean", ".2f"),
+    ("NIS", "nis_mean", ".2f"),
+    ("odo NEES/d", "odometry_nees_per_dof_mean", ".3f"),
+    ("pose NEES", "pose_nees_mean", ".2f"),
+    ("lm NEES", "landmark_nees_mean", ".2f"),
+    ("lm err", "landmark_err_mean", ".4f"),
+    ("aligned", "landmark_err_aligned_mean", ".4f"),
+    ("scale", "map_scale", ".4f"),
+)
+
+
+def probe_table(p: dict[str, Any]) -> list[str]:
+    """The probe's figures per lap (benchmarks/filter_probe.py)."""
+    head = f"{'lap':>4} " + " ".join(f"{name:>9}" for name, _, _ in PROBE_COLUMNS)
+    rows = []
+    for i, lap in enumerate(p["per_lap"], 1):
+        cells = []
+        for _, key, fmt in PROBE_COLUMNS:
+            v = lap[key]
+            cells.append(f"{'-':>9}" if v is None else f"{v:>9{fmt}}")
+        rows.append(f"{i:>4} " + " ".join(cells))
+    corr = p["range_z_lag1_corr"], p["bearing_z_lag1_corr"]
+    tail = [
+        "readings: z = (reading - truth) / its sigma (1 when R is right); NIS: 2 when consistent;"
+        " NEES: 3 (pose), 2 (landmark), per dof 1 (odometry)",
+        "lag-1 correlation of a landmark's z between consecutive steps: range "
+        + ", bearing ".join("-" if c is None else f"{c:.2f}" for c in corr),
+        *(
+            f"range {b['range_m'][0]:.2f}-{b['range_m'][1]:.2f} m: n {b['n']}, bias "
+            f"{1e3 * b['bias_m']:+.1f} mm, std {1e3 * b['std_m']:.1f} mm"
+            for b in p["range_buckets"]
+        ),
+    ]
+    return ["filter honesty per lap (against the simulator's truth):", head, *rows, *tail]
+
+
+def parse_settings(items: list[str]) -> dict[str, dict[str, Any]]:
+    """``["slam.gate_chi2=9.2", "sensor.fusion={...}"]`` as config sections; the value is JSON
+    (a bare word is a string). ValueError says which item is malformed."""
+    out: dict[str, dict[str, Any]] = {}
+    for item in items:
+        key, eq, text = item.partition("=")
+        section, dot, name = key.partition(".")
+        if not (eq and dot and section and name):
+            raise ValueError(f"--set {item!r}: write SECTION.KEY=VALUE")
+        try:
+            value = json.loads(text)
+        except json.JSONDecodeError:
+            value = text
+        out.setdefault(section, {})[name] = value
+    return out
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--minutes", type=float, default=3.0, help="simulated minutes (default 3)")
     ap.add_argument("--seed", type=int, default=0, help="the simulated car's seed")
+    ap.add_argument(
+        "--sensor", choices=("camera", "direct"), default="camera", help="default: camera"
+    )
     ap.add_argument("--json", action="store_true", help="one JSON object (the table on stderr)")
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=JSON",
+        help="a config key for the run, e.g. slam.speed_sigma_frac=0.05 (repeatable)",
+    )
     args = ap.parse_args()
     if not 0 < args.minutes <= 60:
         ap.error("--minutes: 0..60")
-    result = figures(*drive(args.minutes, args.seed))
+    try:
+        settings = parse_settings(args.set)
+    except ValueError as exc:
+        ap.error(str(exc))
+    result = figures(*drive(args.minutes, args.seed, args.sensor, settings))
     emit(result, table(result), args.json)
     return 0
 

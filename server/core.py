@@ -8,10 +8,10 @@ should do goes out as a :class:`StepResult`. The real-time shell (:mod:`server.l
 - :meth:`RobotCore.apply` for a request (start, stop, reset, load, fault...) under its lock, so an
   action takes effect at once;
 - :meth:`RobotCore.step` once per period with the step's perception and control history: predict
-  with the control pieces up to the readings' median time, correct/initialise there, predict on
-  to ``now``, then the navigator's command, checked by the collision guard in every mode
-  (:meth:`server.navigator.Navigator.guard`); the guard's verdict is published in the health
-  (``guard``) and, when it acts, its reason is the state's message;
+  with the control pieces up to each reading's time (in time order) and correct/initialise
+  there, predict on to ``now``, then the navigator's command, checked by the collision guard in
+  every mode (:meth:`server.navigator.Navigator.guard`); the guard's verdict is published in
+  the health (``guard``) and, when it acts, its reason is the state's message;
 - :meth:`RobotCore.state` to publish.
 
 A drive (circle, route) on a map with no landmark yet starts with the anchored start's hold
@@ -538,16 +538,18 @@ class RobotCore:
         now: float,
         figures: PerceptionFigures,
     ) -> None:
-        """Predict with the control applied since the last step, correct at the readings' time."""
-        obs = sorted(perceived.observations, key=lambda o: o.stamp)
-        t_prev = self.t_last
-        t_obs = float(np.median([o.stamp for o in obs])) if obs else now
-        t_obs = min(max(t_obs, t_prev), now)
-        for dt, u in control_pieces(controls, t_prev, t_obs):
-            self._predict(dt, u)
-        for o in obs:
+        """Predict with the control applied since the last step, correcting with each reading
+        at its own time (its stamp, within the step): a reading is the tag's view at that
+        moment, and the car turns while a step's tags are read at different times."""
+        t = self.t_last
+        for o in sorted(perceived.observations, key=lambda o: o.stamp):
+            stamp = float(o.stamp)
+            t_obs = min(max(stamp, t), now) if math.isfinite(stamp) else t
+            for dt, u in control_pieces(controls, t, t_obs):
+                self._predict(dt, u)
+            t = t_obs
             self._observe(o)
-        for dt, u in control_pieces(controls, t_obs, now):
+        for dt, u in control_pieces(controls, t, now):
             self._predict(dt, u)
         self.t_last = now
         self.health.perceived(figures, perceived.frames_used, perceived.foreign_codes)
@@ -555,12 +557,17 @@ class RobotCore:
         self._count_lap(now)
 
     def _predict(self, dt: float, u: Control) -> None:
+        """Predict over a piece of ``dt`` with control ``u``. The control's error is white at
+        the settings' sigmas per loop period (its variance over a piece is that times
+        ``period / dt``), so the pose's noise grows with time as a random walk, the same however
+        a step is cut into pieces (control changes, readings at their own times)."""
         if dt <= 0.0:
             return
         v, gamma = float(u[0]), float(u[1])
         s = self.settings
         sv = s.speed_sigma_frac * abs(v) + s.speed_sigma_min
-        U = ((sv**2, 0.0), (0.0, s.steering_sigma**2))
+        per = s.period_s / float(dt)
+        U = ((sv**2 * per, 0.0), (0.0, s.steering_sigma**2 * per))
         self._carry_out(Predict((v, gamma), U, float(dt), self.wheelbase))
 
     def _observe(self, o: Observation) -> None:

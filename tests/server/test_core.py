@@ -101,24 +101,49 @@ def test_prediction_integrates_the_applied_control_history_piece_by_piece() -> N
     for dt, u in ((0.3, (0.2, 0.1)), (0.1, (0.0, 0.0)), (0.1, (-0.1, -0.2))):
         pose = model.step(pose, np.array(u), dt)[0]
     assert np.allclose(result.state.pose, pose, atol=1e-12)
-    # the process noise grows with the speed: sigma_v = 0.1 |v| + 0.01
-    assert predicts[0].U[0][0] == pytest.approx((0.1 * 0.2 + 0.01) ** 2)
-    assert predicts[1].U[0][0] == pytest.approx(0.01**2)
+    # the process noise grows with the speed: sigma_v = 0.1 |v| + 0.01 per loop period (0.5 s),
+    # white: over a piece of dt its variance is that times period / dt
+    assert predicts[0].U[0][0] == pytest.approx((0.1 * 0.2 + 0.01) ** 2 * 0.5 / 0.3)
+    assert predicts[1].U[0][0] == pytest.approx(0.01**2 * 0.5 / 0.1)
+    assert predicts[2].U[1][1] == pytest.approx(0.05**2 * 0.5 / 0.1)
     assert core.t_last == 0.5
 
 
-def test_readings_correct_the_estimate_at_their_median_time() -> None:
+def test_readings_correct_the_estimate_at_their_own_times() -> None:
     core = make_core()
     obs = [
         Observation(i, 1.0 + i, 0.1, np.diag([1e-4, 1e-4]), stamp=s)
-        for i, s in ((1, 0.1), (2, 0.2), (3, 0.4))
+        for i, s in ((3, 0.4), (1, 0.1), (2, 0.2), (4, 0.4))
     ]
     result = core.step(StepInputs(Perceived(obs), [(0.0, (0.1, 0.0))]), 0.5)
     kinds = [(type(r).__name__, getattr(r, "dt", None)) for r in result.records]
-    assert [k for k, _ in kinds] == ["Predict", "Update", "Update", "Update", "Predict"]
-    assert kinds[0][1] == pytest.approx(0.2) and kinds[-1][1] == pytest.approx(0.3)
-    assert result.state.health["observations_new"] == 3
-    assert sorted(lm.landmark_id for lm in result.state.landmarks) == [1, 2, 3]
+    assert [k for k, _ in kinds] == ["Predict", "Update", "Predict", "Update", "Predict"] + [
+        "Update",
+        "Update",
+        "Predict",
+    ]
+    dts = [dt for _, dt in kinds if dt is not None]
+    assert dts == [pytest.approx(0.1), pytest.approx(0.1), pytest.approx(0.2), pytest.approx(0.1)]
+    updates = [r.landmark_id for r in result.records if isinstance(r, Update)]
+    assert updates == [1, 2, 3, 4]  # in time order
+    assert result.state.health["observations_new"] == 4
+    assert sorted(lm.landmark_id for lm in result.state.landmarks) == [1, 2, 3, 4]
+
+
+def test_the_process_noise_does_not_depend_on_how_a_step_is_cut() -> None:
+    """Readings at their own times cut a step into pieces; the pose's noise is a random walk in
+    time, so a step cut at three readings ends as uncertain as one that is not cut."""
+    history = [(0.0, (0.2, 0.3))]
+    whole = make_core()
+    whole.step(StepInputs(Perceived([]), history), 0.5)
+    cut = make_core()
+    stamps = (0.05, 0.2, 0.35)
+    obs = [Observation(9, 1.0, 0.0, np.diag([1e4, 1e4]), stamp=s) for s in stamps]  # no info
+    cut.step(StepInputs(Perceived(obs), history), 0.5)
+    assert np.allclose(cut.ekf.pose, whole.ekf.pose, atol=1e-12)
+    # dt = 0.5 in one piece vs four pieces: same trace to within the arc's curvature
+    assert np.trace(cut.ekf.pose_cov) == pytest.approx(np.trace(whole.ekf.pose_cov), rel=0.05)
+    # (the old noise, U per piece, gave the cut step about a quarter of the variance)
 
 
 def test_readings_are_counted_new_accepted_gated_or_refused() -> None:
