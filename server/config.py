@@ -208,14 +208,32 @@ class ServiceConfig:
     sensor: SensorTable = field(default_factory=dict)
 
 
-def sensor_settings(config: ServiceConfig, real_time: bool) -> dict[str, Any]:
+#: The fusion noise model's floors when the camera is exact (``vision.fusion.NoiseModel``): they
+#: stand for calibration and mounting errors that averaging frames cannot remove, and the
+#: simulated car's frames are rendered through the very camera model and mounting the sensor
+#: reads them with, so there are none. Measured in the default world (benchmarks/map_laps.py's
+#: probe): the fused readings' errors are 0.5 mm in range and 0.02 deg in bearing, against the
+#: floors' 10 mm and 0.5 deg. A ``[sensor] fusion.noise`` table given in the config wins.
+EXACT_CAMERA_FLOORS: dict[str, float] = {"range_floor_m": 0.0, "bearing_floor_rad": 0.0}
+
+
+def sensor_settings(
+    config: ServiceConfig, real_time: bool, exact_camera: bool = False
+) -> dict[str, Any]:
     """The landmark sensor's settings (``vision.sensor.SensorConfig.from_mapping``): the
     ``[sensor]`` table with the loop's frames per step and, when the loop runs in real time
     (``real_time``: the real car, or the simulated one on a real-time clock), its perception
     budget. A simulation on a fast clock has no deadline to keep: every frame is used, so that
-    its results do not depend on how busy the machine is."""
+    its results do not depend on how busy the machine is. ``exact_camera`` (the simulator's
+    frames read with its own lens and mounting): the noise model's floors are
+    :data:`EXACT_CAMERA_FLOORS` unless the table sets them."""
+    table = dict(config.sensor)
+    if exact_camera:
+        fusion = dict(table.get("fusion") or {})
+        fusion["noise"] = {**EXACT_CAMERA_FLOORS, **dict(fusion.get("noise") or {})}
+        table["fusion"] = fusion
     return {
-        **config.sensor,
+        **table,
         "frames_per_step": config.loop.frames_per_step,
         "budget_ms": config.loop.perception_budget_ms if real_time else None,
     }

@@ -225,7 +225,12 @@ def _build(config: ServiceConfig, car: Car, world: Any, token: str, opener: Open
             geometry.camera,
             registry,
             SensorConfig.from_mapping(
-                sensor_settings(config, real_time=not car.simulated or config.car.realtime)
+                sensor_settings(
+                    config,
+                    real_time=not car.simulated or config.car.realtime,
+                    # the simulator's frames read with its own lens and mounting
+                    exact_camera=car.simulated and camera_model is lens,
+                )
                 | _world_families(config, world)
             ),
         )

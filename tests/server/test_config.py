@@ -112,3 +112,23 @@ def test_undecodable_and_absurdly_nested_files_are_one_clear_line(
         load_config(f)
     message = str(info.value)
     assert "\n" not in message and message.startswith(str(f)) and len(message) < 300
+
+
+def test_an_exact_camera_has_no_calibration_floors_unless_the_config_sets_them() -> None:
+    from server.config import EXACT_CAMERA_FLOORS, sensor_settings
+    from vision.sensor import SensorConfig
+
+    cfg = ServiceConfig()
+    real = SensorConfig.from_mapping(sensor_settings(cfg, real_time=True))
+    sim = SensorConfig.from_mapping(sensor_settings(cfg, real_time=False, exact_camera=True))
+    assert real.fusion.noise.range_floor_m > 0 and real.fusion.noise.bearing_floor_rad > 0
+    assert sim.fusion.noise.range_floor_m == EXACT_CAMERA_FLOORS["range_floor_m"] == 0.0
+    assert sim.fusion.noise.bearing_floor_rad == EXACT_CAMERA_FLOORS["bearing_floor_rad"] == 0.0
+    # the rest of the model and of the table stays as configured
+    assert sim.fusion.noise.corner_sigma_px == real.fusion.noise.corner_sigma_px
+    mine = with_overrides(
+        cfg, sensor={"fusion": {"min_frames": 4, "noise": {"range_floor_m": 0.004}}}
+    )
+    given = SensorConfig.from_mapping(sensor_settings(mine, real_time=False, exact_camera=True))
+    assert given.fusion.noise.range_floor_m == 0.004 and given.fusion.min_frames == 4
+    assert given.fusion.noise.bearing_floor_rad == 0.0

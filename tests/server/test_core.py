@@ -130,6 +130,24 @@ def test_readings_correct_the_estimate_at_their_own_times() -> None:
     assert sorted(lm.landmark_id for lm in result.state.landmarks) == [1, 2, 3, 4]
 
 
+def test_a_reading_is_placed_from_the_pose_at_its_own_time() -> None:
+    """The car turns at 0.27 rad/s; two tags read exactly early and late in the step land where
+    they are (a reading applied at the step's median time was off by the turn between)."""
+    u = (0.2, 0.175)  # the circle's command
+    model = BicycleModel(WHEELBASE)
+    truth = {1: np.array([1.2, -0.5]), 2: np.array([1.0, 0.9])}
+    obs = []
+    for lid, stamp in ((1, 0.05), (2, 0.45)):
+        pose = model.move(np.zeros(3), u, stamp)
+        z, _, _ = observe(pose, truth[lid], (0.05, 0.0))
+        cov = np.diag([1e-6, 1e-8])
+        obs.append(Observation(lid, float(z[0]), float(z[1]), cov, stamp, (0.05, 0.0)))
+    core = make_core()
+    core.step(StepInputs(Perceived(obs), [(0.0, u)]), 0.5)
+    for lid, xy in truth.items():
+        assert np.allclose(core.ekf.landmark(lid)[0], xy, atol=1e-9)
+
+
 def test_the_process_noise_does_not_depend_on_how_a_step_is_cut() -> None:
     """Readings at their own times cut a step into pieces; the pose's noise is a random walk in
     time, so a step cut at three readings ends as uncertain as one that is not cut."""
