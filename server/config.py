@@ -29,9 +29,10 @@ Example::
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import field
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 from annotated_types import Interval
 
@@ -55,6 +56,9 @@ from server.anchor import START_OBSERVE_S
 from server.manual import MANUAL_MAX_SPEED
 from server.records import CALIBRATE_ODOMETRY
 from server.retention import KEEP_MB, KEEP_RUNS
+
+if TYPE_CHECKING:  # the simulator's config imports its camera model: only for typing
+    from hardware.sim.config import SimConfig
 
 MAX_BODY_BYTES = 64 * 1024  # of a request's body (a JSON action); the map upload has its own
 MIN_TOKEN_CHARS = 16
@@ -208,29 +212,72 @@ class ServiceConfig:
     sensor: SensorTable = field(default_factory=dict)
 
 
-#: The fusion noise model's floors when the camera is exact (``vision.fusion.NoiseModel``): they
-#: stand for calibration and mounting errors that averaging frames cannot remove, and the
-#: simulated car's frames are rendered through the very camera model and mounting the sensor
-#: reads them with, so there are none. Measured in the default world (benchmarks/map_laps.py's
-#: probe): the fused readings' errors are 0.5 mm in range and 0.02 deg in bearing, against the
-#: floors' 10 mm and 0.5 deg. A ``[sensor] fusion.noise`` table given in the config wins.
-EXACT_CAMERA_FLOORS: dict[str, float] = {"range_floor_m": 0.0, "bearing_floor_rad": 0.0}
+#: The fusion noise model (``vision.fusion.NoiseModel``) of the simulated camera, whose frames
+#: are rendered through the very lens and mounting the sensor reads them with. No floors: they
+#: stand for calibration and mounting errors that averaging frames cannot remove, and there are
+#: none. The corner noise and the range gain measured on such renders (``benchmarks/vision.py``,
+#: one frame each, 0.3..2 m): refined corners err by 0.06..0.13 px (median; the real camera's
+#: default is 0.5 px), and the range by about 0.6 times what that corner error predicts through
+#: the tag's apparent width (``r^2 / (f s)`` per pixel: 0.122 % = 1.5 mm at 1.25 m against
+#: 0.096 px x 26 mm/px = 2.5 mm; the default gain is 2). Measured in the default world
+#: (benchmarks/map_laps.py's probe): the fused readings err by 0.5 mm in range and 0.02 deg in
+#: bearing, against the real camera model's 10 mm and 0.5 deg floors alone. A ``[sensor]
+#: fusion.noise`` table given in the config wins, key by key.
+SIMULATED_CAMERA_NOISE: dict[str, float] = {
+    "range_floor_m": 0.0,
+    "bearing_floor_rad": 0.0,
+    "corner_sigma_px": 0.1,
+    "range_gain": 0.6,
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class OdometryNoise:
+    """The filter's process noise (``server.core.CoreSettings``, the ``slam`` keys of these
+    names): speed sigma ``frac * |v| + min`` and steering sigma, per loop period."""
+
+    speed_sigma_frac: float
+    speed_sigma_min: float
+    steering_sigma: float
+
+
+def odometry_noise(slam: SlamSection, sim: SimConfig | None, period_s: float) -> OdometryNoise:
+    """The filter's process noise: the ``slam`` section's, or for the simulated car (``sim``)
+    with the section at its defaults, the car's own drive error as its config states it. Its
+    speed scale error and steering offset are the error of every period's control (the filter's
+    noise is white per period: ``server.core``) and its per-tick noise averages over the
+    period's ticks; the speed floor (the lag and creep at low speed) stays the section's. The
+    defaults (10 % speed, 0.05 rad steering) are for the real car, whose drive has no encoder;
+    the simulated one errs by 3 % and 0.01 rad (measured by benchmarks/map_laps.py's probe: the
+    defaults' odometry NEES per degree of freedom is 0.03 there, 0.35 with its own)."""
+    given = OdometryNoise(slam.speed_sigma_frac, slam.speed_sigma_min, slam.steering_sigma)
+    default = SlamSection()
+    at_default = given == OdometryNoise(
+        default.speed_sigma_frac, default.speed_sigma_min, default.steering_sigma
+    )
+    if sim is None or not at_default:
+        return given
+    ticks = math.sqrt(sim.physics_dt / period_s)  # the mean of a period's ticks
+    return OdometryNoise(
+        abs(sim.speed_scale_error) + sim.speed_noise * ticks,
+        given.speed_sigma_min,
+        abs(sim.steering_offset) + sim.steering_noise * ticks,
+    )
 
 
 def sensor_settings(
-    config: ServiceConfig, real_time: bool, exact_camera: bool = False
+    config: ServiceConfig, real_time: bool, simulated_camera: bool = False
 ) -> dict[str, Any]:
     """The landmark sensor's settings (``vision.sensor.SensorConfig.from_mapping``): the
     ``[sensor]`` table with the loop's frames per step and, when the loop runs in real time
     (``real_time``: the real car, or the simulated one on a real-time clock), its perception
     budget. A simulation on a fast clock has no deadline to keep: every frame is used, so that
-    its results do not depend on how busy the machine is. ``exact_camera`` (the simulator's
-    frames read with its own lens and mounting): the noise model's floors are
-    :data:`EXACT_CAMERA_FLOORS` unless the table sets them."""
+    its results do not depend on how busy the machine is. ``simulated_camera``: the noise
+    model is :data:`SIMULATED_CAMERA_NOISE` where the table does not set it."""
     table = dict(config.sensor)
-    if exact_camera:
+    if simulated_camera:
         fusion = dict(table.get("fusion") or {})
-        fusion["noise"] = {**EXACT_CAMERA_FLOORS, **dict(fusion.get("noise") or {})}
+        fusion["noise"] = {**SIMULATED_CAMERA_NOISE, **dict(fusion.get("noise") or {})}
         table["fusion"] = fusion
     return {
         **table,

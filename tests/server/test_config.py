@@ -1,3 +1,4 @@
+import dataclasses
 from pathlib import Path
 
 import pytest
@@ -114,21 +115,43 @@ def test_undecodable_and_absurdly_nested_files_are_one_clear_line(
     assert "\n" not in message and message.startswith(str(f)) and len(message) < 300
 
 
-def test_an_exact_camera_has_no_calibration_floors_unless_the_config_sets_them() -> None:
-    from server.config import EXACT_CAMERA_FLOORS, sensor_settings
+def test_the_simulated_camera_has_its_own_noise_model_unless_the_config_sets_it() -> None:
+    from server.config import SIMULATED_CAMERA_NOISE, sensor_settings
     from vision.sensor import SensorConfig
 
     cfg = ServiceConfig()
     real = SensorConfig.from_mapping(sensor_settings(cfg, real_time=True))
-    sim = SensorConfig.from_mapping(sensor_settings(cfg, real_time=False, exact_camera=True))
+    sim = SensorConfig.from_mapping(sensor_settings(cfg, real_time=False, simulated_camera=True))
     assert real.fusion.noise.range_floor_m > 0 and real.fusion.noise.bearing_floor_rad > 0
-    assert sim.fusion.noise.range_floor_m == EXACT_CAMERA_FLOORS["range_floor_m"] == 0.0
-    assert sim.fusion.noise.bearing_floor_rad == EXACT_CAMERA_FLOORS["bearing_floor_rad"] == 0.0
-    # the rest of the model and of the table stays as configured
-    assert sim.fusion.noise.corner_sigma_px == real.fusion.noise.corner_sigma_px
+    assert sim.fusion.noise.range_floor_m == SIMULATED_CAMERA_NOISE["range_floor_m"] == 0.0
+    assert sim.fusion.noise.bearing_floor_rad == SIMULATED_CAMERA_NOISE["bearing_floor_rad"] == 0.0
+    assert sim.fusion.noise.corner_sigma_px == SIMULATED_CAMERA_NOISE["corner_sigma_px"]
+    assert sim.fusion.noise.corner_sigma_px < real.fusion.noise.corner_sigma_px
+    assert sim.fusion.noise.range_gain == SIMULATED_CAMERA_NOISE["range_gain"]
+    assert sim.fusion == dataclasses.replace(real.fusion, noise=sim.fusion.noise)  # the rest
     mine = with_overrides(
         cfg, sensor={"fusion": {"min_frames": 4, "noise": {"range_floor_m": 0.004}}}
     )
-    given = SensorConfig.from_mapping(sensor_settings(mine, real_time=False, exact_camera=True))
+    given = SensorConfig.from_mapping(sensor_settings(mine, real_time=False, simulated_camera=True))
     assert given.fusion.noise.range_floor_m == 0.004 and given.fusion.min_frames == 4
     assert given.fusion.noise.bearing_floor_rad == 0.0
+
+
+def test_the_simulated_car_gets_its_own_drive_error_as_process_noise() -> None:
+    from hardware.sim.config import SimConfig
+    from server.config import OdometryNoise, SlamSection, odometry_noise
+
+    slam = SlamSection()
+    real = odometry_noise(slam, None, 0.5)
+    assert real == OdometryNoise(slam.speed_sigma_frac, slam.speed_sigma_min, slam.steering_sigma)
+    sim = SimConfig()
+    own = odometry_noise(slam, sim, 0.5)
+    ticks = (sim.physics_dt / 0.5) ** 0.5  # the per-tick noise averaged over a period
+    assert own.speed_sigma_frac == pytest.approx(sim.speed_scale_error + sim.speed_noise * ticks)
+    assert own.steering_sigma == pytest.approx(sim.steering_offset + sim.steering_noise * ticks)
+    assert own.speed_sigma_min == slam.speed_sigma_min
+    assert own.speed_sigma_frac < real.speed_sigma_frac and own.steering_sigma < real.steering_sigma
+    # a slam section that sets its noise keeps it, on the simulated car too
+    mine = with_overrides(ServiceConfig(), slam={"steering_sigma": 0.02}).slam
+    assert odometry_noise(mine, sim, 0.5).steering_sigma == 0.02
+    assert odometry_noise(mine, sim, 0.5).speed_sigma_frac == slam.speed_sigma_frac

@@ -64,11 +64,14 @@ def test_circle_maps_every_landmark_consistently(mapped) -> None:
     rmse = float(np.sqrt(np.mean(np.sum(err**2, axis=1))))
     assert rmse < 0.10, f"landmark RMSE {rmse:.3f} m"
 
-    # Joint landmark NEES of the final map: chi-square with 2N dof, two-sided 95 %.
+    # Joint landmark NEES of the final map, with the map's joint covariance (the landmarks are
+    # correlated through the map frame they share, more with every lap: the sum of their
+    # marginal NEES is no chi-square): chi-square with 2N dof, two-sided 95 %.
     n = len(st.landmarks)
-    joint = sum(
-        float(e @ np.linalg.solve(lm.cov, e)) for e, lm in zip(err, st.landmarks, strict=True)
-    )
+    ekf = svc.loop.ekf
+    slots = [ekf.landmark_slot(lm.landmark_id) for lm in st.landmarks]
+    idx = np.ravel([(s, s + 1) for s in slots])
+    joint = float(err.ravel() @ np.linalg.solve(ekf.cov[np.ix_(idx, idx)], err.ravel()))
     lo, hi = chi2.ppf([0.025, 0.975], 2 * n)
     assert lo <= joint <= hi, f"landmark NEES {joint:.1f} outside [{lo:.1f}, {hi:.1f}]"
 
