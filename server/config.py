@@ -29,10 +29,9 @@ Example::
 from __future__ import annotations
 
 import dataclasses
-import math
 from dataclasses import field
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any, Literal
+from typing import Annotated, Any, Literal
 
 from annotated_types import Interval
 
@@ -56,9 +55,6 @@ from server.anchor import START_OBSERVE_S
 from server.manual import MANUAL_MAX_SPEED
 from server.records import CALIBRATE_ODOMETRY
 from server.retention import KEEP_MB, KEEP_RUNS
-
-if TYPE_CHECKING:  # the simulator's config imports its camera model: only for typing
-    from hardware.sim.config import SimConfig
 
 MAX_BODY_BYTES = 64 * 1024  # of a request's body (a JSON action); the map upload has its own
 MIN_TOKEN_CHARS = 16
@@ -229,40 +225,6 @@ SIMULATED_CAMERA_NOISE: dict[str, float] = {
     "corner_sigma_px": 0.1,
     "range_gain": 0.6,
 }
-
-
-@dataclasses.dataclass(frozen=True)
-class OdometryNoise:
-    """The filter's process noise (``server.core.CoreSettings``, the ``slam`` keys of these
-    names): speed sigma ``frac * |v| + min`` and steering sigma, per loop period."""
-
-    speed_sigma_frac: float
-    speed_sigma_min: float
-    steering_sigma: float
-
-
-def odometry_noise(slam: SlamSection, sim: SimConfig | None, period_s: float) -> OdometryNoise:
-    """The filter's process noise: the ``slam`` section's, or for the simulated car (``sim``)
-    with the section at its defaults, the car's own drive error as its config states it. Its
-    speed scale error and steering offset are the error of every period's control (the filter's
-    noise is white per period: ``server.core``) and its per-tick noise averages over the
-    period's ticks; the speed floor (the lag and creep at low speed) stays the section's. The
-    defaults (10 % speed, 0.05 rad steering) are for the real car, whose drive has no encoder;
-    the simulated one errs by 3 % and 0.01 rad (measured by benchmarks/map_laps.py's probe: the
-    defaults' odometry NEES per degree of freedom is 0.03 there, 0.35 with its own)."""
-    given = OdometryNoise(slam.speed_sigma_frac, slam.speed_sigma_min, slam.steering_sigma)
-    default = SlamSection()
-    at_default = given == OdometryNoise(
-        default.speed_sigma_frac, default.speed_sigma_min, default.steering_sigma
-    )
-    if sim is None or not at_default:
-        return given
-    ticks = math.sqrt(sim.physics_dt / period_s)  # the mean of a period's ticks
-    return OdometryNoise(
-        abs(sim.speed_scale_error) + sim.speed_noise * ticks,
-        given.speed_sigma_min,
-        abs(sim.steering_offset) + sim.steering_noise * ticks,
-    )
 
 
 def sensor_settings(

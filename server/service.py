@@ -17,7 +17,6 @@ from typing import Any
 import numpy as np
 
 from hardware.interfaces import Car
-from hardware.sim.config import SimConfig
 from navigation.command import DriveCommand
 from navigation.controller import CarLimits
 from navigation.follower import PathFollower
@@ -26,7 +25,7 @@ from navigation.path import NoPathError
 from navigation.world import ObstacleConfig
 from server.auth import load_or_create_token
 from server.car_factory import open_car
-from server.config import ServiceConfig, odometry_noise, sensor_settings
+from server.config import ServiceConfig, sensor_settings
 from server.core import CoreSettings
 from server.loop import ControlLoop, LoopFaultError, LoopSettings, Publisher
 from server.manual import ManualLimits
@@ -187,11 +186,6 @@ def build_service(
         raise
 
 
-def _sim_config(config: ServiceConfig) -> SimConfig:
-    """The simulated car's config (as ``server.car_factory`` builds the car from it)."""
-    return SimConfig.from_mapping(config.sim, where="sim")
-
-
 def _build(config: ServiceConfig, car: Car, world: Any, token: str, opener: Opener) -> Service:
     geometry = car.geometry
 
@@ -279,7 +273,6 @@ def _build(config: ServiceConfig, car: Car, world: Any, token: str, opener: Open
         ),
     )
     s = config.slam
-    noise = odometry_noise(s, _sim_config(config) if car.simulated else None, config.loop.period_s)
     initial_pose = s.initial_pose
     if car.simulated and car.truth is not None and s.initial_pose == (0.0, 0.0, 0.0):
         x, y, theta = (float(v) for v in car.truth.true_pose())
@@ -292,9 +285,9 @@ def _build(config: ServiceConfig, car: Car, world: Any, token: str, opener: Open
         core=CoreSettings(
             period_s=config.loop.period_s,
             overrun_streak=config.loop.overrun_streak,
-            speed_sigma_frac=noise.speed_sigma_frac,
-            speed_sigma_min=noise.speed_sigma_min,
-            steering_sigma=noise.steering_sigma,
+            speed_sigma_frac=s.speed_sigma_frac,
+            speed_sigma_min=s.speed_sigma_min,
+            steering_sigma=s.steering_sigma,
             initial_sigma_xy=s.initial_sigma_xy,
             initial_sigma_theta=s.initial_sigma_theta,
             gate_chi2=s.gate_chi2,

@@ -135,23 +135,3 @@ def test_the_simulated_camera_has_its_own_noise_model_unless_the_config_sets_it(
     given = SensorConfig.from_mapping(sensor_settings(mine, real_time=False, simulated_camera=True))
     assert given.fusion.noise.range_floor_m == 0.004 and given.fusion.min_frames == 4
     assert given.fusion.noise.bearing_floor_rad == 0.0
-
-
-def test_the_simulated_car_gets_its_own_drive_error_as_process_noise() -> None:
-    from hardware.sim.config import SimConfig
-    from server.config import OdometryNoise, SlamSection, odometry_noise
-
-    slam = SlamSection()
-    real = odometry_noise(slam, None, 0.5)
-    assert real == OdometryNoise(slam.speed_sigma_frac, slam.speed_sigma_min, slam.steering_sigma)
-    sim = SimConfig()
-    own = odometry_noise(slam, sim, 0.5)
-    ticks = (sim.physics_dt / 0.5) ** 0.5  # the per-tick noise averaged over a period
-    assert own.speed_sigma_frac == pytest.approx(sim.speed_scale_error + sim.speed_noise * ticks)
-    assert own.steering_sigma == pytest.approx(sim.steering_offset + sim.steering_noise * ticks)
-    assert own.speed_sigma_min == slam.speed_sigma_min
-    assert own.speed_sigma_frac < real.speed_sigma_frac and own.steering_sigma < real.steering_sigma
-    # a slam section that sets its noise keeps it, on the simulated car too
-    mine = with_overrides(ServiceConfig(), slam={"steering_sigma": 0.02}).slam
-    assert odometry_noise(mine, sim, 0.5).steering_sigma == 0.02
-    assert odometry_noise(mine, sim, 0.5).speed_sigma_frac == slam.speed_sigma_frac
