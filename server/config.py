@@ -208,14 +208,41 @@ class ServiceConfig:
     sensor: SensorTable = field(default_factory=dict)
 
 
-def sensor_settings(config: ServiceConfig, real_time: bool) -> dict[str, Any]:
+#: The fusion noise model (``vision.fusion.NoiseModel``) of the simulated camera, whose frames
+#: are rendered through the very lens and mounting the sensor reads them with. No floors: they
+#: stand for calibration and mounting errors that averaging frames cannot remove, and there are
+#: none. The corner noise and the range gain measured on such renders (``benchmarks/vision.py``,
+#: one frame each, 0.3..2 m): refined corners err by 0.06..0.13 px (median; the real camera's
+#: default is 0.5 px), and the range by about 0.6 times what that corner error predicts through
+#: the tag's apparent width (``r^2 / (f s)`` per pixel: 0.122 % = 1.5 mm at 1.25 m against
+#: 0.096 px x 26 mm/px = 2.5 mm; the default gain is 2). Measured in the default world
+#: (benchmarks/map_laps.py's probe): the fused readings err by 0.5 mm in range and 0.02 deg in
+#: bearing, against the real camera model's 10 mm and 0.5 deg floors alone. A ``[sensor]
+#: fusion.noise`` table given in the config wins, key by key.
+SIMULATED_CAMERA_NOISE: dict[str, float] = {
+    "range_floor_m": 0.0,
+    "bearing_floor_rad": 0.0,
+    "corner_sigma_px": 0.1,
+    "range_gain": 0.6,
+}
+
+
+def sensor_settings(
+    config: ServiceConfig, real_time: bool, simulated_camera: bool = False
+) -> dict[str, Any]:
     """The landmark sensor's settings (``vision.sensor.SensorConfig.from_mapping``): the
     ``[sensor]`` table with the loop's frames per step and, when the loop runs in real time
     (``real_time``: the real car, or the simulated one on a real-time clock), its perception
     budget. A simulation on a fast clock has no deadline to keep: every frame is used, so that
-    its results do not depend on how busy the machine is."""
+    its results do not depend on how busy the machine is. ``simulated_camera``: the noise
+    model is :data:`SIMULATED_CAMERA_NOISE` where the table does not set it."""
+    table = dict(config.sensor)
+    if simulated_camera:
+        fusion = dict(table.get("fusion") or {})
+        fusion["noise"] = {**SIMULATED_CAMERA_NOISE, **dict(fusion.get("noise") or {})}
+        table["fusion"] = fusion
     return {
-        **config.sensor,
+        **table,
         "frames_per_step": config.loop.frames_per_step,
         "budget_ms": config.loop.perception_budget_ms if real_time else None,
     }

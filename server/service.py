@@ -225,7 +225,12 @@ def _build(config: ServiceConfig, car: Car, world: Any, token: str, opener: Open
             geometry.camera,
             registry,
             SensorConfig.from_mapping(
-                sensor_settings(config, real_time=not car.simulated or config.car.realtime)
+                sensor_settings(
+                    config,
+                    real_time=not car.simulated or config.car.realtime,
+                    # rendered through the lens and mounting the sensor reads them with
+                    simulated_camera=car.simulated,
+                )
                 | _world_families(config, world)
             ),
         )

@@ -1,3 +1,4 @@
+import dataclasses
 from pathlib import Path
 
 import pytest
@@ -145,3 +146,25 @@ def test_undecodable_and_absurdly_nested_files_are_one_clear_line(
         load_config(f)
     message = str(info.value)
     assert "\n" not in message and message.startswith(str(f)) and len(message) < 300
+
+
+def test_the_simulated_camera_has_its_own_noise_model_unless_the_config_sets_it() -> None:
+    from server.config import SIMULATED_CAMERA_NOISE, sensor_settings
+    from vision.sensor import SensorConfig
+
+    cfg = ServiceConfig()
+    real = SensorConfig.from_mapping(sensor_settings(cfg, real_time=True))
+    sim = SensorConfig.from_mapping(sensor_settings(cfg, real_time=False, simulated_camera=True))
+    assert real.fusion.noise.range_floor_m > 0 and real.fusion.noise.bearing_floor_rad > 0
+    assert sim.fusion.noise.range_floor_m == SIMULATED_CAMERA_NOISE["range_floor_m"] == 0.0
+    assert sim.fusion.noise.bearing_floor_rad == SIMULATED_CAMERA_NOISE["bearing_floor_rad"] == 0.0
+    assert sim.fusion.noise.corner_sigma_px == SIMULATED_CAMERA_NOISE["corner_sigma_px"]
+    assert sim.fusion.noise.corner_sigma_px < real.fusion.noise.corner_sigma_px
+    assert sim.fusion.noise.range_gain == SIMULATED_CAMERA_NOISE["range_gain"]
+    assert sim.fusion == dataclasses.replace(real.fusion, noise=sim.fusion.noise)  # the rest
+    mine = with_overrides(
+        cfg, sensor={"fusion": {"min_frames": 4, "noise": {"range_floor_m": 0.004}}}
+    )
+    given = SensorConfig.from_mapping(sensor_settings(mine, real_time=False, simulated_camera=True))
+    assert given.fusion.noise.range_floor_m == 0.004 and given.fusion.min_frames == 4
+    assert given.fusion.noise.bearing_floor_rad == 0.0

@@ -67,21 +67,28 @@ def test_circle_maps_every_landmark_consistently(mapped: Mapped) -> None:
     rmse = float(np.sqrt(np.mean(np.sum(err**2, axis=1))))
     assert rmse < 0.10, f"landmark RMSE {rmse:.3f} m"
 
-    # Joint landmark NEES of the final map: chi-square with 2N dof, two-sided 95 %.
+    # Joint landmark NEES of the final map, with the map's joint covariance (the landmarks are
+    # correlated through the map frame they share, more with every lap: the sum of their
+    # marginal NEES is no chi-square): chi-square with 2N dof. One-sided here: the filter's
+    # process noise is a real car's (slam section defaults), and the simulated car errs far
+    # less (a constant 3 % and 0.01 rad, which no white noise models), so the filter is
+    # cautious on it by design and must never be overconfident. Two-sided checks: with matched
+    # noise (tests/slam/test_consistency.py) and on real robots (tests/slam/test_mrclam_eval.py).
     n = len(st.landmarks)
-    joint = sum(
-        float(e @ np.linalg.solve(lm.cov, e)) for e, lm in zip(err, st.landmarks, strict=True)
-    )
-    lo, hi = float(chi2.ppf(0.025, 2 * n)), float(chi2.ppf(0.975, 2 * n))
-    assert lo <= joint <= hi, f"landmark NEES {joint:.1f} outside [{lo:.1f}, {hi:.1f}]"
+    ekf = svc.loop.ekf
+    slots = [ekf.landmark_slot(lm.landmark_id) for lm in st.landmarks]
+    idx = np.ravel([(s, s + 1) for s in slots])
+    joint = float(err.ravel() @ np.linalg.solve(ekf.cov[np.ix_(idx, idx)], err.ravel()))
+    hi = float(chi2.ppf(0.975, 2 * n))
+    assert joint <= hi, f"landmark NEES {joint:.1f} above {hi:.1f}: overconfident"
 
     # Pose NEES: successive steps are strongly correlated, so the per-step test is used: the
-    # 3-dof 99 % bound holds in >= 95 % of the steps, and the run's mean is near 3 (an
-    # overconfident filter - the textbook failure - gives tens).
+    # 3-dof 99 % bound holds in >= 95 % of the steps, and the run's mean is at most 6 (an
+    # overconfident filter - the textbook failure - gives tens). One-sided, as above.
     nees_arr = np.array(nees[20:])
     inside = float(np.mean(nees_arr <= chi2.ppf(0.99, 3)))
     assert inside >= 0.95, f"pose NEES inside the 99 % bound in only {inside:.0%} of steps"
-    assert 1.0 <= float(nees_arr.mean()) <= 6.0, f"mean pose NEES {nees_arr.mean():.2f}"
+    assert float(nees_arr.mean()) <= 6.0, f"mean pose NEES {nees_arr.mean():.2f}"
 
 
 def test_then_plans_and_reaches_goals_across_the_arena_without_contact(mapped: Mapped) -> None:
