@@ -7,13 +7,15 @@ with a white margin of ``vision.markers.MARGIN_CELLS`` cells. ``facing`` is the 
 of the printed face's outward normal.
 
 Method. The undistorted (pinhole) image of a planar card is a homography of its texture, so each
-card is warped with ``cv2.warpPerspective`` onto a background in *undistorted* pixel space (a
-canvas large enough to hold everything the distorted image sees), and the lens distortion is then
-applied to the whole canvas with one ``cv2.remap`` through a map computed once per camera (kept
-in ``camera.cache()``). Cards are drawn far to near. Card textures come from a mip-map pyramid
-(1..16 pixels per module, area-averaged) so that far codes are not aliased. Then Gaussian blur
-(the lens / focus), then Gaussian pixel noise (independent per colour channel, drawn from a
-precomputed bank at an offset chosen by ``rng``, which is much faster than fresh normals).
+card is warped with ``cv2.warpPerspective`` onto a background in *undistorted* pixel space (the
+canvas, :mod:`vision.canvas`: large enough to hold everything the distorted image sees), and the
+lens distortion is then applied with ``cv2.remap`` through a map computed once per camera. Cards
+are drawn far to near. Card textures come from a mip-map pyramid (1..16 pixels per module,
+area-averaged) so that far codes are not aliased. Then Gaussian blur (the lens / focus), then
+Gaussian pixel noise (independent per colour channel, drawn from a precomputed bank at an offset
+chosen by ``rng``, which is much faster than fresh normals). :mod:`vision.compose` does this
+cheaply: the background (distorted, blurred) is reused and only the pixels near the cards are
+redrawn, to the same values.
 
 Ground truth. ``Render.corners[key]`` (``key`` = the tag's landmark key, ``TagPlacement.key``: a
 QR code's ID) are the exact distorted pixel coordinates (OpenCV's convention: pixel centres at
@@ -30,7 +32,7 @@ the camera (not drawn at all).
 
 from __future__ import annotations
 
-import logging
+import enum
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -42,11 +44,11 @@ from numpy.typing import ArrayLike, NDArray
 
 from slam.landmark_ids import TagFamily, landmark_key
 from vision.camera import CameraModel
+from vision.canvas import Canvas, canvas_of
+from vision.compose import Card, compose, draw_offset
 from vision.looks import Look, apply_look
 from vision.markers import MARGIN_CELLS, marker_cells, marker_spec
 from vision.payload import QR_MODULES, encode_payload, qr_modules
-
-log = logging.getLogger(__name__)
 
 QUIET_MODULES = 4  # the quiet zone the QR standard asks for
 EDGE_ON_DEG = 80.0  # viewing angle from the card's normal past which the code is not drawn
@@ -55,8 +57,6 @@ WHITE = 225  # grey level of the card's white
 BLACK = 30  # grey level of the printed dark modules
 CARD_BACK = 190  # grey level of the card's back
 MIP_LEVELS = (1, 2, 4, 8, 16)  # texture pixels per module
-MAX_CANVAS_FACTOR = 4.0  # the undistorted canvas has at most this many times the image's pixels
-_BG_MARGIN = 64
 
 
 @dataclass(frozen=True)
@@ -173,145 +173,6 @@ def _pyramid(dark: NDArray[np.bool_], margin: int) -> tuple[NDArray[np.uint8], .
     return tuple(levels)
 
 
-@lru_cache(maxsize=8)
-def _background(height: int, width: int) -> NDArray[np.uint8]:
-    """A fixed, cluttered colour texture (seeded): smooth blobs, rectangles, lines, fine grain."""
-    rng = np.random.default_rng(20240611)
-    h, w = height + _BG_MARGIN, width + _BG_MARGIN
-    low = rng.uniform(60, 190, size=(max(2, h // 60), max(2, w // 60), 3)).astype(np.float32)
-    img = np.asarray(cv2.resize(low, (w, h), interpolation=cv2.INTER_CUBIC), np.float32)
-    n_shapes = int(h * w / 6000) + 10
-    for _ in range(n_shapes):
-        color = tuple(float(c) for c in rng.uniform(20, 235, size=3))
-        x0, y0 = int(rng.integers(0, w)), int(rng.integers(0, h))
-        if rng.random() < 0.5:
-            x1, y1 = x0 + int(rng.integers(4, 80)), y0 + int(rng.integers(4, 80))
-            cv2.rectangle(img, (x0, y0), (x1, y1), color, -1 if rng.random() < 0.7 else 2)
-        else:
-            x1, y1 = int(rng.integers(0, w)), int(rng.integers(0, h))
-            cv2.line(img, (x0, y0), (x1, y1), color, int(rng.integers(1, 4)), cv2.LINE_AA)
-    img += rng.normal(0.0, 6.0, size=img.shape).astype(np.float32)
-    img = np.asarray(cv2.GaussianBlur(img, (0, 0), 0.8), np.float32)
-    out = np.clip(img, 0, 255).astype(np.uint8)
-    out.setflags(write=False)
-    return out
-
-
-@lru_cache(maxsize=8)
-def _noise_bank(height: int, width: int) -> NDArray[np.float32]:
-    n = height * width * 3
-    bank = np.random.default_rng(7).standard_normal(2 * n, dtype=np.float32)
-    bank.setflags(write=False)
-    return bank
-
-
-@dataclass(frozen=True)
-class _Canvas:
-    """Undistorted drawing space: pixels ``q = scale * u_undistorted + offset``."""
-
-    scale: float
-    offset: NDArray[np.float64]  # (2,)
-    width: int
-    height: int
-    map1: NDArray | None  # remap maps from output pixel to canvas pixel (None: identity)
-    map2: NDArray | None
-    map_x: NDArray[np.float32] | None = None  # the same maps in float, for point look-ups
-    map_y: NDArray[np.float32] | None = None
-
-    def place(
-        self, camera: CameraModel, points_optical: NDArray[np.float64]
-    ) -> NDArray[np.float64]:
-        """Canvas pixels (N, 2) of optical-frame points (N, 3) in front of ``camera``."""
-        return camera.project_undistorted(points_optical) * self.scale + self.offset
-
-    def lookup(self, px: NDArray[np.float64]) -> NDArray[np.float64]:
-        """Canvas position of distorted output pixels (N, 2) through the map (bilinear)."""
-        if self.map_x is None or self.map_y is None:
-            return px.copy()
-        h, w = self.map_x.shape
-        x = np.clip(px[:, 0], 0, w - 1.001)
-        y = np.clip(px[:, 1], 0, h - 1.001)
-        x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
-        ax, ay = x - x0, y - y0
-        out = np.empty((len(px), 2))
-        for j, m in enumerate((self.map_x, self.map_y)):
-            top = m[y0, x0] * (1 - ax) + m[y0, x0 + 1] * ax
-            bot = m[y0 + 1, x0] * (1 - ax) + m[y0 + 1, x0 + 1] * ax
-            out[:, j] = top * (1 - ay) + bot * ay
-        return out
-
-
-def _canvas(camera: CameraModel) -> _Canvas:
-    cache = camera.cache()
-    found = cache.get("render_canvas")
-    if found is not None:
-        return found
-    if not camera.has_distortion:
-        canvas = _Canvas(1.0, np.zeros(2), camera.width, camera.height, None, None)
-        cache["render_canvas"] = canvas
-        return canvas
-    W, H = camera.width, camera.height
-    # Undistort a grid (every STEP px) and interpolate: the map is smooth.
-    step = 4
-    gx = np.arange(0, W + step, step, dtype=np.float64)
-    gy = np.arange(0, H + step, step, dtype=np.float64)
-    gx[-1], gy[-1] = max(gx[-1], W - 1), max(gy[-1], H - 1)
-    X, Y = np.meshgrid(gx, gy)
-    und = camera.undistort_pixels(np.c_[X.ravel(), Y.ravel()]).reshape(len(gy), len(gx), 2)
-    valid = np.all(np.isfinite(und), axis=2)
-    if not np.any(valid):
-        raise ValueError("the camera's distortion model maps no pixel to a ray")
-    lo = np.nanmin(und[valid], axis=0) - 2.0
-    hi = np.nanmax(und[valid], axis=0) + 2.0
-    area = float(np.prod(hi - lo))
-    s = min(1.0, math.sqrt(MAX_CANVAS_FACTOR * W * H / area))
-    cw, ch = int(math.ceil((hi[0] - lo[0]) * s)) + 1, int(math.ceil((hi[1] - lo[1]) * s)) + 1
-    offset = -lo * s
-    q = und * s + offset
-    q[~valid] = -1000.0
-    # Bilinear upsampling of the grid map to every output pixel.
-    px = np.arange(W, dtype=np.float64)
-    py = np.arange(H, dtype=np.float64)
-    fx = np.interp(px, gx, np.arange(len(gx))).astype(np.float32)
-    fy = np.interp(py, gy, np.arange(len(gy))).astype(np.float32)
-    FX, FY = np.meshgrid(fx, fy)
-    mx = np.asarray(cv2.remap(q[..., 0].astype(np.float32), FX, FY, cv2.INTER_LINEAR), np.float32)
-    my = np.asarray(cv2.remap(q[..., 1].astype(np.float32), FX, FY, cv2.INTER_LINEAR), np.float32)
-    map1, map2 = cv2.convertMaps(mx, my, cv2.CV_16SC2)
-    canvas = _Canvas(s, offset, cw, ch, map1, map2, mx, my)
-    cache["render_canvas"] = canvas
-    log.debug("render canvas %dx%d (scale %.3f) for a %dx%d camera", cw, ch, s, W, H)
-    return canvas
-
-
-# --------------------------------------------------------------------------- rendering
-def _warp_texture(
-    canvas_img: NDArray[np.uint8], tex: NDArray[np.uint8], quad: NDArray[np.float64]
-) -> None:
-    """Warp ``tex`` (its continuous outline) onto ``quad`` (TL TR BR BL) of ``canvas_img``."""
-    ch, cw = canvas_img.shape[:2]
-    x0 = max(int(math.floor(quad[:, 0].min())) - 1, 0)
-    y0 = max(int(math.floor(quad[:, 1].min())) - 1, 0)
-    x1 = min(int(math.ceil(quad[:, 0].max())) + 2, cw)
-    y1 = min(int(math.ceil(quad[:, 1].max())) + 2, ch)
-    if x1 <= x0 or y1 <= y0:
-        return
-    h, w = tex.shape[:2]
-    src = np.array([[-0.5, -0.5], [w - 0.5, -0.5], [w - 0.5, h - 0.5], [-0.5, h - 0.5]], np.float32)
-    dst = (quad - [x0, y0]).astype(np.float32)
-    H = cv2.getPerspectiveTransform(src, dst)
-    roi = np.ascontiguousarray(canvas_img[y0:y1, x0:x1])
-    cv2.warpPerspective(
-        tex,
-        H,
-        (x1 - x0, y1 - y0),
-        dst=roi,
-        flags=cv2.INTER_LINEAR,
-        borderMode=cv2.BORDER_TRANSPARENT,
-    )
-    canvas_img[y0:y1, x0:x1] = roi
-
-
 def _choose_level(quad: NDArray[np.float64], side_modules: int) -> int:
     """Index of the finest mip level whose texels are no smaller than the image's pixels.
 
@@ -328,6 +189,10 @@ def _choose_level(quad: NDArray[np.float64], side_modules: int) -> int:
     return level
 
 
+_EYE = np.eye(3)
+_ORTHO_TOL = 1e-6 + 1e-5 * _EYE  # np.allclose(R.T @ R, I, atol=1e-6)
+
+
 def _check_pose(
     R_world_optical: ArrayLike, t_world_optical: ArrayLike, blur_sigma: float, noise_sigma: float
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -335,7 +200,7 @@ def _check_pose(
     t = np.asarray(t_world_optical, dtype=float).reshape(-1)
     if (
         R.shape != (3, 3)
-        or not np.allclose(R.T @ R, np.eye(3), atol=1e-6)
+        or not bool(np.all(np.abs(R.T @ R - _EYE) <= _ORTHO_TOL))
         or not (np.linalg.det(R) > 0)
     ):
         raise ValueError("R_world_optical must be a 3x3 rotation matrix")
@@ -348,45 +213,6 @@ def _check_pose(
     ):
         raise ValueError("blur_sigma and noise_sigma must be finite and >= 0")
     return R, t
-
-
-def _start(canvas: _Canvas, rng: np.random.Generator, background: bool) -> NDArray[np.uint8]:
-    if background:
-        bg = _background(canvas.height, canvas.width)
-        ox, oy = (int(v) for v in rng.integers(0, _BG_MARGIN + 1, size=2))
-        return bg[oy : oy + canvas.height, ox : ox + canvas.width].copy()
-    return np.full((canvas.height, canvas.width, 3), 128, np.uint8)
-
-
-def _distort(img: NDArray[np.uint8], canvas: _Canvas) -> NDArray[np.uint8]:
-    if canvas.map1 is None:
-        return img
-    out = cv2.remap(
-        img,
-        canvas.map1,
-        canvas.map2,
-        cv2.INTER_LINEAR,
-        borderMode=cv2.BORDER_CONSTANT,
-        borderValue=(0, 0, 0),
-    )
-    return np.asarray(out, np.uint8)
-
-
-def _degrade(
-    img: NDArray[np.uint8], rng: np.random.Generator, blur_sigma: float, noise_sigma: float
-) -> NDArray[np.uint8]:
-    if blur_sigma > 0:
-        img = np.asarray(cv2.GaussianBlur(img, (0, 0), blur_sigma), np.uint8)
-    if noise_sigma > 0:
-        H, W = img.shape[:2]
-        bank = _noise_bank(H, W)
-        n = H * W * 3
-        start = int(rng.integers(0, bank.size - n + 1))
-        noise = bank[start : start + n].reshape(H, W, 3)
-        img = np.asarray(
-            cv2.addWeighted(img, 1.0, noise, float(noise_sigma), 0.0, dtype=cv2.CV_8U), np.uint8
-        )
-    return img
 
 
 def render_plane(
@@ -416,9 +242,10 @@ def render_plane(
         if texture.ndim == 3
         else np.asarray(cv2.cvtColor(texture, cv2.COLOR_GRAY2BGR), np.uint8)
     )
-    canvas = _canvas(camera)
-    img = _start(canvas, rng, background)
+    canvas = canvas_of(camera)
+    offset = draw_offset(rng, background)
     P_o = (P - t) @ R
+    cards = []
     if np.all(P_o[:, 2] > NEAR_M):
         quad = canvas.place(camera, P_o)
         edges = np.linalg.norm(quad[[1, 2, 3, 0]] - quad, axis=1)
@@ -427,8 +254,8 @@ def render_plane(
         if max(scale) < 1.0:
             size = (max(2, int(math.ceil(w * max(scale)))), max(2, int(math.ceil(h * max(scale)))))
             tex = np.asarray(cv2.resize(tex, size, interpolation=cv2.INTER_AREA), np.uint8)
-        _warp_texture(img, tex, quad)
-    return _degrade(_distort(img, canvas), rng, blur_sigma, noise_sigma)
+        cards.append(Card(quad, tex))
+    return compose(canvas, cards, offset, blur_sigma, noise_sigma, rng)
 
 
 def render_frame(
@@ -451,93 +278,178 @@ def render_frame(
     card (``vision.looks``; None, the default, draws plain printed cards).
     """
     R, t = _check_pose(R_world_optical, t_world_optical, blur_sigma, noise_sigma)
-    ids = [tag.key for tag in tags]
+    ids = [_geometry(tag).key for tag in tags]
     if len(set(ids)) != len(ids):
         raise ValueError(f"tag keys must be unique within one render, got {ids}")
 
-    W, H = camera.width, camera.height
-    canvas = _canvas(camera)
-    img = _start(canvas, rng, background)
-
-    # Place every card in the optical frame and decide how to draw it.
-    items = []
-    for tag in tags:
-        if not (tag.size_m > 0 and math.isfinite(tag.size_m)):
-            raise ValueError(f"tag {tag.tag_id}: size_m must be positive, got {tag.size_m}")
-        card_w = tag.square_corners(tag.card_side_m)
-        card_o = (card_w - t) @ R
-        if np.any(card_o[:, 2] < NEAR_M):
-            continue
-        _, _, normal = tag.axes()
-        view = t - np.array([tag.x, tag.y, tag.z])
-        cos_view = float(view @ normal) / max(float(np.linalg.norm(view)), 1e-12)
-        quad = canvas.place(camera, card_o)
-        if (
-            quad[:, 0].max() < 0
-            or quad[:, 1].max() < 0
-            or quad[:, 0].min() > canvas.width
-            or quad[:, 1].min() > canvas.height
-        ):
-            continue
-        if cos_view <= 0.0:
-            mode = "back"
-        elif cos_view < math.cos(math.radians(EDGE_ON_DEG)):
-            mode = "blank"
-        else:
-            mode = "code"
-        depth = float(card_o[:, 2].mean())
-        items.append((depth, tag, quad, mode))
-    items.sort(key=lambda item: -item[0])
-
-    for _, tag, quad, mode in items:
-        if mode == "code":
-            pyramid = _card_pyramid_of(tag)
-            level = _choose_level(quad, tag.symbol_cells + 2 * tag.margin_cells)
-            tex = pyramid[level]
-            if look is not None:
-                level = len(MIP_LEVELS) - 1 if look.on_screen else level  # unfiltered: moire
-                tex = apply_look(pyramid[level], look, MIP_LEVELS[level], WHITE, BLACK, rng)
-            _warp_texture(img, tex, quad)
-        else:
-            grey = CARD_BACK if mode == "back" else WHITE
-            pts = np.round(quad * 16).astype(np.int32)
-            cv2.fillConvexPoly(img, pts, (grey, grey, grey), cv2.LINE_AA, shift=4)
-
-    img = _distort(img, canvas)
-
-    # Ground truth for the readable codes.
-    corners: dict[int, NDArray[np.float64]] = {}
-    poses: dict[int, tuple[NDArray[np.float64], NDArray[np.float64]]] = {}
-    quads = [(depth, quad) for depth, _, quad, _ in items]
-    for depth, tag, _quad, mode in items:
-        if mode != "code":
-            continue
-        code_o = (tag.square_corners() - t) @ R
-        px = camera.project(code_o)
-        if not np.all(np.isfinite(px)):
-            continue
-        if np.any(px < -0.5) or np.any(px[:, 0] > W - 0.5) or np.any(px[:, 1] > H - 0.5):
-            continue
-        code_quad = canvas.place(camera, code_o)
-        # Inside the lens model's valid region the distortion map takes the distorted corners
-        # back onto the pinhole ones (beyond a fold of the polynomial it does not).
-        if not np.allclose(canvas.lookup(px), code_quad, atol=0.5):
-            continue
-        code_quad = code_quad.astype(np.float32)
-        if any(
-            d < depth and cv2.intersectConvexConvex(code_quad, q.astype(np.float32))[0] > 0
-            for d, q in quads
-        ):
-            continue
-        corners[tag.key] = px
-        R_wt, t_wt = tag.pose()
-        poses[tag.key] = (R.T @ R_wt, R.T @ (t_wt - t))
-
-    img = _degrade(img, rng, blur_sigma, noise_sigma)
+    canvas = canvas_of(camera)
+    offset = draw_offset(rng, background)
+    items = _place(camera, canvas, R, t, tags)
+    cards = [_card(item, look, rng) for item in items]
+    corners, poses = _truth(camera, canvas, R, t, items)
+    image = compose(canvas, cards, offset, blur_sigma, noise_sigma, rng)
     return Render(
-        image=img,
+        image=image,
         corners=corners,
         visible=tuple(sorted(corners)),
         poses=poses,
-        drawn=tuple(sorted(tag.key for _, tag, _, _ in items)),
+        drawn=tuple(sorted(_geometry(item.tag).key for item in items)),
     )
+
+
+class _Mode(enum.Enum):
+    """How a card is drawn: its code, a blank card (seen nearly edge-on), its back."""
+
+    CODE = "code"
+    BLANK = "blank"
+    BACK = "back"
+
+
+@dataclass(frozen=True)
+class _Geometry:
+    """What rendering a tag needs of it that does not change: its key, world corners (4, 3) of
+    its card and of its code, its centre, the face's normal, its orientation, its card's
+    texture pyramid and side in modules."""
+
+    key: int
+    card: NDArray[np.float64]
+    code: NDArray[np.float64]
+    centre: NDArray[np.float64]
+    normal: NDArray[np.float64]
+    R_world_tag: NDArray[np.float64]
+    pyramid: tuple[NDArray[np.uint8], ...]
+    side_modules: int
+
+
+@lru_cache(maxsize=1024)
+def _geometry(tag: TagPlacement) -> _Geometry:
+    if not (tag.size_m > 0 and math.isfinite(tag.size_m)):
+        raise ValueError(f"tag {tag.tag_id}: size_m must be positive, got {tag.size_m}")
+    R_wt, centre = tag.pose()
+    return _Geometry(
+        tag.key,
+        tag.square_corners(tag.card_side_m),
+        tag.square_corners(),
+        centre,
+        tag.axes()[2],
+        R_wt,
+        _card_pyramid_of(tag),
+        tag.symbol_cells + 2 * tag.margin_cells,
+    )
+
+
+@dataclass(frozen=True)
+class _Placed:
+    """A card in view: its mean depth (m), its tag, its canvas quad, how it is drawn."""
+
+    depth: float
+    tag: TagPlacement
+    quad: NDArray[np.float64]
+    mode: _Mode
+
+
+_COS_EDGE_ON = math.cos(math.radians(EDGE_ON_DEG))
+
+
+def _place(
+    camera: CameraModel,
+    canvas: Canvas,
+    R: NDArray[np.float64],
+    t: NDArray[np.float64],
+    tags: Sequence[TagPlacement],
+) -> list[_Placed]:
+    """Every card in front of the camera and on the canvas, far to near."""
+    if not tags:
+        return []
+    geo = [_geometry(tag) for tag in tags]
+    card_o = (np.stack([g.card for g in geo]) - t) @ R  # (N, 4, 3)
+    quads = canvas.place(camera, card_o.reshape(-1, 3)).reshape(-1, 4, 2)
+    view = t - np.stack([g.centre for g in geo])
+    cos_view = np.einsum("ij,ij->i", view, np.stack([g.normal for g in geo])) / np.maximum(
+        np.linalg.norm(view, axis=1), 1e-12
+    )
+    lo, hi = quads.min(axis=1), quads.max(axis=1)
+    shown = (
+        np.all(card_o[..., 2] >= NEAR_M, axis=1)
+        & (hi[:, 0] >= 0)
+        & (hi[:, 1] >= 0)
+        & (lo[:, 0] <= canvas.width)
+        & (lo[:, 1] <= canvas.height)
+    )
+    depth = card_o[..., 2].mean(axis=1)
+    items = []
+    for i in np.flatnonzero(shown).tolist():
+        c = float(cos_view[i])
+        mode = _Mode.BACK if c <= 0.0 else _Mode.BLANK if c < _COS_EDGE_ON else _Mode.CODE
+        items.append(_Placed(float(depth[i]), tags[i], quads[i], mode))
+    items.sort(key=lambda item: -item.depth)
+    return items
+
+
+def _card(item: _Placed, look: Look | None, rng: np.random.Generator) -> Card:
+    """What to draw for ``item`` (a look draws from ``rng``: call in drawing order)."""
+    if item.mode is not _Mode.CODE:
+        return Card(item.quad, grey=CARD_BACK if item.mode is _Mode.BACK else WHITE)
+    geo = _geometry(item.tag)
+    pyramid = geo.pyramid
+    level = _choose_level(item.quad, geo.side_modules)
+    tex = pyramid[level]
+    if look is not None:
+        level = len(MIP_LEVELS) - 1 if look.on_screen else level  # unfiltered: moire
+        tex = apply_look(pyramid[level], look, MIP_LEVELS[level], WHITE, BLACK, rng)
+    return Card(item.quad, tex)
+
+
+_Poses = dict[int, tuple[NDArray[np.float64], NDArray[np.float64]]]
+
+
+def _truth(
+    camera: CameraModel,
+    canvas: Canvas,
+    R: NDArray[np.float64],
+    t: NDArray[np.float64],
+    items: Sequence[_Placed],
+) -> tuple[dict[int, NDArray[np.float64]], _Poses]:
+    """Corners and poses of the readable codes: drawn as codes, all four corners in the image
+    and no nearer card over them."""
+    codes = [item for item in items if item.mode is _Mode.CODE]
+    if not codes:
+        return {}, {}
+    W, H = camera.width, camera.height
+    code_o = (np.stack([_geometry(item.tag).code for item in codes]) - t) @ R
+    px = camera.project(code_o.reshape(-1, 3)).reshape(-1, 4, 2)
+    inside = np.all(np.isfinite(px), axis=(1, 2))
+    inside[inside] = np.all((px[inside] >= -0.5) & (px[inside] <= [W - 0.5, H - 0.5]), axis=(1, 2))
+    if not np.any(inside):
+        return {}, {}
+    code_quad = canvas.place(camera, code_o.reshape(-1, 3)).reshape(-1, 4, 2)
+    # Inside the lens model's valid region the distortion map takes the distorted corners back
+    # onto the pinhole ones (beyond a fold of the polynomial it does not): np.allclose's test.
+    back = canvas.lookup(px[inside].reshape(-1, 2)).reshape(-1, 4, 2)
+    near = np.abs(back - code_quad[inside]) <= 0.5 + 1e-5 * np.abs(code_quad[inside])
+    inside[inside] = np.all(near, axis=(1, 2))
+    corners: dict[int, NDArray[np.float64]] = {}
+    poses: _Poses = {}
+    for j in np.flatnonzero(inside):
+        item = codes[j]
+        if _hidden(code_quad[j], item.depth, items):
+            continue
+        geo = _geometry(item.tag)
+        corners[geo.key] = px[j]
+        poses[geo.key] = (R.T @ geo.R_world_tag, R.T @ (geo.centre - t))
+    return corners, poses
+
+
+def _hidden(code_quad: NDArray[np.float64], depth: float, items: Sequence[_Placed]) -> bool:
+    """True if a card nearer than ``depth`` overlaps ``code_quad`` (canvas pixels)."""
+    lo, hi = code_quad.min(axis=0), code_quad.max(axis=0)
+    quad32 = code_quad.astype(np.float32)
+    for other in items:
+        if other.depth >= depth:
+            continue
+        q = other.quad
+        if np.any(q.max(axis=0) < lo) or np.any(q.min(axis=0) > hi):
+            continue  # the boxes are apart: no overlap
+        if cv2.intersectConvexConvex(quad32, q.astype(np.float32))[0] > 0:
+            return True
+    return False
