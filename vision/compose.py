@@ -60,11 +60,11 @@ class Card:
     def box(self, width: int, height: int) -> Box | None:
         """The canvas pixels drawing this card may change (None: none of a ``width`` x
         ``height`` canvas)."""
-        q = self.quad
-        x0 = max(int(math.floor(q[:, 0].min())) - 1, 0)
-        y0 = max(int(math.floor(q[:, 1].min())) - 1, 0)
-        x1 = min(int(math.ceil(q[:, 0].max())) + 2, width)
-        y1 = min(int(math.ceil(q[:, 1].max())) + 2, height)
+        (lx, ly), (hx, hy) = self.quad.min(axis=0).tolist(), self.quad.max(axis=0).tolist()
+        x0 = max(math.floor(lx) - 1, 0)
+        y0 = max(math.floor(ly) - 1, 0)
+        x1 = min(math.ceil(hx) + 2, width)
+        y1 = min(math.ceil(hy) + 2, height)
         return (x0, y0, x1, y1) if x1 > x0 and y1 > y0 else None
 
     def draw(self, patch: NDArray[np.uint8], ox: int, oy: int, box: Box) -> None:
@@ -77,10 +77,7 @@ class Card:
             return
         x0, y0, x1, y1 = box
         h, w = self.texture.shape[:2]
-        src = np.array(
-            [[-0.5, -0.5], [w - 0.5, -0.5], [w - 0.5, h - 0.5], [-0.5, h - 0.5]], np.float32
-        )
-        H = cv2.getPerspectiveTransform(src, (self.quad - [x0, y0]).astype(np.float32))
+        H = cv2.getPerspectiveTransform(_outline(w, h), (self.quad - [x0, y0]).astype(np.float32))
         rows, cols = slice(y0 - oy, y1 - oy), slice(x0 - ox, x1 - ox)
         roi = np.ascontiguousarray(patch[rows, cols])
         cv2.warpPerspective(
@@ -92,6 +89,15 @@ class Card:
             borderMode=cv2.BORDER_TRANSPARENT,
         )
         patch[rows, cols] = roi
+
+
+@lru_cache(maxsize=64)
+def _outline(width: int, height: int) -> NDArray[np.float32]:
+    """The continuous outline (TL TR BR BL) of a ``width`` x ``height`` texture."""
+    w, h = width - 0.5, height - 0.5
+    out = np.array([[-0.5, -0.5], [w, -0.5], [w, h], [-0.5, h]], np.float32)
+    out.setflags(write=False)
+    return out
 
 
 def blur_radius(blur_sigma: float) -> int:
@@ -119,13 +125,13 @@ def compose(
 ) -> NDArray[np.uint8]:
     """The frame (H, W, 3) uint8 of ``cards`` (far to near) on the background at ``offset``
     (None: plain grey), blurred and with noise (its start drawn from ``rng``)."""
-    if not canvas.identity:
+    if canvas.identity:
+        img = _compose_regions(canvas, cards, offset, blur_sigma)
+    else:
         img = _compose_whole(canvas, cards, offset, blur_sigma)
-        if noise_sigma > 0:
-            _noise(img.shape[0], img.shape[1], noise_sigma, rng).add(img, img, 0, 0)
-        return img
-    noise = _noise(canvas.height, canvas.width, noise_sigma, rng) if noise_sigma > 0 else None
-    return _compose_regions(canvas, cards, offset, blur_sigma, noise)
+    if noise_sigma > 0:
+        _add_noise(img, rng, noise_sigma)
+    return img
 
 
 # --------------------------------------------------------------------------- the background
@@ -217,19 +223,17 @@ def _compose_regions(
     cards: Sequence[Card],
     offset: tuple[int, int] | None,
     blur_sigma: float,
-    noise: _Noise | None,
 ) -> NDArray[np.uint8]:
     """The pinhole path: the blurred background, and the pixels near the cards and the frame's
-    edge redrawn (each with its noise)."""
+    edge redrawn."""
     W, H = canvas.width, canvas.height
     textured = offset is not None
     source = _crop(_texture(H, W, textured), offset, W, H)
     r = blur_radius(blur_sigma)
     base = source if r == 0 else _crop(_blurred_texture(H, W, textured, blur_sigma), offset, W, H)
-    img = np.empty((H, W, 3), np.uint8)
-    _put(img, base, 0, 0, noise)
+    img = base.copy()
     if r > 0:
-        _redraw_edges(img, source, blur_sigma, noise)
+        _redraw_edges(img, source, blur_sigma)
     boxes: list[Box] = []
     drawn: list[Card] = []
     for card in cards:
@@ -240,13 +244,11 @@ def _compose_regions(
     for members in _regions(boxes, 2 * r):
         group = [boxes[i] for i in members]
         write = _grow(_union(group), r, W, H)
-        _redraw(img, source, [drawn[i] for i in members], group, write, blur_sigma, noise)
+        _redraw(img, source, [drawn[i] for i in members], group, write, blur_sigma)
     return img
 
 
-def _redraw_edges(
-    img: NDArray[np.uint8], source: NDArray[np.uint8], blur_sigma: float, noise: _Noise | None
-) -> None:
+def _redraw_edges(img: NDArray[np.uint8], source: NDArray[np.uint8], blur_sigma: float) -> None:
     """The pixels within the blur's radius ``r`` of the frame's edge, where the blur reflects at
     the border: the top and bottom bands (``2 r`` rows each, stacked) in one blur, the left and
     right ones (transposed, stacked) in another; the rows or columns of a band that meet the
@@ -254,15 +256,15 @@ def _redraw_edges(
     H, W = img.shape[:2]
     r = blur_radius(blur_sigma)
     if min(H, W) < 4 * r:  # a tiny frame: redraw it whole
-        _redraw(img, source, [], [], (0, 0, W, H), blur_sigma, noise)
+        _redraw(img, source, [], [], (0, 0, W, H), blur_sigma)
         return
     rows = _blur(np.concatenate([source[: 2 * r], source[H - 2 * r :]]), blur_sigma)
-    _put(img, rows[:r], 0, 0, noise)
-    _put(img, rows[3 * r :], 0, H - r, noise)
+    img[:r] = rows[:r]
+    img[H - r :] = rows[3 * r :]
     cols = np.concatenate([source[:, : 2 * r], source[:, W - 2 * r :]], axis=1)
     cols = _blur(np.ascontiguousarray(cols.transpose(1, 0, 2)), blur_sigma).transpose(1, 0, 2)
-    _put(img, cols[:, :r], 0, 0, noise)
-    _put(img, cols[:, 3 * r :], W - r, 0, noise)
+    img[:, :r] = cols[:, :r]
+    img[:, W - r :] = cols[:, 3 * r :]
 
 
 def _grow(box: Box, r: int, width: int, height: int) -> Box:
@@ -309,7 +311,6 @@ def _redraw(
     boxes: Sequence[Box],
     write: Box,
     blur_sigma: float,
-    noise: _Noise | None,
 ) -> None:
     """Recompute the pixels of ``write`` from the background ``source`` and ``cards`` (far to
     near, with their ``boxes``), as the whole-frame blur would give them."""
@@ -322,18 +323,7 @@ def _redraw(
         card.draw(patch, x0, y0, box)
     out = _blur(patch, blur_sigma)
     wx0, wy0, wx1, wy1 = write
-    _put(img, out[wy0 - y0 : wy1 - y0, wx0 - x0 : wx1 - x0], wx0, wy0, noise)
-
-
-def _put(
-    img: NDArray[np.uint8], values: NDArray[np.uint8], x0: int, y0: int, noise: _Noise | None
-) -> None:
-    """``img`` at ``(x0, y0)`` onwards = ``values`` (with the frame's noise there)."""
-    h, w = values.shape[:2]
-    if noise is None:
-        img[y0 : y0 + h, x0 : x0 + w] = values
-    else:
-        noise.add(img, values, x0, y0)
+    img[wy0:wy1, wx0:wx1] = out[wy0 - y0 : wy1 - y0, wx0 - x0 : wx1 - x0]
 
 
 # --------------------------------------------------------------------------- noise
@@ -359,27 +349,11 @@ def _split_noise(
     return up, down
 
 
-@dataclass(frozen=True)
-class _Noise:
-    """One frame's noise: the positive and negative parts (H, W, 3) of ``round(sigma * n)``."""
-
-    up: NDArray[np.uint8]
-    down: NDArray[np.uint8]
-
-    def add(self, img: NDArray[np.uint8], values: NDArray[np.uint8], x0: int, y0: int) -> None:
-        """``img`` at ``(x0, y0)`` onwards = ``values`` + the noise there (saturated)."""
-        h, w = values.shape[:2]
-        out = img[y0 : y0 + h, x0 : x0 + w]
-        cv2.add(values, self.up[y0 : y0 + h, x0 : x0 + w], dst=out)
-        cv2.subtract(out, self.down[y0 : y0 + h, x0 : x0 + w], dst=out)
-
-
-def _noise(height: int, width: int, sigma: float, rng: np.random.Generator) -> _Noise:
-    """The noise of a frame, its start in the bank drawn from ``rng``."""
-    n = height * width * 3
-    up, down = _split_noise(height, width, float(sigma))
+def _add_noise(img: NDArray[np.uint8], rng: np.random.Generator, sigma: float) -> None:
+    """Add the noise to ``img`` in place, its start in the bank drawn from ``rng``."""
+    H, W = img.shape[:2]
+    n = H * W * 3
+    up, down = _split_noise(H, W, float(sigma))
     start = int(rng.integers(0, up.size - n + 1))
-    return _Noise(
-        up[start : start + n].reshape(height, width, 3),
-        down[start : start + n].reshape(height, width, 3),
-    )
+    cv2.add(img, up[start : start + n].reshape(H, W, 3), dst=img)
+    cv2.subtract(img, down[start : start + n].reshape(H, W, 3), dst=img)

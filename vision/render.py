@@ -278,22 +278,19 @@ def render_frame(
     card (``vision.looks``; None, the default, draws plain printed cards).
     """
     R, t = _check_pose(R_world_optical, t_world_optical, blur_sigma, noise_sigma)
-    ids = [_geometry(tag).key for tag in tags]
-    if len(set(ids)) != len(ids):
-        raise ValueError(f"tag keys must be unique within one render, got {ids}")
-
+    scene = _scene(tuple(tags))
     canvas = canvas_of(camera)
     offset = draw_offset(rng, background)
-    items = _place(camera, canvas, R, t, tags)
-    cards = [_card(item, look, rng) for item in items]
-    corners, poses = _truth(camera, canvas, R, t, items)
+    items = _place(camera, canvas, R, t, scene)
+    cards = [_card(item, scene, look, rng) for item in items]
+    corners, poses = _truth(camera, canvas, R, t, scene, items)
     image = compose(canvas, cards, offset, blur_sigma, noise_sigma, rng)
     return Render(
         image=image,
         corners=corners,
         visible=tuple(sorted(corners)),
         poses=poses,
-        drawn=tuple(sorted(_geometry(item.tag).key for item in items)),
+        drawn=tuple(sorted(scene.keys[item.index] for item in items)),
     )
 
 
@@ -306,44 +303,52 @@ class _Mode(enum.Enum):
 
 
 @dataclass(frozen=True)
-class _Geometry:
-    """What rendering a tag needs of it that does not change: its key, world corners (4, 3) of
-    its card and of its code, its centre, the face's normal, its orientation, its card's
-    texture pyramid and side in modules."""
+class _Scene:
+    """What rendering a set of tags needs of them that does not change: their keys, and stacked
+    for all of them the world corners (N, 4, 3) of the cards and of the codes, the centres and
+    the faces' normals (N, 3), the orientations (N, 3, 3); each card's texture pyramid and side
+    in modules."""
 
-    key: int
-    card: NDArray[np.float64]
-    code: NDArray[np.float64]
-    centre: NDArray[np.float64]
-    normal: NDArray[np.float64]
+    tags: tuple[TagPlacement, ...]
+    keys: tuple[int, ...]
+    cards: NDArray[np.float64]
+    codes: NDArray[np.float64]
+    centres: NDArray[np.float64]
+    normals: NDArray[np.float64]
     R_world_tag: NDArray[np.float64]
-    pyramid: tuple[NDArray[np.uint8], ...]
-    side_modules: int
+    pyramids: tuple[tuple[NDArray[np.uint8], ...], ...]
+    side_modules: tuple[int, ...]
 
 
-@lru_cache(maxsize=1024)
-def _geometry(tag: TagPlacement) -> _Geometry:
-    if not (tag.size_m > 0 and math.isfinite(tag.size_m)):
-        raise ValueError(f"tag {tag.tag_id}: size_m must be positive, got {tag.size_m}")
-    R_wt, centre = tag.pose()
-    return _Geometry(
-        tag.key,
-        tag.square_corners(tag.card_side_m),
-        tag.square_corners(),
-        centre,
-        tag.axes()[2],
-        R_wt,
-        _card_pyramid_of(tag),
-        tag.symbol_cells + 2 * tag.margin_cells,
+@lru_cache(maxsize=64)
+def _scene(tags: tuple[TagPlacement, ...]) -> _Scene:
+    keys = tuple(tag.key for tag in tags)
+    if len(set(keys)) != len(keys):
+        raise ValueError(f"tag keys must be unique within one render, got {list(keys)}")
+    for tag in tags:
+        if not (tag.size_m > 0 and math.isfinite(tag.size_m)):
+            raise ValueError(f"tag {tag.tag_id}: size_m must be positive, got {tag.size_m}")
+    poses = [tag.pose() for tag in tags]
+    return _Scene(
+        tags,
+        keys,
+        np.array([tag.square_corners(tag.card_side_m) for tag in tags]).reshape(-1, 4, 3),
+        np.array([tag.square_corners() for tag in tags]).reshape(-1, 4, 3),
+        np.array([t for _, t in poses]).reshape(-1, 3),
+        np.array([tag.axes()[2] for tag in tags]).reshape(-1, 3),
+        np.array([R for R, _ in poses]).reshape(-1, 3, 3),
+        tuple(_card_pyramid_of(tag) for tag in tags),
+        tuple(tag.symbol_cells + 2 * tag.margin_cells for tag in tags),
     )
 
 
 @dataclass(frozen=True)
 class _Placed:
-    """A card in view: its mean depth (m), its tag, its canvas quad, how it is drawn."""
+    """A card in view: the tag's index in the scene, its mean depth (m), its canvas quad, how
+    it is drawn."""
 
+    index: int
     depth: float
-    tag: TagPlacement
     quad: NDArray[np.float64]
     mode: _Mode
 
@@ -356,17 +361,16 @@ def _place(
     canvas: Canvas,
     R: NDArray[np.float64],
     t: NDArray[np.float64],
-    tags: Sequence[TagPlacement],
+    scene: _Scene,
 ) -> list[_Placed]:
     """Every card in front of the camera and on the canvas, far to near."""
-    if not tags:
+    if not scene.tags:
         return []
-    geo = [_geometry(tag) for tag in tags]
-    card_o = (np.stack([g.card for g in geo]) - t) @ R  # (N, 4, 3)
+    card_o = (scene.cards - t) @ R  # (N, 4, 3)
     quads = canvas.place(camera, card_o.reshape(-1, 3)).reshape(-1, 4, 2)
-    view = t - np.stack([g.centre for g in geo])
-    cos_view = np.einsum("ij,ij->i", view, np.stack([g.normal for g in geo])) / np.maximum(
-        np.linalg.norm(view, axis=1), 1e-12
+    view = t - scene.centres
+    cos_view = np.einsum("ij,ij->i", view, scene.normals) / np.maximum(
+        np.sqrt(np.einsum("ij,ij->i", view, view)), 1e-12
     )
     lo, hi = quads.min(axis=1), quads.max(axis=1)
     shown = (
@@ -376,23 +380,23 @@ def _place(
         & (lo[:, 0] <= canvas.width)
         & (lo[:, 1] <= canvas.height)
     )
-    depth = card_o[..., 2].mean(axis=1)
+    depth = card_o[..., 2].mean(axis=1).tolist()
+    cos_list = cos_view.tolist()
     items = []
     for i in np.flatnonzero(shown).tolist():
-        c = float(cos_view[i])
+        c = cos_list[i]
         mode = _Mode.BACK if c <= 0.0 else _Mode.BLANK if c < _COS_EDGE_ON else _Mode.CODE
-        items.append(_Placed(float(depth[i]), tags[i], quads[i], mode))
+        items.append(_Placed(i, depth[i], quads[i], mode))
     items.sort(key=lambda item: -item.depth)
     return items
 
 
-def _card(item: _Placed, look: Look | None, rng: np.random.Generator) -> Card:
+def _card(item: _Placed, scene: _Scene, look: Look | None, rng: np.random.Generator) -> Card:
     """What to draw for ``item`` (a look draws from ``rng``: call in drawing order)."""
     if item.mode is not _Mode.CODE:
         return Card(item.quad, grey=CARD_BACK if item.mode is _Mode.BACK else WHITE)
-    geo = _geometry(item.tag)
-    pyramid = geo.pyramid
-    level = _choose_level(item.quad, geo.side_modules)
+    pyramid = scene.pyramids[item.index]
+    level = _choose_level(item.quad, scene.side_modules[item.index])
     tex = pyramid[level]
     if look is not None:
         level = len(MIP_LEVELS) - 1 if look.on_screen else level  # unfiltered: moire
@@ -408,6 +412,7 @@ def _truth(
     canvas: Canvas,
     R: NDArray[np.float64],
     t: NDArray[np.float64],
+    scene: _Scene,
     items: Sequence[_Placed],
 ) -> tuple[dict[int, NDArray[np.float64]], _Poses]:
     """Corners and poses of the readable codes: drawn as codes, all four corners in the image
@@ -416,10 +421,10 @@ def _truth(
     if not codes:
         return {}, {}
     W, H = camera.width, camera.height
-    code_o = (np.stack([_geometry(item.tag).code for item in codes]) - t) @ R
+    code_o = (scene.codes[[item.index for item in codes]] - t) @ R
     px = camera.project(code_o.reshape(-1, 3)).reshape(-1, 4, 2)
-    inside = np.all(np.isfinite(px), axis=(1, 2))
-    inside[inside] = np.all((px[inside] >= -0.5) & (px[inside] <= [W - 0.5, H - 0.5]), axis=(1, 2))
+    # (NaN, behind the camera, compares False)
+    inside = np.all((px >= -0.5) & (px <= [W - 0.5, H - 0.5]), axis=(1, 2))
     if not np.any(inside):
         return {}, {}
     code_quad = canvas.place(camera, code_o.reshape(-1, 3)).reshape(-1, 4, 2)
@@ -430,13 +435,13 @@ def _truth(
     inside[inside] = np.all(near, axis=(1, 2))
     corners: dict[int, NDArray[np.float64]] = {}
     poses: _Poses = {}
-    for j in np.flatnonzero(inside):
+    for j in np.flatnonzero(inside).tolist():
         item = codes[j]
         if _hidden(code_quad[j], item.depth, items):
             continue
-        geo = _geometry(item.tag)
-        corners[geo.key] = px[j]
-        poses[geo.key] = (R.T @ geo.R_world_tag, R.T @ (geo.centre - t))
+        key, i = scene.keys[item.index], item.index
+        corners[key] = px[j]
+        poses[key] = (R.T @ scene.R_world_tag[i], R.T @ (scene.centres[i] - t))
     return corners, poses
 
 
