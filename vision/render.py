@@ -306,8 +306,8 @@ class _Mode(enum.Enum):
 class _Scene:
     """What rendering a set of tags needs of them that does not change: their keys, and stacked
     for all of them the world corners (N, 4, 3) of the cards and of the codes, the centres and
-    the faces' normals (N, 3), the orientations (N, 3, 3); each card's texture pyramid and side
-    in modules."""
+    the faces' normals (N, 3), the orientations (N, 3, 3) (all read-only); each card's side in
+    modules."""
 
     tags: tuple[TagPlacement, ...]
     keys: tuple[int, ...]
@@ -316,7 +316,6 @@ class _Scene:
     centres: NDArray[np.float64]
     normals: NDArray[np.float64]
     R_world_tag: NDArray[np.float64]
-    pyramids: tuple[tuple[NDArray[np.uint8], ...], ...]
     side_modules: tuple[int, ...]
 
 
@@ -329,17 +328,18 @@ def _scene(tags: tuple[TagPlacement, ...]) -> _Scene:
         if not (tag.size_m > 0 and math.isfinite(tag.size_m)):
             raise ValueError(f"tag {tag.tag_id}: size_m must be positive, got {tag.size_m}")
     poses = [tag.pose() for tag in tags]
-    return _Scene(
-        tags,
-        keys,
+    stacked = [
         np.array([tag.square_corners(tag.card_side_m) for tag in tags]).reshape(-1, 4, 3),
         np.array([tag.square_corners() for tag in tags]).reshape(-1, 4, 3),
         np.array([t for _, t in poses]).reshape(-1, 3),
         np.array([tag.axes()[2] for tag in tags]).reshape(-1, 3),
         np.array([R for R, _ in poses]).reshape(-1, 3, 3),
-        tuple(_card_pyramid_of(tag) for tag in tags),
-        tuple(tag.symbol_cells + 2 * tag.margin_cells for tag in tags),
-    )
+    ]
+    for a in stacked:
+        a.setflags(write=False)
+    cards, codes, centres, normals, R_wt = stacked
+    sides = tuple(tag.symbol_cells + 2 * tag.margin_cells for tag in tags)
+    return _Scene(tags, keys, cards, codes, centres, normals, R_wt, sides)
 
 
 @dataclass(frozen=True)
@@ -395,7 +395,7 @@ def _card(item: _Placed, scene: _Scene, look: Look | None, rng: np.random.Genera
     """What to draw for ``item`` (a look draws from ``rng``: call in drawing order)."""
     if item.mode is not _Mode.CODE:
         return Card(item.quad, grey=CARD_BACK if item.mode is _Mode.BACK else WHITE)
-    pyramid = scene.pyramids[item.index]
+    pyramid = _card_pyramid_of(scene.tags[item.index])
     level = _choose_level(item.quad, scene.side_modules[item.index])
     tex = pyramid[level]
     if look is not None:
