@@ -61,14 +61,17 @@ from vision.scenes import wide_lens  # noqa: E402
 
 PI_CORE = ROOT.parent / "shared" / "tools" / "pi-core"
 CASES = ("sim", "five_tags_pinhole", "five_tags_wide")
-BEFORE_STAGES = {  # stage -> the reference's functions it is the time of
+BEFORE_STAGES: dict[str, tuple[str, ...]] = {  # stage -> the functions it is the time of
     "background crop": ("_start",),
     "card warps": ("_warp_texture",),
     "remap": ("_distort",),
     "blur": ("_blur",),
     "noise": ("_noise",),
 }
-AFTER_STAGES = {"placement and truth": ("_place", "_card", "_truth"), "composition": ("compose",)}
+AFTER_STAGES: dict[str, tuple[str, ...]] = {
+    "placement and truth": ("_place", "_card", "_truth"),
+    "composition": ("compose",),
+}
 
 
 class Frame:
