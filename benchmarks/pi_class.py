@@ -12,8 +12,9 @@ Figures (keys of ``--json``):
 
 - ``pi_core_share``: K as pi-core printed it: the service got about 1/K of one core;
 - ``steps``, ``overruns``: the loop's counters over the run; ``faults``: how many times
-  ``/api/status`` (polled every 5 s) went from no fault to a fault - each fault is then cleared
-  and the circle restarted (``POST /api/fault/clear``, ``/api/start``) so the run goes on;
+  ``/api/status`` (polled every 5 s) went from no fault to a fault - a fault is then cleared
+  and the circle restarted (``POST /api/fault/clear``, ``/api/start``) at every poll until it
+  is gone (a replaced vision worker asks for a clear once it runs), so the run goes on;
   ``cpu_holds``: how often the car stood for a loop thread starved of CPU (``server.starvation``);
 - ``jitter_p99_ms`` (step start lateness), ``perception_ms_p50/p99`` and
   ``step_cpu_ms_p50/p99``: per step, from health's chart of the last 60 steps (polled every 5 s,
@@ -184,6 +185,7 @@ def _status_watcher(watch: Watch, base: str, pid: int):  # noqa: ANN202 - a clos
         fault = status.get("fault")
         if fault and not watch.in_fault:
             watch.faults.append(f"step {status['step']}: {fault}")
+        if fault and not watch.recoveries:  # counted once, cleared at every poll until it goes
             task = asyncio.get_running_loop().create_task(_recover(base))
             watch.recoveries.add(task)
             task.add_done_callback(watch.recoveries.discard)
