@@ -2,9 +2,11 @@
 
 ``picar-slam config schema`` prints the JSON Schema of the service config (``picar.toml``);
 ``picar-slam config schema car`` that of the car file (``car.toml``), a separate file the car
-layer reads. Editors use them to complete and check keys (e.g. taplo or the Even Better TOML
-extension: ``#:schema ./picar.schema.json`` at the top of the file). ``picar-slam config check
-[FILE]`` reads a file as ``serve`` would and says what is wrong with it, if anything.
+layer reads; ``picar-slam config schema world`` that of a simulated world file (``[car] world``).
+Editors use them to complete and check keys (e.g. taplo or the Even Better TOML extension:
+``#:schema ./picar.schema.json`` at the top of the file). ``picar-slam config check [FILE]``
+reads a file as ``serve`` would and says what is wrong with it, if anything (``--as car`` or
+``--as world`` for the others).
 """
 
 from __future__ import annotations
@@ -19,13 +21,18 @@ from common.config import ConfigError
 
 
 class ConfigFile(StrEnum):
-    """The config files there are: the service's and the car's."""
+    """The config files there are: the service's, the car's, a simulated world's."""
 
     SERVICE = "service"
     CAR = "car"
+    WORLD = "world"
 
 
 def _schema(which: ConfigFile) -> dict[str, object]:
+    if which is ConfigFile.WORLD:
+        from hardware.sim.world import world_file_schema
+
+        return world_file_schema()
     if which is ConfigFile.CAR:
         from hardware.config import car_config_schema
 
@@ -36,6 +43,10 @@ def _schema(which: ConfigFile) -> dict[str, object]:
 
 
 def _checker(which: ConfigFile) -> Callable[[Path], object]:
+    if which is ConfigFile.WORLD:
+        from hardware.sim.world import load_world
+
+        return load_world
     if which is ConfigFile.CAR:
         from hardware.config import load_config as load_car_file
 
@@ -45,7 +56,9 @@ def _checker(which: ConfigFile) -> Callable[[Path], object]:
     return load_config
 
 
-def _default_path(which: ConfigFile) -> Path:
+def _default_path(which: ConfigFile) -> Path | None:
+    if which is ConfigFile.WORLD:
+        return None  # the config names it ([car] world), or the built-in default world
     if which is ConfigFile.CAR:
         from hardware.config import default_config_path
 
@@ -65,7 +78,7 @@ def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
         nargs="?",
         choices=files,
         default=ConfigFile.SERVICE.value,
-        help="service: picar.toml (default); car: car.toml",
+        help="service: picar.toml (default); car: car.toml; world: a simulated world file",
     )
     s.set_defaults(func=schema_command)
     c = actions.add_parser("check", help="check a config file as serve would read it")
@@ -75,7 +88,7 @@ def add_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
         dest="file",
         choices=files,
         default=ConfigFile.SERVICE.value,
-        help="service: a picar.toml (default); car: a car.toml",
+        help="service: a picar.toml (default); car: a car.toml; world: a world file",
     )
     c.set_defaults(func=check_command)
 
@@ -89,7 +102,9 @@ def check_command(args: argparse.Namespace) -> int:
     from server.commands import fail
 
     which = ConfigFile(args.file)
-    path: Path = args.path or _default_path(which)
+    path: Path | None = args.path or _default_path(which)
+    if path is None:
+        return fail(f"config check --as {which}: name the file to check")
     try:
         _checker(which)(path)
     except ConfigError as exc:

@@ -78,6 +78,7 @@ from common.config import (
     PositiveFloat,
     Str,
     config_dataclass,
+    json_schema,
     validate,
 )
 from slam.landmark_ids import DEFAULT_FAMILY, LandmarkIdError, TagFamily, landmark_key, parse_family
@@ -420,6 +421,16 @@ def load_world(path: str | Path) -> World:
         kind = p.suffix.lstrip(".") or "JSON"
         raise ConfigError("(file)", f"not valid {kind}: {e}", src) from None
     return world_from_dict(data, src)
+
+
+def world_file_schema() -> dict[str, object]:
+    """The JSON Schema of a world file (``.json``, or the same keys in ``.toml``)."""
+    return json_schema(
+        WorldFile,
+        "picar-slam simulated world file",
+        "The simulated arena: its bounds, the car's start, the landmarks (codes on stands) "
+        "and obstacle polygons; unknown keys are refused.",
+    )
 
 
 def save_world(world: World, path: str | Path) -> None:

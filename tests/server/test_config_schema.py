@@ -97,3 +97,23 @@ def test_config_check_reads_a_file_as_serve_would(
     assert main(["config", "check", "--as", "car", str(CAR_EXAMPLE)]) == 0
     assert main(["config", "check"]) == 2  # serve's file: none written yet
     assert "does not exist" in capsys.readouterr().err
+
+
+def test_the_world_schema_accepts_the_default_world_and_check_reads_a_world_file(
+    xdg: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    schema = schema_of(capsys, "world")
+    default = json.loads(
+        (
+            Path(__file__).resolve().parents[2] / "hardware" / "sim" / "default_world.json"
+        ).read_text()
+    )
+    assert schema.is_valid(default)
+    assert not schema.is_valid({**default, "landmark": []}), "an unknown key"
+    assert not schema.is_valid({k: v for k, v in default.items() if k != "bounds"}), "required"
+    bad = xdg / "w.json"
+    bad.write_text(json.dumps({**default, "tag_size_m": -0.1}))
+    assert main(["config", "check", "--as", "world", str(bad)]) == 2
+    assert f"{bad}: tag_size_m: must be > 0" in capsys.readouterr().err
+    assert main(["config", "check", "--as", "world"]) == 2
+    assert "name the file to check" in capsys.readouterr().err
