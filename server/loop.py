@@ -190,7 +190,10 @@ class ControlLoop:
             watches.insert(0, perception.watch)
         # a starved loop thread holds the car (motors stopped) until the CPU is free again
         self._cpu_hold: str | None = None
-        watches.append(StarvationWatch(self._threads_to_watch, hold=self._hold_for_cpu))
+        self._due: float | None = None  # the next step's deadline while the loop sleeps to it
+        watches.append(
+            StarvationWatch(self._threads_to_watch, hold=self._hold_for_cpu, late_s=self._late_s)
+        )
         self.supervisor = Supervisor(
             settings.stage_deadlines(self._real_time), self._supervised_fault, watches
         )
@@ -395,6 +398,7 @@ class ControlLoop:
     def step_once(self, lateness_s: float = 0.0, deadline: float | None = None) -> LoopState:
         """Run one whole step synchronously (the worker thread calls this; so do tests). Each
         stage runs under the supervisor's deadline."""
+        self._due = None
         t_start = time.perf_counter()
         cpu_start = time.thread_time()
         self._step_tid = threading.get_native_id()
@@ -572,6 +576,11 @@ class ControlLoop:
             )
         return None
 
+    def _late_s(self) -> float:
+        """How late the next step is to start (0 while none is due)."""
+        due = self._due
+        return 0.0 if due is None else max(0.0, self.car.clock.now() - due)
+
     def _threads_to_watch(self) -> list[Watched]:
         """The threads whose wait for a CPU the supervisor watches: the step's, the worker's
         (also between stages: a step that cannot start for want of a CPU is starved too, and
@@ -650,6 +659,7 @@ class ControlLoop:
         try:
             while self._running and not (should_stop and should_stop()):
                 deadline = start + k * period
+                self._due = deadline
                 await clock.sleep_until(deadline)
                 lateness = clock.now() - deadline
                 await loop.run_in_executor(self._executor, self.step_once, lateness, deadline)
@@ -662,6 +672,7 @@ class ControlLoop:
                 self.health.end_of_step(overrun)
         finally:
             self._running = False
+            self._due = None
             self.car.drive.stop()
             self.supervisor.close()
 

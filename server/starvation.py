@@ -14,11 +14,12 @@ thread on a core shared with one other waits half the time it wants, with two ot
 thirds: ``pi-core --share 3``).
 
 Two answers: a thread starved over its last ``hold_demand_s`` of demand (counted within the
-last ``hold_window_s``) *holds* the car (the motors stop at once and the car stands until every
-watched thread that ran within the last hold window waited less than ``release_share`` of what
-it wanted there, then drives on by itself: a busy moment of the machine costs a pause, not a
-fault); starved over a whole ``window_s`` (wanting the CPU most of it) it is a *fault* (a person
-clears it).
+last ``hold_window_s``), or a step more than ``late_limit_s`` late to start, *holds* the car
+(the motors stop at once and the car stands until the step is on time and every watched thread
+that ran within the last hold window waited less than ``release_share`` of what it wanted
+there, then drives on by itself: a busy moment of the machine costs a pause, not a fault);
+starved over a whole ``window_s`` (wanting the CPU most of it) it is a *fault* (a person clears
+it).
 """
 
 from __future__ import annotations
@@ -50,6 +51,12 @@ HOLD_DEMAND_S = 0.1
 # on a Pi-class core, in a 0.5 s period) fits its period again; a thread that did not run tells
 # nothing (asleep, or kept off the CPU with its wait not counted yet)
 RELEASE_SHARE = 0.8
+
+# a step this late to start (its deadline passed, its thread not running it yet) holds the car
+# too: a starvation that begins while the loop sleeps between steps shows in no thread's count
+# until one runs again, but the step that cannot start is seen (10 times the start lateness a
+# Pi-class core shows at p99)
+LATE_START_S = 0.1
 
 # the hold's handler: the reason when a hold starts, None when it ends
 Hold = Callable[[str | None], None]
@@ -137,6 +144,9 @@ class StarvationWatch:
     hold_window_s: float = HOLD_WINDOW_S
     hold_demand_s: float = HOLD_DEMAND_S
     release_share: float = RELEASE_SHARE
+    # how late the next step is to start (s; 0 while none is due): a late one holds too
+    late_s: Callable[[], float] | None = None
+    late_limit_s: float = LATE_START_S
     _samples: dict[tuple[int, int], deque[tuple[float, float, float]]] = field(default_factory=dict)
     _holding: bool = False
 
@@ -185,14 +195,22 @@ class StarvationWatch:
         stands)."""
         if self.hold is None:
             return
+        late = self.late_s() if self.late_s is not None else 0.0
         if not self._holding:
             starved = [(n, d) for n, d, _ in recent if d is not None and d.share > self.share]
             if starved:
                 self._holding = True
                 self.hold(held_message(*starved[0]))
+            elif late > self.late_limit_s:
+                self._holding = True
+                self.hold(late_message(late))
             return
         judged = [d for _, _, d in recent if d is not None and d.ran_s > 0]
-        if judged and all(d.share < self.release_share for d in judged):
+        if (
+            late <= self.late_limit_s
+            and judged
+            and all(d.share < self.release_share for d in judged)
+        ):
             self._holding = False
             self.hold(None)
 
@@ -217,4 +235,13 @@ def held_message(name: str, demand: _Demand) -> str:
         f"{_share(name, demand)} {demand.wanted_s:.2f} s it last wanted to run (other programs "
         "hold the processor); motors stopped, the car stands until the CPU is free again and "
         "then drives on"
+    )
+
+
+def late_message(late_s: float) -> str:
+    """The dashboard's message while the car is held for a step that could not start."""
+    return (
+        f"cpu: the control step is {late_s:.2f} s late to start (other programs hold the "
+        "processor, or the service is held up); motors stopped, the car stands until the CPU "
+        "is free again and then drives on"
     )

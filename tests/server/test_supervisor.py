@@ -217,3 +217,24 @@ def test_a_hold_ends_for_a_thread_that_wants_little_and_gets_it() -> None:
         _ticks(watch, clock, stat, None, lambda: False, 24)
         periods += 1
     assert held[1:] == [None] and periods <= 2, "released within a period or two"
+
+
+def test_a_step_late_to_start_holds_until_it_runs_on_time() -> None:
+    clock, stat = FakeClock(), FakeSchedstat()
+    held: list[str | None] = []
+    late = [0.0]
+    stat.start(KEY)
+    watch = StarvationWatch(
+        lambda: [Watched(*STEP)], read=stat, clock=clock, hold=held.append, late_s=lambda: late[0]
+    )
+    late[0] = 0.08  # late, but within the limit: a busy moment
+    _ticks(watch, clock, stat, None, lambda: False, 5)
+    assert held == []
+    late[0] = 0.12  # the thread asleep (its wait not counted yet), the step not started
+    _ticks(watch, clock, stat, None, lambda: False, 1)
+    assert len(held) == 1 and (held[0] or "").startswith("cpu: the control step is 0.12 s late")
+    _ticks(watch, clock, stat, 0.05, lambda: False, 5)
+    assert len(held) == 1, "still late: the hold stands though the thread is fed"
+    late[0] = 0.0  # the step started
+    _ticks(watch, clock, stat, 0.05, lambda: len(held) == 2, 20)
+    assert held[1:] == [None]
