@@ -20,7 +20,9 @@ from vision.mounting import CameraMounting
 
 @dataclass(frozen=True)
 class Frame:
-    """One camera image (BGR, uint8, HxWx3) and the clock time it was captured."""
+    """One camera image (BGR, uint8, HxWx3) and the clock time it was captured. A simulated
+    frame that no one shows (all but the newest of a ``frames_since`` batch) may be grey
+    (uint8, HxW): the sensor reads grey; what is shown or recorded is always in colour."""
 
     stamp: float
     image: NDArray[np.uint8]

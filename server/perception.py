@@ -367,13 +367,15 @@ def _render_and_process(
     pan: float,
     tilt: float,
 ) -> _Result:
-    """The sensor on lazily rendered frames; the newest frame it used comes back in colour."""
-    from hardware.sim.camera import RecipeFrame  # noqa: PLC0415 - only for the simulated car
+    """The sensor on lazily rendered frames (all but the newest grey: the sensor reads grey);
+    the newest frame it used comes back in colour."""
+    from hardware.sim.camera import RecipeFrame, grey_but_newest  # noqa: PLC0415 - simulated car
 
-    frames = [RecipeFrame(r, renderer) for r in recipes]
+    greys = grey_but_newest(len(recipes))
+    frames = [RecipeFrame(r, renderer, grey) for r, grey in zip(recipes, greys, strict=True)]
     step = sensor.process(frames, pan, tilt)
     used = [f for f in frames if f.rendered and f.stamp == step.newest_stamp]
-    image = used[0].image if used else None
+    image = used[0].colour_image() if used else None
     return _Result(step, image)
 
 

@@ -5,6 +5,13 @@ background (a fixed cluttered texture cropped at an offset, or plain grey), the 
 (``cv2.remap`` through the canvas's map), Gaussian blur, then Gaussian pixel noise (independent
 per colour channel) from a fixed bank at a random start.
 
+A grey frame (``grey=True``: what the sensor reads of a frame no one shows) is composed in one
+channel by the same stages: the background's grey (``cv2.cvtColor`` of the colour texture,
+cached like it), grey cards, the same lens and blur, and noise of sigma
+:data:`GREY_NOISE_SCALE` times the colour sigma: the noise of the grey of a colour frame
+(independent channel noise through the BT.601 weights), so the grey frame is, within rounding,
+the grey of the colour one (``tests/vision/test_render_grey.py``) at a third of the work.
+
 How it is computed:
 
 - Without lens distortion (the canvas is the image) only the pixels near the cards are computed
@@ -41,6 +48,8 @@ PLAIN_GREY = 128  # the background with background=False
 NOISE_BANK_FRAMES = 2  # the noise bank holds this many frames' worth of normals
 NOISE_CACHE = 4  # split noise banks kept (one per image size and noise_sigma)
 BLURRED_CACHE = 8  # blurred backgrounds kept (one per size, texture and blur_sigma)
+BT601 = (0.114, 0.587, 0.299)  # cv2.COLOR_BGR2GRAY's weights of B, G, R
+GREY_NOISE_SCALE = math.sqrt(sum(w * w for w in BT601))  # 0.668: grey noise per channel sigma
 _NOISE_SEED = 7
 _BACKGROUND_SEED = 20240611
 
@@ -49,9 +58,9 @@ Box = tuple[int, int, int, int]  # pixels [x0, x1) x [y0, y1) as (x0, y0, x1, y1
 
 @dataclass(frozen=True)
 class Card:
-    """One card to draw on the canvas: ``texture`` (BGR) warped onto ``quad`` (canvas pixels,
-    TL TR BR BL, the texture's continuous outline), or without a texture a flat ``grey``
-    polygon (antialiased)."""
+    """One card to draw on the canvas: ``texture`` (BGR, or HxW on a grey canvas) warped onto
+    ``quad`` (canvas pixels, TL TR BR BL, the texture's continuous outline), or without a
+    texture a flat ``grey`` polygon (antialiased)."""
 
     quad: NDArray[np.float64]
     texture: NDArray[np.uint8] | None = None
@@ -122,15 +131,18 @@ def compose(
     blur_sigma: float,
     noise_sigma: float,
     rng: np.random.Generator,
+    grey: bool = False,
 ) -> NDArray[np.uint8]:
     """The frame (H, W, 3) uint8 of ``cards`` (far to near) on the background at ``offset``
-    (None: plain grey), blurred and with noise (its start drawn from ``rng``)."""
+    (None: plain grey), blurred and with noise (its start drawn from ``rng``); ``grey``: the
+    frame (H, W) in one channel (the cards' textures grey too), its noise sigma scaled by
+    :data:`GREY_NOISE_SCALE`."""
     if canvas.identity:
-        img = _compose_regions(canvas, cards, offset, blur_sigma)
+        img = _compose_regions(canvas, cards, offset, blur_sigma, grey)
     else:
-        img = _compose_whole(canvas, cards, offset, blur_sigma)
+        img = _compose_whole(canvas, cards, offset, blur_sigma, grey)
     if noise_sigma > 0:
-        _add_noise(img, rng, noise_sigma)
+        _add_noise(img, rng, noise_sigma * GREY_NOISE_SCALE if grey else noise_sigma)
     return img
 
 
@@ -160,15 +172,27 @@ def background_texture(height: int, width: int) -> NDArray[np.uint8]:
     return out
 
 
-@lru_cache(maxsize=2)
-def _plain(height: int, width: int) -> NDArray[np.uint8]:
-    out = np.full((height + BG_MARGIN, width + BG_MARGIN, 3), PLAIN_GREY, np.uint8)
+@lru_cache(maxsize=8)
+def _grey_background(height: int, width: int) -> NDArray[np.uint8]:
+    """The grey of :func:`background_texture` (``cv2.COLOR_BGR2GRAY``)."""
+    bgr = background_texture(height, width)
+    out = np.asarray(cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY), np.uint8)
     out.setflags(write=False)
     return out
 
 
-def _texture(height: int, width: int, textured: bool) -> NDArray[np.uint8]:
-    return background_texture(height, width) if textured else _plain(height, width)
+@lru_cache(maxsize=4)
+def _plain(height: int, width: int, grey: bool) -> NDArray[np.uint8]:
+    shape = (height + BG_MARGIN, width + BG_MARGIN) + (() if grey else (3,))
+    out = np.full(shape, PLAIN_GREY, np.uint8)
+    out.setflags(write=False)
+    return out
+
+
+def _texture(height: int, width: int, textured: bool, grey: bool) -> NDArray[np.uint8]:
+    if not textured:
+        return _plain(height, width, grey)
+    return _grey_background(height, width) if grey else background_texture(height, width)
 
 
 def _crop(
@@ -179,8 +203,11 @@ def _crop(
 
 
 @lru_cache(maxsize=BLURRED_CACHE)
-def _blurred_texture(height: int, width: int, textured: bool, sigma: float) -> NDArray[np.uint8]:
-    out = np.asarray(cv2.GaussianBlur(_texture(height, width, textured), (0, 0), sigma), np.uint8)
+def _blurred_texture(
+    height: int, width: int, textured: bool, sigma: float, grey: bool
+) -> NDArray[np.uint8]:
+    tex = _texture(height, width, textured, grey)
+    out = np.asarray(cv2.GaussianBlur(tex, (0, 0), sigma), np.uint8)
     out.setflags(write=False)
     return out
 
@@ -193,11 +220,15 @@ def _blur(img: NDArray[np.uint8], blur_sigma: float) -> NDArray[np.uint8]:
 
 # --------------------------------------------------------------------------- whole frame
 def _compose_whole(
-    canvas: Canvas, cards: Sequence[Card], offset: tuple[int, int] | None, blur_sigma: float
+    canvas: Canvas,
+    cards: Sequence[Card],
+    offset: tuple[int, int] | None,
+    blur_sigma: float,
+    grey: bool,
 ) -> NDArray[np.uint8]:
     """Every stage on the whole canvas and frame (the lens's path)."""
     W, H = canvas.width, canvas.height
-    img = _crop(_texture(H, W, offset is not None), offset, W, H).copy()
+    img = _crop(_texture(H, W, offset is not None, grey), offset, W, H).copy()
     for card in cards:
         box = card.box(W, H)
         if box is not None:
@@ -223,14 +254,18 @@ def _compose_regions(
     cards: Sequence[Card],
     offset: tuple[int, int] | None,
     blur_sigma: float,
+    grey: bool,
 ) -> NDArray[np.uint8]:
     """The pinhole path: the blurred background, and the pixels near the cards and the frame's
     edge redrawn."""
     W, H = canvas.width, canvas.height
     textured = offset is not None
-    source = _crop(_texture(H, W, textured), offset, W, H)
+    source = _crop(_texture(H, W, textured, grey), offset, W, H)
     r = blur_radius(blur_sigma)
-    base = source if r == 0 else _crop(_blurred_texture(H, W, textured, blur_sigma), offset, W, H)
+    if r > 0:
+        base = _crop(_blurred_texture(H, W, textured, blur_sigma, grey), offset, W, H)
+    else:
+        base = source
     img = base.copy()
     if r > 0:
         _redraw_edges(img, source, blur_sigma)
@@ -262,7 +297,7 @@ def _redraw_edges(img: NDArray[np.uint8], source: NDArray[np.uint8], blur_sigma:
     img[:r] = rows[:r]
     img[H - r :] = rows[3 * r :]
     cols = np.concatenate([source[:, : 2 * r], source[:, W - 2 * r :]], axis=1)
-    cols = _blur(np.ascontiguousarray(cols.transpose(1, 0, 2)), blur_sigma).transpose(1, 0, 2)
+    cols = _blur(np.ascontiguousarray(cols.swapaxes(0, 1)), blur_sigma).swapaxes(0, 1)
     img[:, :r] = cols[:, :r]
     img[:, W - r :] = cols[:, 3 * r :]
 
@@ -329,7 +364,8 @@ def _redraw(
 # --------------------------------------------------------------------------- noise
 @lru_cache(maxsize=8)
 def noise_bank(height: int, width: int) -> NDArray[np.float32]:
-    """Standard normals for :data:`NOISE_BANK_FRAMES` frames of ``height`` x ``width`` x 3."""
+    """Standard normals for :data:`NOISE_BANK_FRAMES` colour frames of ``height`` x ``width``
+    (x 3; a grey frame takes a third of a colour frame's)."""
     n = height * width * 3
     bank = np.random.default_rng(_NOISE_SEED).standard_normal(NOISE_BANK_FRAMES * n, np.float32)
     bank.setflags(write=False)
@@ -350,10 +386,11 @@ def _split_noise(
 
 
 def _add_noise(img: NDArray[np.uint8], rng: np.random.Generator, sigma: float) -> None:
-    """Add the noise to ``img`` in place, its start in the bank drawn from ``rng``."""
+    """Add the noise to ``img`` (colour or grey) in place, its start in the bank drawn from
+    ``rng``."""
     H, W = img.shape[:2]
-    n = H * W * 3
+    n = img.size
     up, down = _split_noise(H, W, float(sigma))
     start = int(rng.integers(0, up.size - n + 1))
-    cv2.add(img, up[start : start + n].reshape(H, W, 3), dst=img)
-    cv2.subtract(img, down[start : start + n].reshape(H, W, 3), dst=img)
+    cv2.add(img, up[start : start + n].reshape(img.shape), dst=img)
+    cv2.subtract(img, down[start : start + n].reshape(img.shape), dst=img)

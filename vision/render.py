@@ -15,7 +15,9 @@ area-averaged) so that far codes are not aliased. Then Gaussian blur (the lens /
 Gaussian pixel noise (independent per colour channel, drawn from a precomputed bank at an offset
 chosen by ``rng``, which is much faster than fresh normals). :mod:`vision.compose` does this
 cheaply: the background (distorted, blurred) is reused and only the pixels near the cards are
-redrawn, to the same values.
+redrawn, to the same values. ``grey=True`` renders the frame in one channel (HxW), within
+rounding the grey (``cv2.COLOR_BGR2GRAY``) of the colour frame, its noise that of the grey of
+the colour noise: what a sensor that reads grey needs, at a third of the work.
 
 Ground truth. ``Render.corners[key]`` (``key`` = the tag's landmark key, ``TagPlacement.key``: a
 QR code's ID) are the exact distorted pixel coordinates (OpenCV's convention: pixel centres at
@@ -124,7 +126,8 @@ class TagPlacement:
 
 @dataclass(frozen=True)
 class Render:
-    """A rendered frame: ``image`` (H, W, 3) uint8 BGR; ``corners`` key -> (4, 2) exact
+    """A rendered frame: ``image`` (H, W, 3) uint8 BGR, or (H, W) grey when rendered grey;
+    ``corners`` key -> (4, 2) exact
     distorted pixel corners of each visible code (TL, TR, BR, BL); ``visible`` their keys
     (sorted); ``poses`` key -> (R_optical_tag, t_optical_tag) for every visible code; ``drawn``
     the keys of every card drawn at all (readable or not, fully in view or not). A key is the
@@ -139,24 +142,28 @@ class Render:
 
 # --------------------------------------------------------------------------- cached resources
 @lru_cache(maxsize=256)
-def card_pyramid(text: str, ecc: str = "Q") -> tuple[NDArray[np.uint8], ...]:
-    """The card texture (code + quiet zone, BGR) at 1, 2, 4, 8, 16 pixels per module."""
-    return _pyramid(qr_modules(text, ecc), QUIET_MODULES)
+def card_pyramid(text: str, ecc: str = "Q", grey: bool = False) -> tuple[NDArray[np.uint8], ...]:
+    """The card texture (code + quiet zone, BGR; ``grey``: HxW) at 1, 2, 4, 8, 16 pixels per
+    module."""
+    return _pyramid(qr_modules(text, ecc), QUIET_MODULES, grey)
 
 
 @lru_cache(maxsize=256)
-def marker_card_pyramid(family: str, tag_id: int) -> tuple[NDArray[np.uint8], ...]:
-    """A square marker's card texture (marker + white margin, BGR), as :func:`card_pyramid`."""
-    return _pyramid(marker_cells(family, tag_id), MARGIN_CELLS)
+def marker_card_pyramid(
+    family: str, tag_id: int, grey: bool = False
+) -> tuple[NDArray[np.uint8], ...]:
+    """A square marker's card texture (marker + white margin, BGR; ``grey``: HxW), as
+    :func:`card_pyramid`."""
+    return _pyramid(marker_cells(family, tag_id), MARGIN_CELLS, grey)
 
 
-def _card_pyramid_of(tag: TagPlacement) -> tuple[NDArray[np.uint8], ...]:
+def _card_pyramid_of(tag: TagPlacement, grey: bool = False) -> tuple[NDArray[np.uint8], ...]:
     if tag.is_qr:
-        return card_pyramid(tag.payload)
-    return marker_card_pyramid(tag.family, tag.tag_id)
+        return card_pyramid(tag.payload, grey=grey)
+    return marker_card_pyramid(tag.family, tag.tag_id, grey=grey)
 
 
-def _pyramid(dark: NDArray[np.bool_], margin: int) -> tuple[NDArray[np.uint8], ...]:
+def _pyramid(dark: NDArray[np.bool_], margin: int, grey: bool) -> tuple[NDArray[np.uint8], ...]:
     n = dark.shape[0] + 2 * margin
     card = np.full((n, n), WHITE, np.uint8)
     card[margin:-margin, margin:-margin] = np.where(dark, BLACK, WHITE)
@@ -167,9 +174,9 @@ def _pyramid(dark: NDArray[np.bool_], margin: int) -> tuple[NDArray[np.uint8], .
     for ppm in MIP_LEVELS:
         f = MIP_LEVELS[-1] // ppm
         lvl = top if f == 1 else cv2.resize(top, (n * ppm, n * ppm), interpolation=cv2.INTER_AREA)
-        bgr = np.asarray(cv2.cvtColor(lvl, cv2.COLOR_GRAY2BGR), np.uint8)
-        bgr.setflags(write=False)
-        levels.append(bgr)
+        out = np.asarray(lvl if grey else cv2.cvtColor(lvl, cv2.COLOR_GRAY2BGR), np.uint8)
+        out.setflags(write=False)
+        levels.append(out)
     return tuple(levels)
 
 
@@ -268,6 +275,7 @@ def render_frame(
     noise_sigma: float = 3.0,
     background: bool = True,
     look: Look | None = None,
+    grey: bool = False,
 ) -> Render:
     """Render what ``camera`` at pose (R, t) (``p_world = R @ p_optical + t``) sees of ``tags``.
 
@@ -275,16 +283,18 @@ def render_frame(
     none); ``background=False`` gives a plain mid-grey background. ``rng`` drives the background
     crop and the noise, so the same seed gives the same image. Tag keys must be unique.
     ``look``: optional low contrast, uneven light, glare or a screen's pixels on every readable
-    card (``vision.looks``; None, the default, draws plain printed cards).
+    card (``vision.looks``; None, the default, draws plain printed cards). ``grey``: the image
+    in one channel (HxW), within rounding the grey of the colour one (see the module doc); the
+    truth is the same.
     """
     R, t = _check_pose(R_world_optical, t_world_optical, blur_sigma, noise_sigma)
     scene = _scene(tuple(tags))
     canvas = canvas_of(camera)
     offset = draw_offset(rng, background)
     items = _place(camera, canvas, R, t, scene)
-    cards = [_card(item, scene, look, rng) for item in items]
+    cards = [_card(item, scene, look, rng, grey) for item in items]
     corners, poses = _truth(camera, canvas, R, t, scene, items)
-    image = compose(canvas, cards, offset, blur_sigma, noise_sigma, rng)
+    image = compose(canvas, cards, offset, blur_sigma, noise_sigma, rng, grey)
     return Render(
         image=image,
         corners=corners,
@@ -391,16 +401,23 @@ def _place(
     return items
 
 
-def _card(item: _Placed, scene: _Scene, look: Look | None, rng: np.random.Generator) -> Card:
-    """What to draw for ``item`` (a look draws from ``rng``: call in drawing order)."""
+def _card(
+    item: _Placed, scene: _Scene, look: Look | None, rng: np.random.Generator, grey: bool
+) -> Card:
+    """What to draw for ``item`` (a look draws from ``rng``: call in drawing order); ``grey``:
+    its texture in one channel (a look, which may tint, is applied in colour and converted)."""
     if item.mode is not _Mode.CODE:
         return Card(item.quad, grey=CARD_BACK if item.mode is _Mode.BACK else WHITE)
-    pyramid = _card_pyramid_of(scene.tags[item.index])
+    tag = scene.tags[item.index]
     level = _choose_level(item.quad, scene.side_modules[item.index])
-    tex = pyramid[level]
-    if look is not None:
-        level = len(MIP_LEVELS) - 1 if look.on_screen else level  # unfiltered: moire
-        tex = apply_look(pyramid[level], look, MIP_LEVELS[level], WHITE, BLACK, rng)
+    if look is None:
+        return Card(item.quad, _card_pyramid_of(tag, grey)[level])
+    level = len(MIP_LEVELS) - 1 if look.on_screen else level  # unfiltered: moire
+    tex = apply_look(
+        _card_pyramid_of(tag, False)[level], look, MIP_LEVELS[level], WHITE, BLACK, rng
+    )
+    if grey:
+        tex = np.asarray(cv2.cvtColor(tex, cv2.COLOR_BGR2GRAY), np.uint8)
     return Card(item.quad, tex)
 
 

@@ -11,6 +11,12 @@ composed with ``CameraMounting.transform(pan, tilt)``. Each frame's image noise 
 Like the real camera, only the newest ``camera_buffer`` frames can be had: ``frames_since(t)``
 returns the frames with stamps in ``(t, now]`` that are still in that window, oldest first.
 
+Grey frames: the sensor reads only grey, and only the newest frame of a batch is shown (the
+dashboard, the recorder). So in a batch (``frames_since``, ``frame_infos_since``, the perception
+process's recipes) every frame but the newest is rendered grey (HxW, ``render_frame(...,
+grey=True)``: within rounding the grey of the colour frame, at a third of the work), the newest
+in colour (:func:`grey_but_newest`); ``latest()`` is in colour.
+
 Rendering elsewhere: :meth:`SimCamera.recipes_since` gives the same frames as
 :class:`FrameRecipe` (index, stamp, true pose, pan/tilt: a few numbers each) without rendering
 them, and :attr:`SimCamera.renderer` (a :class:`SimRenderer`, picklable: lens, tags, mounting,
@@ -154,9 +160,10 @@ class SimRenderer:
             config.render_frames,
         )
 
-    def render(self, recipe: FrameRecipe) -> Render:
+    def render(self, recipe: FrameRecipe, grey: bool = False) -> Render:
+        """The recipe's frame, in colour or (``grey``) in one channel."""
         if not self.render_frames:
-            return blank_render(self.model.height, self.model.width)
+            return blank_render(self.model.height, self.model.width, grey)
         R, t = camera_pose_in_map(recipe.pose, *self.mounting.transform(recipe.pan, recipe.tilt))
         return render_frame(
             self.model,
@@ -167,32 +174,44 @@ class SimRenderer:
             blur_sigma=self.blur_sigma,
             noise_sigma=self.noise_sigma,
             background=self.background,
+            grey=grey,
         )
 
 
+def grey_but_newest(n: int) -> list[bool]:
+    """Which frames of a batch of ``n`` (oldest first) are rendered grey: all but the newest."""
+    return [i < n - 1 for i in range(n)]
+
+
 @lru_cache(maxsize=4)
-def blank_render(height: int, width: int) -> Render:
-    """The mid-grey frame of ``render_frames=False`` (one, read-only, per size)."""
-    img = np.full((height, width, 3), 128, np.uint8)
+def blank_render(height: int, width: int, grey: bool = False) -> Render:
+    """The mid-grey frame of ``render_frames=False`` (one, read-only, per size and kind)."""
+    img = np.full((height, width) if grey else (height, width, 3), 128, np.uint8)
     img.setflags(write=False)
     return Render(image=img, corners={}, visible=())
 
 
 class RecipeFrame:
     """A :class:`hardware.interfaces.Frame` look-alike whose image is rendered from its recipe
-    the first time it is read (so frames nobody looks at cost nothing)."""
+    the first time it is read (so frames nobody looks at cost nothing), in colour or (``grey``)
+    in one channel."""
 
-    def __init__(self, recipe: FrameRecipe, renderer: SimRenderer) -> None:
+    def __init__(self, recipe: FrameRecipe, renderer: SimRenderer, grey: bool = False) -> None:
         self.recipe = recipe
         self.stamp = recipe.stamp
+        self.grey = grey
         self._renderer = renderer
         self._image: NDArray[np.uint8] | None = None
 
     @property
     def image(self) -> NDArray[np.uint8]:
         if self._image is None:
-            self._image = self._renderer.render(self.recipe).image
+            self._image = self._renderer.render(self.recipe, self.grey).image
         return self._image
+
+    def colour_image(self) -> NDArray[np.uint8]:
+        """The frame in colour (rendered again in colour if it is a grey frame)."""
+        return self._renderer.render(self.recipe).image if self.grey else self.image
 
     @property
     def rendered(self) -> bool:
@@ -201,7 +220,8 @@ class RecipeFrame:
 
 @dataclass(frozen=True)
 class SimFrameInfo:
-    """What the simulator knows about a rendered frame (for tests and the "show truth" view)."""
+    """What the simulator knows about a rendered frame (for tests and the "show truth" view);
+    ``render.image`` is grey (HxW) for a frame rendered grey."""
 
     index: int
     stamp: float
@@ -235,7 +255,7 @@ class SimCamera:
         self.renderer = SimRenderer.of(physics.world, config, camera, seed)
         self._period = 1.0 / config.camera_fps
         self._t0 = physics.clock.now()
-        self._cache: dict[int, SimFrameInfo] = {}
+        self._cache: dict[tuple[int, bool], SimFrameInfo] = {}  # (index, grey) -> the frame
         self._drops: list[tuple[float, float]] = []
         self._stall_until = -math.inf  # clock time a stalled read returns at
         self._resumed = threading.Event()
@@ -257,13 +277,13 @@ class SimCamera:
         pan, tilt = self.mount.at(stamp)
         return FrameRecipe(k, stamp, self.physics.pose_at(stamp), pan, tilt)
 
-    def _render(self, k: int) -> SimFrameInfo:
-        info = self._cache.get(k)
+    def _render(self, k: int, grey: bool = False) -> SimFrameInfo:
+        info = self._cache.get((k, grey))
         if info is not None:
             return info
         r = self.recipe(k)
-        info = SimFrameInfo(k, r.stamp, r.pose, r.pan, r.tilt, self.renderer.render(r))
-        self._cache[k] = info
+        info = SimFrameInfo(k, r.stamp, r.pose, r.pan, r.tilt, self.renderer.render(r, grey))
+        self._cache[k, grey] = info
         if self.config.render_frames:
             self.rendered += 1
         return info
@@ -273,8 +293,8 @@ class SimCamera:
         self.physics.advance()
         k_last = self._last_index(self.physics.clock.now())
         k_first = max(1, k_last - self.config.camera_buffer + 1)
-        for k in [k for k in list(self._cache) if k < k_first]:  # list(): other threads read
-            self._cache.pop(k, None)
+        for key in [key for key in list(self._cache) if key[0] < k_first]:  # other threads read
+            self._cache.pop(key, None)
         return k_first, k_last
 
     # ------------------------------------------------------------------ Camera
@@ -283,8 +303,10 @@ class SimCamera:
         return [Frame(i.stamp, i.render.image) for i in self.frame_infos_since(t)]
 
     def frame_infos_since(self, t: float) -> list[SimFrameInfo]:
-        """Like :meth:`frames_since`, with the truth of each frame (pose, pan/tilt, corners)."""
-        return [self._render(k) for k in self._indices_since(t)]
+        """Like :meth:`frames_since`, with the truth of each frame (pose, pan/tilt, corners);
+        every frame but the newest grey."""
+        ks = self._indices_since(t)
+        return [self._render(k, grey) for k, grey in zip(ks, grey_but_newest(len(ks)), strict=True)]
 
     def recipes_since(self, t: float) -> list[FrameRecipe]:
         """The frames :meth:`frames_since` would give, as recipes for :attr:`renderer` (none

@@ -34,7 +34,9 @@ def test_frames_since_gives_the_frames_in_the_half_open_interval_at_fps() -> Non
     stamps = np.array([f.stamp for f in frames])
     assert len(frames) == 20
     assert np.allclose(stamps, 0.025 * np.arange(1, 21), atol=1e-12)
-    assert frames[0].image.shape == (480, 640, 3) and frames[0].image.dtype == np.uint8
+    # all but the newest grey (the sensor reads grey), the newest in colour (it is shown)
+    assert all(f.image.shape == (480, 640) and f.image.dtype == np.uint8 for f in frames[:-1])
+    assert frames[-1].image.shape == (480, 640, 3) and frames[-1].image.dtype == np.uint8
     later = car.camera.frames_since(0.2)
     assert [f.stamp for f in later] == pytest.approx(list(stamps[8:]))
     assert all(f.stamp > 0.2 for f in later)
@@ -184,7 +186,8 @@ def test_render_frames_off_gives_cheap_blank_frames() -> None:
     car.clock.advance(0.5)
     frames = car.camera.frames_since(0.0)
     assert len(frames) == 20 and car.camera.rendered == 0
-    assert frames[0].image.shape == (480, 640, 3) and int(frames[0].image.max()) == 128
+    assert frames[0].image.shape == (480, 640) and int(frames[0].image.max()) == 128
+    assert frames[-1].image.shape == (480, 640, 3) and int(frames[-1].image.min()) == 128
 
 
 def test_recipes_render_the_same_frames_here_and_in_another_process() -> None:
@@ -195,7 +198,7 @@ def test_recipes_render_the_same_frames_here_and_in_another_process() -> None:
     import pickle
     from concurrent.futures import ProcessPoolExecutor
 
-    from hardware.sim.camera import RecipeFrame
+    from hardware.sim.camera import RecipeFrame, grey_but_newest
 
     car = _car(seed=5)
     car.mount.set_pan_tilt(0.3, 0.05)
@@ -209,12 +212,13 @@ def test_recipes_render_the_same_frames_here_and_in_another_process() -> None:
     assert [r.stamp for r in recipes] == [f.stamp for f in frames]
     assert {r.pan for r in recipes} == {0.3, -0.2}
     renderer = pickle.loads(pickle.dumps(car.camera.renderer))
-    lazy = [RecipeFrame(r, renderer) for r in recipes]
+    greys = grey_but_newest(len(recipes))
+    lazy = [RecipeFrame(r, renderer, g) for r, g in zip(recipes, greys, strict=True)]
     assert not any(f.rendered for f in lazy)
     assert all(np.array_equal(a.image, f.image) for a, f in zip(lazy, frames, strict=True))
     picked = [recipes[i] for i in (0, 9, 19)]
     with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
-        there = list(pool.map(car.camera.renderer.render, picked))
+        there = list(pool.map(car.camera.renderer.render, picked, [True, True, False]))
     for r, render in zip(picked, there, strict=True):
         here = frames[r.index - recipes[0].index]
         assert np.array_equal(render.image, here.image) and render.image.any()
