@@ -222,3 +222,40 @@ def test_recipes_render_the_same_frames_here_and_in_another_process() -> None:
     for r, render in zip(picked, there, strict=True):
         here = frames[r.index - recipes[0].index]
         assert np.array_equal(render.image, here.image) and render.image.any()
+
+
+def test_a_frame_is_grey_or_colour_by_its_place_in_the_batch_and_cached_as_each() -> None:
+    """Frame 20 is the newest of one batch (colour) and an older one of the next (grey): each
+    is the renderer's image of its kind, and each kind is rendered once."""
+    car = _car(seed=2)
+    car.drive.apply(0.2, 0.1)
+    car.clock.advance(0.5)
+    first = car.camera.frames_since(0.0)
+    car.clock.advance(0.025)
+    second = car.camera.frames_since(0.0)
+    assert first[-1].stamp == second[-2].stamp == pytest.approx(0.5)
+    assert car.camera.rendered == 20 + 2  # frame 20 in grey, frame 21 in colour
+    recipe = car.camera.recipe(20)
+    colour = car.camera.renderer.render(recipe).image
+    grey = car.camera.renderer.render(recipe, grey=True).image
+    assert np.array_equal(first[-1].image, colour) and np.array_equal(second[-2].image, grey)
+    assert grey.shape == colour.shape[:2] and second[-1].image.ndim == 3
+    assert np.array_equal(first[0].image, second[0].image)  # the same grey frame, cached
+    latest = car.camera.latest()
+    assert latest is not None and latest.image is second[-1].image  # colour, cached
+    # the grey frame is the colour one's grey, up to the noise (0.668 x 3 grey levels)
+    d = grey.astype(float) - cv2.cvtColor(colour, cv2.COLOR_BGR2GRAY)
+    assert abs(float(d.mean())) < 0.1 and float(d.std()) < 3.5
+
+
+def test_a_grey_recipe_frame_gives_its_colour_image_on_request() -> None:
+    from hardware.sim.camera import RecipeFrame
+
+    car = _car(seed=4)
+    car.clock.advance(0.1)
+    recipe = car.camera.recipes_since(0.0)[-1]
+    frame = RecipeFrame(recipe, car.camera.renderer, grey=True)
+    assert frame.image.ndim == 2 and frame.rendered
+    assert np.array_equal(frame.colour_image(), car.camera.renderer.render(recipe).image)
+    colour = RecipeFrame(recipe, car.camera.renderer)
+    assert colour.colour_image() is colour.image

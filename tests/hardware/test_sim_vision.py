@@ -200,3 +200,31 @@ def test_landmark_sensor_on_the_moving_car_measures_the_truth() -> None:
             ids.add(obs.landmark_id)
     assert n_obs >= 15
     assert len(ids) >= 3
+
+
+def test_the_sensor_reads_the_grey_frames_as_they_are() -> None:
+    """A batch of the simulated camera (all but the newest grey) gives the sensor what the same
+    frames all in colour give it, within the noise; the grey images are read, not changed."""
+    from hardware.interfaces import Frame
+    from vision.sensor import LandmarkSensor
+
+    world = default_world()
+    car = make_sim_car(world, SimConfig(), realtime=False, seed=6)
+    car.mount.set_pan_tilt(0.3, 0.0)
+    car.drive.apply(0.2, math.atan(SimConfig().wheelbase / 0.8))
+    camera = sim_camera(car)
+    sim_clock(car).advance(0.5)
+    frames = camera.frames_since(0.0)
+    assert [f.image.ndim for f in frames] == [2] * 19 + [3]
+    copies = [f.image.copy() for f in frames]
+    recipes = camera.recipes_since(0.0)
+    colour = [Frame(r.stamp, camera.renderer.render(r).image) for r in recipes]
+    grey_step = LandmarkSensor(camera.model, SimConfig().mounting).process(frames, 0.3, 0.0)
+    colour_step = LandmarkSensor(camera.model, SimConfig().mounting).process(colour, 0.3, 0.0)
+    assert all(np.array_equal(f.image, c) for f, c in zip(frames, copies, strict=True))
+    assert grey_step.frames_used == 20 and not grey_step.rejected
+    ids = [o.landmark_id for o in grey_step.observations]
+    assert ids and ids == [o.landmark_id for o in colour_step.observations]
+    for g, c in zip(grey_step.observations, colour_step.observations, strict=True):
+        assert abs(g.range_m / c.range_m - 1.0) < 0.005
+        assert abs(g.bearing_rad - c.bearing_rad) < math.radians(0.1)
