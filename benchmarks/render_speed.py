@@ -4,7 +4,9 @@ pi-core (one core made about as slow as a Raspberry Pi 4 core), side by side in 
 Before: the whole-frame pipeline (``tests/vision/render_reference.py``: crop the background,
 warp each card, remap the canvas, blur the frame, add float noise). After: ``vision.render``
 (the blurred background reused, only the pixels near the cards redrawn: ``vision.compose``).
-Both render the same frames, alternately (so that the machine's load falls on both alike):
+Grey: ``vision.render`` in one channel (``render_frame(..., grey=True)``: what the simulated
+camera renders for every frame of a step but the newest, the sensor reading only grey). All
+three render the same frames, in turn (so that the machine's load falls on them alike):
 
 - ``sim``: the simulated car on its circle in the default world, through the renderer the
   simulated camera holds (``SimRenderer``: the default pinhole camera, blur 0.6, noise 3,
@@ -14,10 +16,11 @@ Both render the same frames, alternately (so that the machine's load falls on bo
   distortion: the whole-frame path, since the remap mixes the moving background in everywhere).
 
 Figures per case: CPU ms per frame (this thread, ``time.thread_time``) and wall ms, medians over
-the frames, before and after, and their ratio; where the time goes, per stage (the same frames
-again with each stage timed: before = background crop, card warps, remap, blur, noise and the
-rest, Python's placement and truth; after = placement and truth, and the composition). OpenCV
-on one thread. The pi-core column is this script run again under ``../shared/tools/pi-core
+the frames, before, after and grey, the ratios before / after (``speedup_*``) and after / grey
+(``grey_speedup_*``); where the time goes, per stage (the same frames again with each stage
+timed: before = background crop, card warps, remap, blur, noise and the rest, Python's
+placement and truth; after and grey = placement and truth, and the composition). OpenCV on one
+thread. The pi-core column is this script run again under ``../shared/tools/pi-core
 --share K`` (``--share``, default 3, as issue 9's runs; ``--share 0`` skips it).
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/render_speed.py [--frames 200]
@@ -27,6 +30,7 @@ on one thread. The pi-core column is this script run again under ``../shared/too
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import statistics
 import subprocess
@@ -169,7 +173,11 @@ def stage_timers(
 
 def measure(case: str, n: int) -> dict[str, Any]:
     frames = frames_of(case, n)
-    fns = {"before": before_mod.render_frame_reference, "after": after_mod.render_frame}
+    fns = {
+        "before": before_mod.render_frame_reference,
+        "after": after_mod.render_frame,
+        "grey": functools.partial(after_mod.render_frame, grey=True),
+    }
     for fn in fns.values():
         frames[0].render(fn)  # the caches (textures, blurred background, noise banks)
     cpu: dict[str, list[float]] = {k: [] for k in fns}
@@ -186,8 +194,11 @@ def measure(case: str, n: int) -> dict[str, Any]:
         out[f"{key}_wall_ms"] = round(statistics.median(wall[key]), 3)
     out["speedup_cpu"] = round(out["before_cpu_ms"] / out["after_cpu_ms"], 2)
     out["speedup_wall"] = round(out["before_wall_ms"] / out["after_wall_ms"], 2)
+    out["grey_speedup_cpu"] = round(out["after_cpu_ms"] / out["grey_cpu_ms"], 2)
+    out["grey_speedup_wall"] = round(out["after_wall_ms"] / out["grey_wall_ms"], 2)
     out["stages_before_ms"] = stages(frames, fns["before"], before_mod, BEFORE_STAGES)
     out["stages_after_ms"] = stages(frames, fns["after"], after_mod, AFTER_STAGES)
+    out["stages_grey_ms"] = stages(frames, fns["grey"], after_mod, AFTER_STAGES)
     out["cards_drawn_per_frame"] = round(
         statistics.mean(len(f.render(after_mod.render_frame).drawn) for f in frames[::5]), 2
     )
@@ -230,20 +241,22 @@ def table(result: dict[str, Any]) -> str:
     if result.get("pi_core"):
         cols.append((f"pi-core 1/{result['pi_core_share']}", result["pi_core"]))
     lines = [
-        f"render ms per 640x480 frame, before (whole frame) and after (issue 9), medians of "
-        f"{result['frames']} frames, OpenCV on 1 thread; CPU time (wall in brackets)",
-        f"{'case':<20}" + "".join(f"{name:>38}" for name, _ in cols),
-        f"{'':<20}" + f"{'before':>13}{'after':>13}{'ratio':>12}" * len(cols),
+        f"render ms per 640x480 frame, before (whole frame), after (issue 9) and grey (after, "
+        f"one channel), medians of {result['frames']} frames, OpenCV on 1 thread; CPU time "
+        "(wall in brackets); ratios before/after and after/grey",
+        f"{'case':<20}" + "".join(f"{name:>63}" for name, _ in cols),
+        f"{'':<20}" + f"{'before':>13}{'after':>13}{'grey':>13}{'b/a':>12}{'a/g':>12}" * len(cols),
     ]
     for case in CASES:
         row = f"{case:<20}"
         for _, figs in cols:
             c = figs[case]
-            row += f"{c['before_cpu_ms']:>7.2f} ({c['before_wall_ms']:>4.1f})"
-            row += f"{c['after_cpu_ms']:>7.2f} ({c['after_wall_ms']:>4.1f})"
+            for key in ("before", "after", "grey"):
+                row += f"{c[f'{key}_cpu_ms']:>7.2f} ({c[f'{key}_wall_ms']:>4.1f})"
             row += f"{c['speedup_cpu']:>6.1f}x ({c['speedup_wall']:>3.1f})"
+            row += f"{c['grey_speedup_cpu']:>6.1f}x ({c['grey_speedup_wall']:>3.1f})"
         lines.append(row)
-    for which in ("before", "after"):
+    for which in ("before", "after", "grey"):
         lines.append(f"\nwhere the time goes, {which} (CPU ms per frame, mean)")
         for case in CASES:
             for name, figs in cols:
