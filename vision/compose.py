@@ -10,7 +10,8 @@ channel by the same stages: the background's grey (``cv2.cvtColor`` of the colou
 cached like it), grey cards, the same lens and blur, and noise of sigma
 :data:`GREY_NOISE_SCALE` times the colour sigma: the noise of the grey of a colour frame
 (independent channel noise through the BT.601 weights), so the grey frame is, within rounding,
-the grey of the colour one (``tests/vision/test_render_grey.py``) at a third of the work.
+the grey of the colour one (``tests/vision/test_render_grey.py``), composed in a third of
+the bytes.
 
 How it is computed:
 
@@ -46,8 +47,8 @@ from vision.canvas import Canvas
 BG_MARGIN = 64  # the background texture is this much larger than the canvas: the crop's play
 PLAIN_GREY = 128  # the background with background=False
 NOISE_BANK_FRAMES = 2  # the noise bank holds this many frames' worth of normals
-NOISE_CACHE = 4  # split noise banks kept (one per image size and noise_sigma)
-BLURRED_CACHE = 8  # blurred backgrounds kept (one per size, texture and blur_sigma)
+NOISE_CACHE = 4  # split noise banks kept (one per image size and noise sigma, grey's its own)
+BLURRED_CACHE = 8  # blurred backgrounds kept (one per size, texture, blur_sigma, colour/grey)
 BT601 = (0.114, 0.587, 0.299)  # cv2.COLOR_BGR2GRAY's weights of B, G, R
 GREY_NOISE_SCALE = math.sqrt(sum(w * w for w in BT601))  # 0.668: grey noise per channel sigma
 _NOISE_SEED = 7

@@ -17,7 +17,7 @@ chosen by ``rng``, which is much faster than fresh normals). :mod:`vision.compos
 cheaply: the background (distorted, blurred) is reused and only the pixels near the cards are
 redrawn, to the same values. ``grey=True`` renders the frame in one channel (HxW), within
 rounding the grey (``cv2.COLOR_BGR2GRAY``) of the colour frame, its noise that of the grey of
-the colour noise: what a sensor that reads grey needs, at a third of the work.
+the colour noise: what a sensor that reads grey needs, composed in a third of the bytes.
 
 Ground truth. ``Render.corners[key]`` (``key`` = the tag's landmark key, ``TagPlacement.key``: a
 QR code's ID) are the exact distorted pixel coordinates (OpenCV's convention: pixel centres at
@@ -126,12 +126,11 @@ class TagPlacement:
 
 @dataclass(frozen=True)
 class Render:
-    """A rendered frame: ``image`` (H, W, 3) uint8 BGR, or (H, W) grey when rendered grey;
-    ``corners`` key -> (4, 2) exact
-    distorted pixel corners of each visible code (TL, TR, BR, BL); ``visible`` their keys
-    (sorted); ``poses`` key -> (R_optical_tag, t_optical_tag) for every visible code; ``drawn``
-    the keys of every card drawn at all (readable or not, fully in view or not). A key is the
-    tag's landmark key (``TagPlacement.key``; a QR code's ID)."""
+    """A rendered frame: ``image`` (H, W, 3) uint8 BGR, or (H, W) when rendered grey;
+    ``corners`` key -> (4, 2) exact distorted pixel corners of each visible code (TL, TR, BR,
+    BL); ``visible`` their keys (sorted); ``poses`` key -> (R_optical_tag, t_optical_tag) for
+    every visible code; ``drawn`` the keys of every card drawn at all (readable or not, fully in
+    view or not). A key is the tag's landmark key (``TagPlacement.key``; a QR code's ID)."""
 
     image: NDArray[np.uint8]
     corners: dict[int, NDArray[np.float64]]

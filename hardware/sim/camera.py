@@ -14,7 +14,7 @@ returns the frames with stamps in ``(t, now]`` that are still in that window, ol
 Grey frames: the sensor reads only grey, and only the newest frame of a batch is shown (the
 dashboard, the recorder). So in a batch (``frames_since``, ``frame_infos_since``, the perception
 process's recipes) every frame but the newest is rendered grey (HxW, ``render_frame(...,
-grey=True)``: within rounding the grey of the colour frame, at a third of the work), the newest
+grey=True)``: within rounding the grey of the colour frame, a third of the bytes), the newest
 in colour (:func:`grey_but_newest`); ``latest()`` is in colour.
 
 Rendering elsewhere: :meth:`SimCamera.recipes_since` gives the same frames as
