@@ -397,15 +397,16 @@ def _worker_init(
 
 
 def _warm_up(setup: SensorSetup, renderer: SimRenderer | None) -> None:
-    """One frame through a throwaway sensor (and the renderer), so that the first step's
-    one-off costs (decoder set-up, the renderer's caches: a few times a step's time) are paid
-    before the worker counts as ready, not against the step's deadline. The worker's own
-    sensor starts fresh (no tracks from this frame)."""
+    """One frame through a throwaway sensor (and the renderer: a grey frame and a colour one,
+    each with caches of its own), so that the first step's one-off costs (decoder set-up, the
+    renderer's caches: a few times a step's time) are paid before the worker counts as ready,
+    not against the step's deadline. The worker's own sensor starts fresh (no tracks from
+    these frames)."""
     if renderer is not None:
         from hardware.sim.camera import FrameRecipe  # noqa: PLC0415 - only for the simulated car
 
-        recipe = FrameRecipe(0, 0.0, np.zeros(3), 0.0, 0.0)
-        _render_and_process(setup.build(), renderer, [recipe], 0.0, 0.0)
+        recipes = [FrameRecipe(k, 0.025 * k, np.zeros(3), 0.0, 0.0) for k in (0, 1)]
+        _render_and_process(setup.build(), renderer, recipes, 0.0, 0.0)
         return
     blank = np.zeros((setup.camera.height, setup.camera.width), np.uint8)
     setup.build().process([_GrayFrame(0.0, blank)], 0.0, 0.0)
