@@ -173,7 +173,7 @@ def stage_timers(
 
 def measure(case: str, n: int) -> dict[str, Any]:
     frames = frames_of(case, n)
-    fns = {
+    fns: dict[str, Callable[..., Any]] = {
         "before": before_mod.render_frame_reference,
         "after": after_mod.render_frame,
         "grey": functools.partial(after_mod.render_frame, grey=True),

@@ -325,7 +325,9 @@ def test_the_3d_view_draws_the_landmarks(dashboard: Watched, server: Server) -> 
     end = time.monotonic() + 20
     while True:  # software WebGL draws a few frames a second: let the scene catch up
         img = canvas_pixels(page, frame)
-        truth = blobs(truth_mask(img))
+        # the true car's marker shows as a few green pixels beside the car (9 seen), the
+        # farthest landmark's ring as 30 and more
+        truth = blobs(truth_mask(img), min_pixels=20)
         est = estimate_mask(img)
         ys, xs = np.nonzero(est)
         near = [t for t in truth if np.any(np.hypot(xs - t[0], ys - t[1]) < 60)]
