@@ -258,7 +258,8 @@ class Injector:
         return self._now(("recording: the log could not be written", "No space left"), end)
 
     async def cpu_starvation(self) -> Injected:
-        spinners = _stopped_spinners(SPINNERS, STARVE_CPU)
+        # off the event loop: it is the service's, and a step that cannot start is a CPU hold
+        spinners = await asyncio.to_thread(_stopped_spinners, SPINNERS, STARVE_CPU)
         everything = os.sched_getaffinity(0)
         pids = [os.getpid(), *_worker_pids(self.svc)]
         _pin(pids, {STARVE_CPU})
@@ -288,14 +289,18 @@ SPIN = (
 
 
 def _stopped_spinners(n: int, cpu: int) -> list[subprocess.Popen[bytes]]:
-    """``n`` busy processes on core ``cpu``, each stopped before its first spin (SIGCONT)."""
+    """``n`` busy processes on core ``cpu``, each stopped before its first spin (SIGCONT).
+    They start up on another core and move to ``cpu`` once stopped: eight interpreters
+    starting on the service's core would starve it before the fault is injected."""
+    spawn_cpus = (set(range(os.cpu_count() or 1)) - {cpu}) or {cpu}
     procs = []
     for _ in range(n):
-        p = subprocess.Popen([sys.executable, "-c", SPIN], preexec_fn=lambda: _pin([0], {cpu}))
+        p = subprocess.Popen([sys.executable, "-c", SPIN], preexec_fn=lambda: _pin([0], spawn_cpus))
         procs.append(p)
     t_end = time.monotonic() + 30.0
     while time.monotonic() < t_end and not all(_state(p.pid) == "T" for p in procs):
         time.sleep(0.01)
+    _pin([p.pid for p in procs], {cpu})
     return procs
 
 
