@@ -240,7 +240,7 @@ class ControlLoop:
         now = self.car.clock.now()
         held = self._cpu_hold
         if held is not None:
-            raise LoopFaultError(f"{held}: drive again then")
+            raise LoopFaultError(f"the car is held: {held}")
         with self._lock:
             entering = self.navigator.mode != "manual"
             self.core.apply(ManualDrive(command, now))
