@@ -20,6 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from slam.ellipse import covariance_ellipses
+from slam.geometry import wrap_angle
 
 FULL_TURN = 2.0 * math.pi
 CONFIDENCE = 0.95  # of the ellipses charted (the API's and the view's)
@@ -50,7 +51,7 @@ class LapCounter:
     def add(self, heading: float) -> int | None:
         """Take the next heading; the number of the lap it completes, if it completes one."""
         if self._last is not None:
-            self.turn += math.remainder(heading - self._last, FULL_TURN)
+            self.turn += wrap_angle(heading - self._last)
         self._last = heading
         done = int(abs(self.turn) // FULL_TURN)
         if done > self.completed:

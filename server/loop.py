@@ -186,8 +186,11 @@ class ControlLoop:
         self._pending_fault: str | None = None  # found by the supervisor while a step held the lock
         self._step_tid: int | None = None  # the step thread's id (for the CPU starvation watch)
         watches: list[Watch] = [self._watch_camera, self._watch_drive]
-        if isinstance(perception, WatchedPerception):
-            watches.insert(0, perception.watch)
+        # the supervisor asks for these every tick: the protocol check and the pid once here
+        self._watched = perception if isinstance(perception, WatchedPerception) else None
+        self._pid = os.getpid()
+        if self._watched is not None:
+            watches.insert(0, self._watched.watch)
         # a starved loop thread holds the car (motors stopped) until the CPU is free again
         self._cpu_hold: str | None = None
         self._due: float | None = None  # the next step's deadline while the loop sleeps to it
@@ -254,9 +257,8 @@ class ControlLoop:
                     state = self.car.drive.apply(u.speed, u.steering)
                     self._set_applied((state.speed, state.steering))
             except DriveFault as exc:
-                self.health.drive_faults += 1
-                self._enter_fault(f"drive: {exc}")
-                raise LoopFaultError(f"drive: {exc} (the motors are stopped)") from exc
+                self._enter_fault(f"{DRIVE_PREFIX}{exc}")  # counted there, once
+                raise LoopFaultError(f"{DRIVE_PREFIX}{exc} (the motors are stopped)") from exc
         self._dead_man.arm()
         if entering:
             self._republish()
@@ -407,7 +409,7 @@ class ControlLoop:
         epoch = self._stop_epoch
         index = self.core.steps
         with self._stage("perception", index, stages):
-            perceived = self._perceive_or_fault(stages, index)
+            perceived = self._perceive_or_fault(index)
         cpu_perceive = time.thread_time() - cpu_start
         records, applied = self._estimate_and_act(perceived, now, epoch, index, stages)
         self._watchdog()
@@ -452,9 +454,9 @@ class ControlLoop:
             self.supervisor.end()
             stages[name] = time.perf_counter() - t
 
-    def _perceive_or_fault(self, stages: dict[str, float], index: int) -> Perceived:
+    def _perceive_or_fault(self, index: int) -> Perceived:
         try:
-            return self._perceive(stages)
+            return self._perceive()
         except PerceptionFault as exc:  # a hung or dead worker: it is being replaced
             self._perception_fault(str(exc))
         except Exception as exc:  # the step still estimates (dead reckoning), in fault
@@ -487,14 +489,10 @@ class ControlLoop:
             self._enter_fault(f"{type(exc).__name__} in the control step: {exc}")
         return records, applied
 
-    def _perceive(self, stages: dict[str, float]) -> Perceived:
-        t = time.perf_counter()
-        try:
-            perceived = self.perception.perceive(
-                self._frames_since, self.car.mount.pan, self.car.mount.tilt, self._deadline_s
-            )
-        finally:
-            stages["perception"] = time.perf_counter() - t
+    def _perceive(self) -> Perceived:
+        perceived = self.perception.perceive(
+            self._frames_since, self.car.mount.pan, self.car.mount.tilt, self._deadline_s
+        )
         if perceived.newest_stamp is not None:
             self._frames_since = perceived.newest_stamp
         self.last_perceived = perceived
@@ -587,9 +585,9 @@ class ControlLoop:
         a thread asleep between steps waits on no run queue)."""
         out: list[Watched] = []
         if self._step_tid is not None:
-            out.append(Watched("control step", os.getpid(), self._step_tid))
-        if isinstance(self.perception, WatchedPerception):
-            out += [Watched("vision worker", pid, pid) for pid in self.perception.worker_pids]
+            out.append(Watched("control step", self._pid, self._step_tid))
+        if self._watched is not None:
+            out += [Watched("vision worker", pid, pid) for pid in self._watched.worker_pids]
         return out
 
     def _watch_drive(self) -> str | None:

@@ -56,6 +56,7 @@ from server.goal_reasons import (
     refusal,
 )
 from server.state import GoalPose, Mode, RouteProgress
+from slam.geometry import wrap_angle
 
 log = logging.getLogger(__name__)
 
@@ -328,7 +329,7 @@ class Navigator:
         g = r.goals[r.leg]
         err = None
         if g.heading is not None:
-            err = abs(math.remainder(float(pose[2]) - g.heading, 2.0 * math.pi))
+            err = abs(wrap_angle(float(pose[2]) - g.heading))
         near = blocker(world, m.ids, np.asarray(pose, dtype=float)[:2])
         if code == "blocked" and self._blocked_by is not None:  # the guard named it
             near = Blocker(self._blocked_by, 0.0)

@@ -73,7 +73,10 @@ class Decoder(Protocol):
 
     name: str
 
-    def decode(self, gray: NDArray[np.uint8]) -> list[RawDetection]: ...
+    def decode(self, gray: NDArray[np.uint8], room: Room = ...) -> list[RawDetection]:
+        """The symbols in ``gray``; ``room()`` says whether further passes may run (a
+        decoder with one pass runs it and need not ask)."""
+        ...
 
 
 def as_gray(image: NDArray[Any]) -> NDArray[np.uint8]:
@@ -384,7 +387,7 @@ class PyzbarDecoder:
         self._pz = pz
         self._zw = zw
 
-    def decode(self, gray: NDArray[np.uint8]) -> list[RawDetection]:
+    def decode(self, gray: NDArray[np.uint8], room: Room = _always) -> list[RawDetection]:
         gray = as_gray(gray)
         zw = self._zw
         pz = self._pz
@@ -446,7 +449,7 @@ class OpenCvDecoder:
             log.warning("this OpenCV has no QRCodeDetectorAruco; using cv2.QRCodeDetector")
         self._det = cv2.QRCodeDetector() if classic or aruco is None else aruco()
 
-    def decode(self, gray: NDArray[np.uint8]) -> list[RawDetection]:
+    def decode(self, gray: NDArray[np.uint8], room: Room = _always) -> list[RawDetection]:
         gray = as_gray(gray)
         try:
             ok, points = self._det.detectMulti(gray)

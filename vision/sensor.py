@@ -86,7 +86,6 @@ from vision.decoders import (
     Decoder,
     DecoderError,
     RawDetection,
-    ZxingDecoder,
     as_gray,
     make_decoder,
 )
@@ -388,9 +387,7 @@ class LandmarkSensor:
     def _decode_qr(self, gray: NDArray[np.uint8], step: _Step) -> list[RawDetection]:
         """The QR decoder on ``gray``; a cascade's later passes and retries only within the
         step's budget (the first pass always runs)."""
-        if isinstance(self.decoder, ZxingDecoder):
-            return self.decoder.decode(gray, room=step.budget.has_room)
-        return self.decoder.decode(gray)
+        return self.decoder.decode(gray, room=step.budget.has_room)
 
     def _decode_frame(self, gray: NDArray[np.uint8], stamp: float, step: _Step) -> list[_Seen]:
         """Full-frame decode: every code of ours read, refined; their tracks started or renewed.

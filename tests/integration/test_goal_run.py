@@ -26,6 +26,7 @@ from server.core import CoreSettings, RobotCore, StartCircle, StartRoute, StepIn
 from server.navigator import Navigator, follower_config
 from server.perception import Perceived
 from server.state import GoalPose
+from slam.geometry import wrap_angle
 from tests.simparts import sim_clock, sim_truth
 
 PERIOD = 0.5
@@ -101,11 +102,7 @@ class Run:
     def _error(self, g: GoalPose) -> str:
         x, y, th = sim_truth(self.car).true_pose()
         d = math.hypot(x - g.x, y - g.y)
-        h = (
-            0.0
-            if g.heading is None
-            else abs(math.degrees(math.remainder(th - g.heading, math.tau)))
-        )
+        h = 0.0 if g.heading is None else abs(math.degrees(wrap_angle(th - g.heading)))
         est = self.core.ekf.pose
         print(g, "true", d, h, "est-true", np.hypot(*(est[:2] - [x, y])))
         assert d <= TOL_M and h <= TOL_DEG, (g, d, h)

@@ -13,6 +13,7 @@ Needs /usr/bin/chromium (CI: ``scripts/system-deps.sh --browser``); never downlo
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -23,9 +24,9 @@ import sys
 import time
 import urllib.error
 import urllib.request
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import cv2
 import numpy as np
@@ -58,30 +59,34 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-class Server:
-    """The real service in a subprocess, and a small JSON client for its API."""
+# overrun_streak and the deadlines: two shared cores also run a software-WebGL browser here; an
+# overrun streak or a late vision worker must not fault the car in the middle of the test (the
+# API, supervisor and fault tests cover faults)
+CAMERA_CONFIG = (
+    '[car]\nkind = "sim"\nsensor = "camera"\n'
+    "[loop]\nframes_per_step = 8\noverrun_streak = 1000\n"
+    "perception_deadline_s = 3.0\nstage_deadline_s = 3.0\nheartbeat_timeout_s = 3.0\n"
+)
 
-    def __init__(self, tmp: Path) -> None:
-        self.port = free_port()
-        viser_port = free_port()
-        while viser_port == self.port:
-            viser_port = free_port()
+
+class Server:
+    """The real service in a subprocess, and a small JSON client for its API: ``config`` (TOML
+    beside the token's table) and ``args`` for ``serve`` (the circle by default)."""
+
+    def __init__(
+        self, tmp: Path, config: str = CAMERA_CONFIG, args: Sequence[str] = ("--circle",)
+    ) -> None:
+        self.port, self.viser_port = free_port(), free_port()
+        while self.viser_port == self.port:
+            self.viser_port = free_port()
         cfg = tmp / "picar.toml"
-        # overrun_streak and the deadlines: two shared cores also run a software-WebGL browser
-        # here; an overrun streak or a late vision worker must not fault the car in the middle
-        # of the test (the API, supervisor and fault tests cover faults)
-        cfg.write_text(
-            f'[service]\ntoken = "{TOKEN}"\ntoken_file = "{tmp / "token"}"\n'
-            '[car]\nkind = "sim"\nsensor = "camera"\n'
-            "[loop]\nframes_per_step = 8\noverrun_streak = 1000\n"
-            "perception_deadline_s = 3.0\nstage_deadline_s = 3.0\nheartbeat_timeout_s = 3.0\n"
-        )
+        cfg.write_text(f'[service]\ntoken = "{TOKEN}"\ntoken_file = "{tmp / "token"}"\n' + config)
         self.log_path = tmp / "serve.log"
         env = {**os.environ, "HOME": str(tmp), "PYTHONUNBUFFERED": "1"}
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "server.cli", "serve", "--config", str(cfg), "--sim"]
-            + ["--circle", "--no-record", "--port", str(self.port)]
-            + ["--viser-port", str(viser_port)],
+            + [*args, "--no-record", "--port", str(self.port)]
+            + ["--viser-port", str(self.viser_port)],
             cwd=ROOT,
             env=env,
             stdout=self.log_path.open("w"),
@@ -126,14 +131,23 @@ class Server:
                 self.proc.wait(5)
 
 
-@pytest.fixture(scope="module")
-def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
-    s = Server(tmp_path_factory.mktemp("serve"))
+S = TypeVar("S", bound="Server")
+
+
+@contextlib.contextmanager
+def serving(s: S) -> Iterator[S]:
+    """``s`` once it answers; closed after."""
     try:
         s.wait_up()
         yield s
     finally:
         s.close()
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
+    with serving(Server(tmp_path_factory.mktemp("serve"))) as s:
+        yield s
 
 
 @pytest.fixture(scope="module")

@@ -12,9 +12,6 @@ numbers the API enforces.
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 import time
 import urllib.request
 from collections.abc import Iterator
@@ -25,13 +22,12 @@ import pytest
 
 from tests.server.test_browser import (  # noqa: F401 (browser: the module's fixture)
     CHROMIUM,
-    ROOT,
     TOKEN,
     Server,
     Watched,
     _moved,
     browser,
-    free_port,
+    serving,
 )
 
 pytestmark = pytest.mark.skipif(
@@ -46,25 +42,8 @@ class DirectServer(Server):
     """:class:`Server` with the direct landmark sensor, idle at start."""
 
     def __init__(self, tmp: Path) -> None:
-        self.port, self.viser_port = free_port(), free_port()
-        while self.viser_port == self.port:
-            self.viser_port = free_port()
-        cfg = tmp / "picar.toml"
-        cfg.write_text(
-            f'[service]\ntoken = "{TOKEN}"\ntoken_file = "{tmp / "token"}"\n'
-            '[car]\nkind = "sim"\nsensor = "direct"\n[loop]\noverrun_streak = 1000\n'
-        )
-        self.log_path = tmp / "serve.log"
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "server.cli", "serve", "--config", str(cfg), "--sim"]
-            + ["--no-record", "--port", str(self.port), "--viser-port", str(self.viser_port)],
-            cwd=ROOT,
-            env={**os.environ, "HOME": str(tmp), "PYTHONUNBUFFERED": "1"},
-            stdout=self.log_path.open("w"),
-            stderr=subprocess.STDOUT,
-            start_new_session=True,
-        )
-        self.base = f"http://127.0.0.1:{self.port}"
+        config = '[car]\nkind = "sim"\nsensor = "direct"\n[loop]\noverrun_streak = 1000\n'
+        super().__init__(tmp, config, args=())
 
     def post(self, path: str) -> Any:
         req = urllib.request.Request(
@@ -76,12 +55,8 @@ class DirectServer(Server):
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[DirectServer]:
-    s = DirectServer(tmp_path_factory.mktemp("serve-manual"))
-    try:
-        s.wait_up()
+    with serving(DirectServer(tmp_path_factory.mktemp("serve-manual"))) as s:
         yield s
-    finally:
-        s.close()
 
 
 @pytest.fixture(scope="module")

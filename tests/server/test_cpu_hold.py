@@ -12,9 +12,8 @@ from pathlib import Path
 import pytest
 
 from navigation.command import DriveCommand
-from server.config import ServiceConfig, with_overrides
 from server.loop import LoopFaultError
-from server.service import Service, build_service
+from server.service import Service
 from server.starvation import (
     HOLD_DEMAND_S,
     HOLD_WINDOW_S,
@@ -22,6 +21,7 @@ from server.starvation import (
     StarvationWatch,
     Watched,
 )
+from tests.server.test_supervised_loop import make, run_steps
 
 TICK_S = 0.02  # the supervisor's tick
 
@@ -77,22 +77,6 @@ class Starver:
         for _ in range(round(seconds / TICK_S)):
             found += self.tick(waiting_share)
         return found
-
-
-def make(tmp_path: Path) -> Service:
-    cfg = with_overrides(
-        ServiceConfig(),
-        car={"kind": "sim", "sensor": "direct", "realtime": False},
-        record={"enabled": False},
-        service={"token": "t" * 24, "token_file": str(tmp_path / "token")},
-    )
-    return build_service(cfg)
-
-
-def run_steps(svc: Service, n: int) -> None:
-    for _ in range(n):
-        svc.car.clock.advance(svc.config.loop.period_s)  # type: ignore[attr-defined]
-        svc.loop.step_once()
 
 
 def driving(tmp_path: Path) -> Service:

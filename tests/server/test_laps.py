@@ -10,6 +10,7 @@ import pytest
 
 from server.laps import LapCounter, mean_semi_major
 from slam.ellipse import covariance_ellipse
+from slam.geometry import wrap_angle
 
 
 def test_laps_end_where_the_unwrapped_turn_first_reaches_each_full_turn() -> None:
@@ -17,7 +18,7 @@ def test_laps_end_where_the_unwrapped_turn_first_reaches_each_full_turn() -> Non
     # a wobbly circle, clockwise: steps of -0.05..-0.35 rad and some back, wrapped
     steps = -rng.uniform(0.05, 0.35, 200) + np.where(rng.random(200) < 0.1, 0.5, 0.0)
     truth = np.concatenate([[1.0], 1.0 + np.cumsum(steps)])
-    wrapped = np.array([math.remainder(h, 2 * math.pi) for h in truth])
+    wrapped = np.array([wrap_angle(float(h)) for h in truth])
     counter = LapCounter()
     ends = {}
     for k, h in enumerate(wrapped):
