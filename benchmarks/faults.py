@@ -61,7 +61,13 @@ from server.service import Service, build_service  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 PERIOD_S = 0.5
-POLL_S = 0.005
+# the trial polls the service's state this often, on the service's own event loop: it only ends
+# a wait (a stop is timed by the drive's own stamp of the call) and times the one stop that comes
+# without a call (a drive fault). Faster polling is load a real service does not have: every
+# poll takes the interpreter lock, and on a starved core it is one more thread of the service
+# that can hold it while waiting for a CPU, keeping the supervisor out (at 5 ms, stops came up
+# to a second late under CPU starvation)
+POLL_S = 0.02
 STOP_LIMIT_S = 10.0  # a trial whose motors are not stopped by then counts as never (inf)
 SHOWN_LIMIT_S = 2.0
 RESTART_LIMIT_S = 60.0

@@ -67,7 +67,7 @@ from server.mapfile import map_json
 from server.navigator import Navigator
 from server.perception import FAULT_PREFIX, Perceived, Perception, PerceptionFault
 from server.records import FilterRecord, StepRecord
-from server.starvation import StarvationWatch, Watched
+from server.starvation import LATE_TICK_S, StarvationWatch, Watched
 from server.state import GoalPose, LoopState, Truth
 from server.supervisor import STAGE_GRACE_S, Supervisor, Watch
 from slam.ekf import EkfSlam
@@ -194,9 +194,13 @@ class ControlLoop:
         # a starved loop thread holds the car (motors stopped) until the CPU is free again
         self._cpu_hold: str | None = None
         self._due: float | None = None  # the next step's deadline while the loop sleeps to it
-        watches.append(
-            StarvationWatch(self._threads_to_watch, hold=self._hold_for_cpu, late_s=self._late_s)
+        self._starvation = StarvationWatch(
+            self._threads_to_watch,
+            hold=self._hold_for_cpu,
+            late_s=self._late_s,
+            tick_limit_s=LATE_TICK_S,
         )
+        watches.append(self._starvation)
         self.supervisor = Supervisor(
             settings.stage_deadlines(self._real_time), self._supervised_fault, watches
         )
@@ -648,6 +652,7 @@ class ControlLoop:
         """Run steps on absolute deadlines until :meth:`shutdown` (or ``should_stop()``)."""
         self._running = True
         if self._real_time:  # deadlines in wall-clock time mean nothing on a simulated clock
+            self._starvation.restart()  # the time the supervisor was not running is no gap
             self.supervisor.start()
         loop = asyncio.get_running_loop()
         clock = self.car.clock

@@ -14,7 +14,9 @@ thread on a core shared with one other waits half the time it wants, with two ot
 thirds: ``pi-core --share 3``).
 
 Two answers: a thread starved over its last ``hold_demand_s`` of demand (counted within the
-last ``hold_window_s``), or a step more than ``late_limit_s`` late to start, *holds* the car
+last ``hold_window_s``), a step more than ``late_limit_s`` late to start, or the supervisor
+itself asking more than ``tick_limit_s`` after its last look (it was kept waiting: for the
+interpreter lock, held by a loop thread that waits for a CPU, or for a CPU), *holds* the car
 (the motors stop at once and the car stands until the step is on time and every watched thread
 that ran within the last hold window waited less than ``release_share`` of what it wanted
 there, then drives on by itself: a busy moment of the machine costs a pause, not a fault);
@@ -57,6 +59,13 @@ RELEASE_SHARE = 0.8
 # until one runs again, but the step that cannot start is seen (10 times the start lateness a
 # Pi-class core shows at p99)
 LATE_START_S = 0.1
+
+# the supervisor itself this late to look again (its tick is 20 ms) holds the car as well: its
+# thread, at a higher priority, was kept waiting for the interpreter lock by a loop thread that
+# holds it while it waits for a CPU (or for the CPU itself). That is the starvation seen first
+# hand, at once, where the other counts show it only once the starved thread runs again: the
+# evidence would come a second wait later
+LATE_TICK_S = 0.1
 
 # the hold's handler: the reason when a hold starts, None when it ends
 Hold = Callable[[str | None], None]
@@ -147,11 +156,17 @@ class StarvationWatch:
     # how late the next step is to start (s; 0 while none is due): a late one holds too
     late_s: Callable[[], float] | None = None
     late_limit_s: float = LATE_START_S
+    # the longest gap between two calls (the supervisor's ticks) that is not a hold (None: the
+    # calls' spacing is not judged, e.g. a watch asked by hand)
+    tick_limit_s: float | None = None
+    _last_call: float | None = None
     _samples: dict[tuple[int, int], deque[tuple[float, float, float]]] = field(default_factory=dict)
     _holding: bool = False
 
     def __call__(self) -> str | None:
         now = self.clock()
+        gap = 0.0 if self._last_call is None else now - self._last_call
+        self._last_call = now
         watched = self.threads()
         keys = {(w.pid, w.tid) for w in watched}
         for key in [k for k in self._samples if k not in keys]:
@@ -183,19 +198,27 @@ class StarvationWatch:
             ):
                 found = starved_fault(w.name, long)
                 samples.clear()
-        self._decide_hold(recent)
+        self._decide_hold(recent, gap)
         return found
+
+    def restart(self) -> None:
+        """The calls begin again (the supervisor starts): the time since the last is no gap."""
+        self._last_call = None
 
     def _starved(self, demand: _Demand, at_least_s: float) -> bool:
         return demand.wanted_s >= at_least_s and demand.share > self.share
 
-    def _decide_hold(self, recent: list[tuple[str, _Demand | None, _Demand | None]]) -> None:
-        """Start a hold on a thread starved over its last ``hold_demand_s`` of demand; end it
-        once every thread that wanted the CPU lately got it (nothing to judge by: the hold
+    def _decide_hold(
+        self, recent: list[tuple[str, _Demand | None, _Demand | None]], gap_s: float
+    ) -> None:
+        """Start a hold on a thread starved over its last ``hold_demand_s`` of demand, a step
+        late to start or a late call (``gap_s`` since the last); end it once every thread that
+        wanted the CPU lately got it and nothing is late (nothing to judge by: the hold
         stands)."""
         if self.hold is None:
             return
         late = self.late_s() if self.late_s is not None else 0.0
+        tick_late = self.tick_limit_s is not None and gap_s > self.tick_limit_s
         if not self._holding:
             starved = [(n, d) for n, d, _ in recent if d is not None and d.share > self.share]
             if starved:
@@ -204,10 +227,14 @@ class StarvationWatch:
             elif late > self.late_limit_s:
                 self._holding = True
                 self.hold(late_message(late))
+            elif tick_late:
+                self._holding = True
+                self.hold(kept_waiting_message(gap_s))
             return
         judged = [d for _, _, d in recent if d is not None and d.ran_s > 0]
         if (
-            late <= self.late_limit_s
+            not tick_late
+            and late <= self.late_limit_s
             and judged
             and all(d.share < self.release_share for d in judged)
         ):
@@ -244,4 +271,13 @@ def late_message(late_s: float) -> str:
         f"cpu: the control step is {late_s:.2f} s late to start (other programs hold the "
         "processor, or the service is held up); motors stopped, the car stands until the CPU "
         "is free again and then drives on"
+    )
+
+
+def kept_waiting_message(gap_s: float) -> str:
+    """The dashboard's message while the car is held for a supervisor kept waiting."""
+    return (
+        f"cpu: the supervisor was kept waiting {gap_s:.2f} s to look at the car (other programs "
+        "hold the processor); motors stopped, the car stands until the CPU is free again and "
+        "then drives on"
     )

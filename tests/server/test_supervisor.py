@@ -11,7 +11,13 @@ from collections.abc import Callable
 
 import pytest
 
-from server.starvation import HOLD_DEMAND_S, HOLD_WINDOW_S, StarvationWatch, Watched
+from server.starvation import (
+    HOLD_DEMAND_S,
+    HOLD_WINDOW_S,
+    LATE_TICK_S,
+    StarvationWatch,
+    Watched,
+)
 from server.supervisor import Supervisor
 
 DEADLINES = {"perception": 0.6, "core": 0.5, "actuation": 0.5, "publish": 0.5}
@@ -238,3 +244,56 @@ def test_a_step_late_to_start_holds_until_it_runs_on_time() -> None:
     late[0] = 0.0  # the step started
     _ticks(watch, clock, stat, 0.05, lambda: len(held) == 2, 20)
     assert held[1:] == [None]
+
+
+def _tick_watch(clock: FakeClock, stat: FakeSchedstat, held: list[str | None]) -> StarvationWatch:
+    return StarvationWatch(
+        lambda: [Watched(*STEP)],
+        read=stat,
+        clock=clock,
+        hold=held.append,
+        tick_limit_s=LATE_TICK_S,
+    )
+
+
+def test_the_supervisor_kept_waiting_holds_at_once_before_any_thread_shows_it() -> None:
+    """The supervisor's own late look is the first evidence: the starved thread holding the
+    interpreter lock has not run since, so its wait is not counted yet."""
+    clock, stat = FakeClock(), FakeSchedstat()
+    held: list[str | None] = []
+    stat.start(KEY)
+    watch = _tick_watch(clock, stat, held)
+    _ticks(watch, clock, stat, 0.05, lambda: False, 10)
+    clock.t += 0.09  # a late look within the limit: a busy moment
+    watch()
+    assert held == []
+    clock.t += 0.23  # kept waiting; the step thread's schedstat shows nothing new yet
+    watch()
+    assert len(held) == 1 and (held[0] or "").startswith(
+        "cpu: the supervisor was kept waiting 0.23 s"
+    )
+    _ticks(watch, clock, stat, 0.05, lambda: len(held) == 2, 20)
+    assert held[1:] == [None], "released once the looks are on time and the thread is fed"
+
+
+def test_a_restarted_supervisor_is_not_held_for_the_time_it_did_not_run() -> None:
+    clock, stat = FakeClock(), FakeSchedstat()
+    held: list[str | None] = []
+    stat.start(KEY)
+    watch = _tick_watch(clock, stat, held)
+    _ticks(watch, clock, stat, 0.05, lambda: False, 5)
+    clock.t += 30.0
+    watch.restart()
+    _ticks(watch, clock, stat, 0.05, lambda: False, 5)
+    assert held == []
+
+
+def test_without_a_tick_limit_the_spacing_of_calls_is_not_judged() -> None:
+    clock, stat = FakeClock(), FakeSchedstat()
+    held: list[str | None] = []
+    stat.start(KEY)
+    watch = _watch(clock, stat, [Watched(*STEP)], held)
+    clock.t += 5.0
+    stat.want(KEY, 0.01, 0.0)
+    watch()
+    assert held == []
