@@ -67,7 +67,7 @@ from server.mapfile import map_json
 from server.navigator import Navigator
 from server.perception import FAULT_PREFIX, Perceived, Perception, PerceptionFault
 from server.records import FilterRecord, StepRecord
-from server.starvation import LATE_TICK_S, StarvationWatch, Watched
+from server.starvation import LATE_TICK_S, StarvationWatch, Watched, is_runnable
 from server.state import GoalPose, LoopState, Truth
 from server.supervisor import STAGE_GRACE_S, Supervisor, Watch
 from slam.ekf import EkfSlam
@@ -199,6 +199,7 @@ class ControlLoop:
             hold=self._hold_for_cpu,
             late_s=self._late_s,
             tick_limit_s=LATE_TICK_S,
+            runnable=is_runnable,
         )
         watches.append(self._starvation)
         self.supervisor = Supervisor(

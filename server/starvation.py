@@ -6,12 +6,14 @@ it wanted the CPU (run + wait) is starved, well before its stage misses its dead
 
 The kernel adds a wait to the count when the waiting thread gets the CPU, so the count comes in
 lumps: a thread kept off the CPU for half a second shows that half second at once when it runs
-again (and nothing before). The share is of the thread's *demand*, not of the wall time: a
-thread asleep (between steps, waiting for the worker) neither runs nor waits, so it dilutes
-nothing, and a loop whose step thread hands each frame to its worker and sleeps is seen starved
-as soon as the one that works is. Sharing the CPU with other work stays below the share (a busy
-thread on a core shared with one other waits half the time it wants, with two others two
-thirds: ``pi-core --share 3``).
+again (and nothing before). A thread seen runnable (state R in ``/proc/PID/task/TID/stat``) at
+every look for a while that ran hardly at all meanwhile is starved now, without that lump.
+
+The share is of the thread's *demand*, not of the wall time: a thread asleep (between steps,
+waiting for the worker) neither runs nor waits, so it dilutes nothing, and a loop whose step
+thread hands each frame to its worker and sleeps is seen starved as soon as the one that works
+is. Sharing the CPU with other work stays below the share (a busy thread on a core shared with
+one other waits half the time it wants, with two others two thirds: ``pi-core --share 3``).
 
 Two answers: a thread starved over its last ``hold_demand_s`` of demand (counted within the
 last ``hold_window_s``), a step more than ``late_limit_s`` late to start, or the supervisor
@@ -93,6 +95,16 @@ def run_and_wait_s(pid: int, tid: int) -> Schedstat | None:
         return None
 
 
+def is_runnable(pid: int, tid: int) -> bool | None:
+    """Whether thread ``tid`` of process ``pid`` is running or waiting for a CPU now (state R
+    in ``/proc/PID/task/TID/stat``; None: gone, or no such file on this system)."""
+    try:
+        with open(f"/proc/{pid}/task/{tid}/stat", encoding="ascii", errors="replace") as fh:
+            return fh.read().rsplit(")", 1)[-1].split()[0] == "R"
+    except (OSError, IndexError):
+        return None
+
+
 @dataclass(frozen=True)
 class _Demand:
     """What a thread wanted of the CPU over a span: seconds run, seconds wanted (run + wait),
@@ -159,7 +171,13 @@ class StarvationWatch:
     # the longest gap between two calls (the supervisor's ticks) that is not a hold (None: the
     # calls' spacing is not judged, e.g. a watch asked by hand)
     tick_limit_s: float | None = None
+    # whether a thread is runnable now (None: not known): a thread seen runnable at every look
+    # over ``hold_demand_s`` that ran less than ``1 - share`` of it is starved now, before the
+    # kernel counts its wait (which it does only once the thread runs again)
+    runnable: Callable[[int, int], bool | None] | None = None
     _last_call: float | None = None
+    # per thread, while every look saw it runnable: (time, run seconds) of those looks
+    _runnable_since: dict[tuple[int, int], deque[tuple[float, float]]] = field(default_factory=dict)
     _samples: dict[tuple[int, int], deque[tuple[float, float, float]]] = field(default_factory=dict)
     _holding: bool = False
 
@@ -171,6 +189,7 @@ class StarvationWatch:
         keys = {(w.pid, w.tid) for w in watched}
         for key in [k for k in self._samples if k not in keys]:
             del self._samples[key]  # a thread no longer watched (a replaced worker)
+            self._runnable_since.pop(key, None)
         found: str | None = None
         recent: list[tuple[str, _Demand | None, _Demand | None]] = []  # (name, onset, lately)
         for w in watched:
@@ -183,10 +202,11 @@ class StarvationWatch:
             while len(samples) > 2 and now - samples[1][0] >= self.window_s:
                 samples.popleft()  # the oldest kept is the newest at least a window old
             within = self.hold_window_s
+            onset = self._kept_waiting((w.pid, w.tid), now, run)
             recent.append(
                 (
                     w.name,
-                    _last_demand(samples, now, run, wait, self.hold_demand_s, within),
+                    onset or _last_demand(samples, now, run, wait, self.hold_demand_s, within),
                     _demand_since(samples, now, run, wait, within),
                 )
             )
@@ -200,6 +220,26 @@ class StarvationWatch:
                 samples.clear()
         self._decide_hold(recent, gap)
         return found
+
+    def _kept_waiting(self, key: tuple[int, int], now: float, run: float) -> _Demand | None:
+        """The demand over the last ``hold_demand_s`` (at least) of a thread runnable at every
+        look there, if it was starved (its wait taken as the time it did not run: the kernel
+        has not counted it yet); None otherwise."""
+        state = self.runnable(*key) if self.runnable is not None else None
+        if not state:
+            self._runnable_since.pop(key, None)
+            return None
+        looks = self._runnable_since.setdefault(key, deque())
+        looks.append((now, run))
+        while len(looks) > 2 and now - looks[1][0] >= self.hold_demand_s:
+            looks.popleft()  # the oldest kept is the newest at least hold_demand_s old
+        since, run0 = looks[0]
+        span = now - since
+        if span < self.hold_demand_s:
+            return None
+        ran = max(run - run0, 0.0)
+        demand = _demand(span, ran, max(span - ran, 0.0))
+        return demand if demand.share > self.share else None
 
     def restart(self) -> None:
         """The calls begin again (the supervisor starts): the time since the last is no gap."""

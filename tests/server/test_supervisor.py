@@ -297,3 +297,42 @@ def test_without_a_tick_limit_the_spacing_of_calls_is_not_judged() -> None:
     stat.want(KEY, 0.01, 0.0)
     watch()
     assert held == []
+
+
+def test_a_thread_runnable_at_every_look_that_hardly_runs_holds_before_its_wait_is_counted() -> (
+    None
+):
+    """The kernel counts a wait only when the thread runs again; seen runnable (state R) at
+    every look while its run time stands still, it is starved now."""
+    clock, stat = FakeClock(), FakeSchedstat()
+    held: list[str | None] = []
+    runnable = [True]
+    stat.start(KEY)
+    watch = StarvationWatch(
+        lambda: [Watched(*STEP)],
+        read=stat,
+        clock=clock,
+        hold=held.append,
+        runnable=lambda pid, tid: runnable[0],
+    )
+    _ticks(watch, clock, stat, 0.05, lambda: False, 10)  # runnable and running: fed
+    assert held == []
+    ticks, _ = _ticks(watch, clock, stat, None, lambda: bool(held), 20)  # runnable, not running
+    assert len(held) == 1 and (held[0] or "").startswith("cpu: the control step waited for a CPU")
+    assert ticks * TICK <= HOLD_DEMAND_S + 2 * TICK, "held a tenth of a second after the onset"
+
+
+def test_a_thread_asleep_between_looks_is_not_judged_by_its_state() -> None:
+    clock, stat = FakeClock(), FakeSchedstat()
+    held: list[str | None] = []
+    seen = iter([True, False] * 100)  # runnable at every other look: asleep between
+    stat.start(KEY)
+    watch = StarvationWatch(
+        lambda: [Watched(*STEP)],
+        read=stat,
+        clock=clock,
+        hold=held.append,
+        runnable=lambda pid, tid: next(seen),
+    )
+    _ticks(watch, clock, stat, None, lambda: False, 50)
+    assert held == []
