@@ -161,6 +161,21 @@ async def _until(cond: Callable[[], bool], limit_s: float) -> float | None:
     return None
 
 
+async def _driving_for(svc: Service, span_s: float, limit_s: float) -> None:
+    """Until the motors have run for ``span_s`` without a stop (at most ``limit_s``)."""
+    t_end = time.monotonic() + limit_s
+    since: float | None = None
+    while time.monotonic() < t_end:
+        now = time.monotonic()
+        if svc.car.drive.state.speed == 0.0:
+            since = None
+        elif since is None:
+            since = now
+        elif now - since >= span_s:
+            return
+        await asyncio.sleep(POLL_S)
+
+
 async def _nothing() -> None:
     pass
 
@@ -269,6 +284,9 @@ class Injector:
         everything = os.sched_getaffinity(0)
         pids = [os.getpid(), *_worker_pids(self.svc)]
         _pin(pids, {STARVE_CPU})
+        # moved to the shared core, the service may be held for a moment (the machine's other
+        # work runs there too): the fault is injected into a car that drives again
+        await _driving_for(self.svc, PERIOD_S, RESTART_LIMIT_S)
 
         async def end() -> None:
             for p in spinners:

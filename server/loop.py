@@ -65,7 +65,13 @@ from server.health import LoopHealth, StepTiming
 from server.manual import DeadManTimer
 from server.mapfile import map_json
 from server.navigator import Navigator
-from server.perception import FAULT_PREFIX, Perceived, Perception, PerceptionFault
+from server.perception import (
+    FAULT_PREFIX,
+    Perceived,
+    Perception,
+    PerceptionFault,
+    heartbeat_tid,
+)
 from server.records import FilterRecord, StepRecord
 from server.starvation import LATE_TICK_S, StarvationWatch, Watched, is_runnable
 from server.state import GoalPose, LoopState, Truth
@@ -185,6 +191,7 @@ class ControlLoop:
         self._deadline_s = settings.perception_deadline(self._real_time)
         self._pending_fault: str | None = None  # found by the supervisor while a step held the lock
         self._step_tid: int | None = None  # the step thread's id (for the CPU starvation watch)
+        self._beat_tids: dict[int, int | None] = {}  # worker pid -> its heartbeat thread's id
         watches: list[Watch] = [self._watch_camera, self._watch_drive]
         # the supervisor asks for these every tick: the protocol check and the pid once here
         self._watched = perception if isinstance(perception, WatchedPerception) else None
@@ -592,8 +599,18 @@ class ControlLoop:
         if self._step_tid is not None:
             out.append(Watched("control step", self._pid, self._step_tid))
         if self._watched is not None:
-            out += [Watched("vision worker", pid, pid) for pid in self._watched.worker_pids]
+            for pid in self._watched.worker_pids:
+                out.append(Watched("vision worker", pid, pid))
+                beat = self._heartbeat_tid(pid)
+                if beat is not None:  # wakes every 50 ms: shows a starvation between steps
+                    out.append(Watched("vision worker", pid, beat, probe=True))
         return out
+
+    def _heartbeat_tid(self, pid: int) -> int | None:
+        """The heartbeat thread of worker ``pid``, looked up once it is found."""
+        if self._beat_tids.get(pid) is None:
+            self._beat_tids = {pid: heartbeat_tid(pid)}  # one worker at a time: drop the old
+        return self._beat_tids[pid]
 
     def _watch_drive(self) -> str | None:
         fault = self.car.drive.state.fault

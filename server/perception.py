@@ -44,8 +44,10 @@ WORKER_START_S = 120.0  # the most the first vision worker may take to start (im
 CLOSE_GRACE_S = 2.0  # on close, how long the worker may take to finish before it is killed
 PARENT_POLL_S = 0.25  # how often a vision worker checks that the service is still its parent
 HEARTBEAT_S = 0.05  # how often a vision worker's heartbeat thread says it is alive
+HEARTBEAT_THREAD = "picar-heartbeat"  # its name in /proc (at most 15 bytes)
 HEARTBEAT_TIMEOUT_S = 0.3  # a worker silent this long is hung (stopped, starved) or dead
 _PR_SET_PDEATHSIG = 1  # prctl(2): the signal a child gets when its parent (thread) exits
+_PR_SET_NAME = 15  # prctl(2): the calling thread's name
 
 
 FAULT_PREFIX = "perception: "  # how the faults and notices of the vision worker begin
@@ -440,11 +442,30 @@ def _start_heartbeat(beat: _Beat) -> None:
     starved of CPU or dead falls silent, also in the middle of a step."""
 
     def run() -> None:
+        _name_thread(HEARTBEAT_THREAD)
         while True:
             beat.value = time.monotonic()  # CLOCK_MONOTONIC: the same clock in every process
             time.sleep(HEARTBEAT_S)
 
     threading.Thread(target=run, name="picar-heartbeat", daemon=True).start()
+
+
+def _name_thread(name: str) -> None:
+    """This thread's name as the kernel shows it (``/proc/PID/task/TID/comm``; Linux), so the
+    service can find it (:func:`heartbeat_tid`)."""
+    if sys.platform.startswith("linux"):
+        with suppress(OSError, AttributeError):
+            ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_NAME, name.encode()[:15], 0, 0, 0)
+
+
+def heartbeat_tid(pid: int) -> int | None:
+    """The thread id of vision worker ``pid``'s heartbeat thread (None: not found)."""
+    with suppress(OSError):
+        for tid in os.listdir(f"/proc/{pid}/task"):
+            with suppress(OSError), open(f"/proc/{pid}/task/{tid}/comm", encoding="ascii") as fh:
+                if fh.read().strip() == HEARTBEAT_THREAD:
+                    return int(tid)
+    return None
 
 
 def _process_state(pid: int) -> str | None:

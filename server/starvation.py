@@ -77,11 +77,15 @@ Schedstat = tuple[float, float]
 
 @dataclass(frozen=True)
 class Watched:
-    """A thread to watch: what it is (for the message), its process and thread ids."""
+    """A thread to watch: what it is (for the message), its process and thread ids. A
+    ``probe`` wants little CPU but often (a heartbeat, at the loop's priority): its demand is
+    too small to judge by its share, so only being runnable without running holds for it (and
+    it does not hold up a release); it shows a starvation that begins while the loop sleeps."""
 
     name: str
     pid: int
     tid: int
+    probe: bool = False
 
 
 def run_and_wait_s(pid: int, tid: int) -> Schedstat | None:
@@ -189,7 +193,8 @@ class StarvationWatch:
         keys = {(w.pid, w.tid) for w in watched}
         for key in [k for k in self._samples if k not in keys]:
             del self._samples[key]  # a thread no longer watched (a replaced worker)
-            self._runnable_since.pop(key, None)
+        for key in [k for k in self._runnable_since if k not in keys]:
+            del self._runnable_since[key]
         found: str | None = None
         recent: list[tuple[str, _Demand | None, _Demand | None]] = []  # (name, onset, lately)
         for w in watched:
@@ -197,6 +202,10 @@ class StarvationWatch:
             if stat is None:
                 continue
             run, wait = stat
+            if w.probe:
+                onset = self._kept_waiting((w.pid, w.tid), now, run)
+                recent.append((w.name, onset, None))
+                continue
             samples = self._samples.setdefault((w.pid, w.tid), deque())
             samples.append((now, run, wait))
             while len(samples) > 2 and now - samples[1][0] >= self.window_s:

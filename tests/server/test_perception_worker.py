@@ -21,11 +21,13 @@ from hardware.sim.config import SimConfig
 from hardware.sim.world import default_world
 from server.perception import (
     HEARTBEAT_S,
+    HEARTBEAT_THREAD,
     HEARTBEAT_TIMEOUT_S,
     CameraPerception,
     Perceived,
     PerceptionFault,
     SensorSetup,
+    heartbeat_tid,
 )
 from tests.simparts import sim_camera, sim_clock
 from vision.registry import LandmarkInfo, LandmarkRegistry
@@ -114,6 +116,18 @@ def test_a_hung_or_dead_worker_is_replaced_within_the_deadline(
     assert back.notice is not None and f"pid {new}" in back.notice
     assert back.frames_used > 0
     assert _step(car, p).notice is None, "said once"
+
+
+def test_the_service_finds_the_workers_heartbeat_thread_by_its_name(perception: Setup) -> None:
+    """The CPU watch judges the heartbeat (it wakes every 50 ms at the loop's priority) to see a
+    starvation that begins between steps: it must find that thread in the worker."""
+    car, p = perception
+    _step(car, p)
+    (pid,) = p.worker_pids
+    tid = heartbeat_tid(pid)
+    assert tid is not None and tid != pid, "a thread of its own, not the worker's main thread"
+    with open(f"/proc/{pid}/task/{tid}/comm", encoding="ascii") as fh:
+        assert fh.read().strip() == HEARTBEAT_THREAD
 
 
 @pytest.mark.parametrize(("fault", "what"), [("hung", "is stopped"), ("killed", "died")])

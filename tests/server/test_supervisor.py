@@ -336,3 +336,30 @@ def test_a_thread_asleep_between_looks_is_not_judged_by_its_state() -> None:
     )
     _ticks(watch, clock, stat, None, lambda: False, 50)
     assert held == []
+
+
+def test_a_probe_starved_between_steps_holds_and_does_not_hold_up_the_release() -> None:
+    """A heartbeat wants little CPU (its share tells nothing), but runnable at every look
+    without running it shows a starvation while the loop's threads sleep."""
+    clock, stat = FakeClock(), FakeSchedstat()
+    held: list[str | None] = []
+    beat = (10, 12)
+    runnable = {beat: False}
+    stat.start(KEY)
+    stat.start(beat)
+    watch = StarvationWatch(
+        lambda: [Watched(*STEP), Watched("vision worker", *beat, probe=True)],
+        read=stat,
+        clock=clock,
+        hold=held.append,
+        runnable=lambda pid, tid: runnable.get((pid, tid), False),
+    )
+    _ticks(watch, clock, stat, None, lambda: False, 10)  # all asleep
+    runnable[beat] = True  # the beat's timer fired; it gets no CPU
+    ticks, _ = _ticks(watch, clock, stat, None, lambda: bool(held), 20)
+    assert len(held) == 1 and (held[0] or "").startswith("cpu: the vision worker waited")
+    assert ticks * TICK <= HOLD_DEMAND_S + 2 * TICK
+    runnable[beat] = False  # it ran: a tiny demand, mostly waited, as a sleeper's wake-up is
+    stat.stat[beat] = (stat.stat[beat][0] + 0.0001, stat.stat[beat][1] + 0.12)
+    _ticks(watch, clock, stat, 0.05, lambda: len(held) == 2, 30)
+    assert held[1:] == [None], "released on the step thread's share, not the probe's"
