@@ -598,6 +598,7 @@ class ControlLoop:
         out: list[Watched] = []
         if self._step_tid is not None:
             out.append(Watched("control step", self._pid, self._step_tid))
+        out += self._service_probes()
         if self._watched is not None:
             for pid in self._watched.worker_pids:
                 out.append(Watched("vision worker", pid, pid))
@@ -605,6 +606,17 @@ class ControlLoop:
                 if beat is not None:  # wakes every 50 ms: shows a starvation between steps
                     out.append(Watched("vision worker", pid, beat, probe=True))
         return out
+
+    def _service_probes(self) -> list[Watched]:
+        """The service's other threads (event loop, API, viewers, executors) as probes: one
+        of them may hold the interpreter lock while it waits for a CPU, which keeps the step's
+        thread asleep (on the lock), where its own state shows nothing."""
+        try:
+            tids = [int(t) for t in os.listdir(f"/proc/{self._pid}/task")]
+        except (OSError, ValueError):
+            return []
+        mine = {self._step_tid, self.supervisor.native_id}
+        return [Watched("service thread", self._pid, t, probe=True) for t in tids if t not in mine]
 
     def _heartbeat_tid(self, pid: int) -> int | None:
         """The heartbeat thread of worker ``pid``, looked up once it is found."""

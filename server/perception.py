@@ -246,6 +246,9 @@ class CameraPerception:
         state = _process_state(pids[0]) if pids else None
         if state == "R":  # running: a decode that holds the GIL silences the beat; the call's
             return None  # deadline judges a busy worker, this watch a stopped or dead one
+        beat_tid = heartbeat_tid(pids[0]) if pids and state is not None else None
+        if beat_tid is not None and _process_state(pids[0], beat_tid) == "R":
+            return None  # the beat waits for a CPU: starved, not hung (the CPU watch holds)
         what = {"T": "is stopped", "t": "is stopped", "Z": "died", None: "died"}.get(state, "hangs")
         why = f"the vision worker {what} (no heartbeat for {silent:.2f} s)"
         self._killed, self._killed_why = pool, why
@@ -468,11 +471,12 @@ def heartbeat_tid(pid: int) -> int | None:
     return None
 
 
-def _process_state(pid: int) -> str | None:
-    """The state letter of process ``pid`` from /proc (R, S, T stopped, Z zombie...); None when
-    it is gone or there is no /proc."""
+def _process_state(pid: int, tid: int | None = None) -> str | None:
+    """The state letter of process ``pid`` (or its thread ``tid``) from /proc (R, S, T stopped,
+    Z zombie...); None when it is gone or there is no /proc."""
+    path = f"/proc/{pid}/stat" if tid is None else f"/proc/{pid}/task/{tid}/stat"
     try:
-        with open(f"/proc/{pid}/stat", encoding="ascii") as fh:
+        with open(path, encoding="ascii") as fh:
             return fh.read().rsplit(")", 1)[-1].split()[0]
     except (OSError, IndexError):
         return None

@@ -198,14 +198,13 @@ class StarvationWatch:
         found: str | None = None
         recent: list[tuple[str, _Demand | None, _Demand | None]] = []  # (name, onset, lately)
         for w in watched:
+            if w.probe:  # most probes sleep most of the time: their state is read first
+                recent.append((w.name, self._probe(w, now), None))
+                continue
             stat = self.read(w.pid, w.tid)
             if stat is None:
                 continue
             run, wait = stat
-            if w.probe:
-                onset = self._kept_waiting((w.pid, w.tid), now, run)
-                recent.append((w.name, onset, None))
-                continue
             samples = self._samples.setdefault((w.pid, w.tid), deque())
             samples.append((now, run, wait))
             while len(samples) > 2 and now - samples[1][0] >= self.window_s:
@@ -230,12 +229,24 @@ class StarvationWatch:
         self._decide_hold(recent, gap)
         return found
 
-    def _kept_waiting(self, key: tuple[int, int], now: float, run: float) -> _Demand | None:
+    def _probe(self, w: Watched, now: float) -> _Demand | None:
+        """A probe's demand if it is starved now (see :meth:`_kept_waiting`)."""
+        key = (w.pid, w.tid)
+        if self.runnable is None or not self.runnable(*key):
+            self._runnable_since.pop(key, None)
+            return None
+        stat = self.read(*key)
+        return None if stat is None else self._kept_waiting(key, now, stat[0], True)
+
+    def _kept_waiting(
+        self, key: tuple[int, int], now: float, run: float, runnable: bool | None = None
+    ) -> _Demand | None:
         """The demand over the last ``hold_demand_s`` (at least) of a thread runnable at every
         look there, if it was starved (its wait taken as the time it did not run: the kernel
-        has not counted it yet); None otherwise."""
-        state = self.runnable(*key) if self.runnable is not None else None
-        if not state:
+        has not counted it yet); None otherwise. ``runnable``: its state, if read already."""
+        if runnable is None:
+            runnable = self.runnable(*key) if self.runnable is not None else None
+        if not runnable:
             self._runnable_since.pop(key, None)
             return None
         looks = self._runnable_since.setdefault(key, deque())

@@ -82,6 +82,13 @@ class Supervisor:
         self._running = None
 
     @property
+    def native_id(self) -> int | None:
+        """The supervisor's thread id while it runs (the CPU watch leaves it out: it runs at a
+        higher priority, and it is the one that looks)."""
+        thread = self._thread
+        return None if thread is None else thread.native_id
+
+    @property
     def stage(self) -> str | None:
         """The stage running now, if one is."""
         running = self._running

@@ -6,6 +6,7 @@ starvation that lasts a whole window is a fault a person clears."""
 
 from __future__ import annotations
 
+import os
 import threading
 from pathlib import Path
 
@@ -127,3 +128,29 @@ def test_a_starvation_that_lasts_a_window_is_a_fault(tmp_path: Path) -> None:
     svc.loop.start_circle()
     run_steps(svc, 2)
     assert svc.car.drive.state.speed > 0, "cleared by a person, it drives again"
+
+
+def test_every_thread_of_the_service_is_watched_the_supervisor_aside(tmp_path: Path) -> None:
+    """A thread holding the interpreter lock while it waits for a CPU keeps the step's thread
+    asleep on the lock: every thread of the service is a probe, but the supervisor (it looks)
+    and the step's thread (judged in full)."""
+    svc = driving(tmp_path)
+    (watch,) = [w for w in svc.loop.supervisor.watches if isinstance(w, StarvationWatch)]
+    done = threading.Event()
+    other = threading.Thread(target=done.wait)  # a thread of the service's, say its API's
+    other.start()
+    svc.loop.supervisor.start()
+    try:
+        watched = watch.threads()
+        tids = {t.native_id for t in threading.enumerate()}
+        sup = svc.loop.supervisor.native_id
+    finally:
+        svc.loop.supervisor.close()
+        done.set()
+        other.join()
+    probes = {w.tid for w in watched if w.probe and w.pid == os.getpid()}
+    (step,) = [w.tid for w in watched if not w.probe and w.name == "control step"]
+    assert sup is not None and sup in tids and sup not in probes
+    assert step not in probes and step in tids
+    assert other.native_id in probes
+    assert tids - {sup, step} <= probes, "every other thread of this process"

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import pytest
 
+import server.perception as perception_module
 from hardware.interfaces import Car
 from hardware.sim.car import make_sim_car
 from hardware.sim.config import SimConfig
@@ -210,3 +211,25 @@ def test_the_worker_and_the_resource_tracker_die_with_a_killed_parent() -> None:
         assert not left, f"processes left behind: {left}"
     finally:
         proc.kill()
+
+
+@pytest.mark.parametrize(("beat_state", "hung"), [("R", False), ("S", True)])
+def test_a_silent_heartbeat_waiting_for_a_cpu_is_starved_not_hung(
+    perception: Setup, monkeypatch: pytest.MonkeyPatch, beat_state: str, hung: bool
+) -> None:
+    """The worker asleep and its heartbeat late: a beat thread runnable (waiting for a CPU) is
+    starvation, which the CPU watch holds for; the worker is not killed as hung."""
+    car, p = perception
+    _step(car, p)
+    (pid,) = p.worker_pids
+    beat = heartbeat_tid(pid)
+    assert beat is not None
+    states = {(pid, None): "S", (pid, beat): beat_state}
+    monkeypatch.setattr(perception_module, "_process_state", lambda q, t=None: states[(q, t)])
+    monkeypatch.setattr(p, "heartbeat_timeout_s", -1.0)  # the beat is late, however recent
+    found = p.watch()
+    assert (found is not None and "hangs" in found) if hung else found is None
+    t_end = time.monotonic() + 2.0
+    while hung and _alive(pid) and time.monotonic() < t_end:
+        time.sleep(0.02)
+    assert _alive(pid) is not hung, "killed only when hung"
