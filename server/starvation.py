@@ -28,6 +28,7 @@ it).
 
 from __future__ import annotations
 
+import os
 import time
 from collections import deque
 from collections.abc import Callable
@@ -91,22 +92,39 @@ class Watched:
 def run_and_wait_s(pid: int, tid: int) -> Schedstat | None:
     """(seconds run, seconds waited for a CPU) by thread ``tid`` of process ``pid`` so far
     (None: gone, or no schedstat on this system)."""
-    try:
-        with open(f"/proc/{pid}/task/{tid}/schedstat", encoding="ascii") as fh:
-            fields = fh.read().split()
-        return int(fields[0]) / 1e9, int(fields[1]) / 1e9
-    except (OSError, IndexError, ValueError):
+    raw = _read_proc(f"/proc/{pid}/task/{tid}/schedstat")
+    if raw is None:
         return None
+    fields = raw.split()
+    try:
+        return int(fields[0]) / 1e9, int(fields[1]) / 1e9
+    except (IndexError, ValueError):
+        return None
+
+
+def _read_proc(path: str) -> bytes | None:
+    """A small /proc file's bytes (None: gone or unreadable). Unbuffered, without a text layer:
+    the supervisor reads a few of these every tick."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return None
+    try:
+        return os.read(fd, 1024)
+    except OSError:
+        return None
+    finally:
+        os.close(fd)
 
 
 def is_runnable(pid: int, tid: int) -> bool | None:
     """Whether thread ``tid`` of process ``pid`` is running or waiting for a CPU now (state R
     in ``/proc/PID/task/TID/stat``; None: gone, or no such file on this system)."""
-    try:
-        with open(f"/proc/{pid}/task/{tid}/stat", encoding="ascii", errors="replace") as fh:
-            return fh.read().rsplit(")", 1)[-1].split()[0] == "R"
-    except (OSError, IndexError):
+    raw = _read_proc(f"/proc/{pid}/task/{tid}/stat")
+    if raw is None:
         return None
+    after = raw.rpartition(b")")[2].split(maxsplit=1)
+    return after[0] == b"R" if after else None
 
 
 @dataclass(frozen=True)
