@@ -50,6 +50,7 @@ def _runs() -> list[Run]:
         "yaw_noise_per_yaw_rate": 0.0,
         "yaw_noise_per_speed": 0.0,
         "yaw_noise_floor": plain.yaw_noise_floor,
+        "yaw_noise_per_command_change_s": 0.0,
     }
     variants: list[tuple[str, dict[str, object]]] = [
         ("undo: no lag (delay 0, tau 0)", {"odometry_delay_s": 0, "control_time_constant_s": 0}),
@@ -58,6 +59,12 @@ def _runs() -> list[Run]:
         ("alt: yaw-rate scale 0.95", {"yaw_rate_scale": 0.95}),
         ("undo: no speed loss turning", {"speed_scale": 1.0, "speed_loss_per_yaw_rate": 0.0}),
         ("undo: constant process noise", const_noise),
+        ("undo: no command-change noise", {"yaw_noise_per_command_change_s": 0.0}),
+        (
+            "alt: yaw dead zone 0.01, change 0.06 s",
+            {"yaw_rate_dead_zone": 0.01, "yaw_noise_per_command_change_s": 0.06},
+        ),
+        ("alt: camera delay 0.05 s", {"camera_delay_s": 0.05}),
         ("undo: range noise 0.15 m", {"range_noise_floor_m": 0.15, "range_noise_per_m": 0}),
         ("undo: no repeat inflation", {"correction_inflation": 1.0}),
         ("alt: repeat inflation 3.5", {"correction_inflation": 3.5}),

@@ -152,17 +152,20 @@ class MrclamSetting:
     speed_scale: float = 1.04
     speed_loss_per_yaw_rate: float = 1.0
     yaw_rate_scale: float = 1.0
+    yaw_rate_dead_zone: float = 0.0
     # --- process noise: std of a white control noise over 1 s, per |control| plus a floor
     speed_noise_per_speed: float = 0.2
     speed_noise_floor: float = 0.005
     yaw_noise_per_yaw_rate: float = 0.1
     yaw_noise_per_speed: float = 0.5
     yaw_noise_floor: float = 0.005
+    yaw_noise_per_command_change_s: float = 0.07
     # --- the camera's range-bearing readings
     range_noise_floor_m: float = 0.02
     range_noise_per_m: float = 0.05
     bearing_noise_rad: float = 0.012
     correction_inflation: float = 5.0
+    camera_delay_s: float = 0.0
     gate_chi2: float | None = 13.8155
     min_range_m: float = 0.0
     max_range_m: float = math.inf
@@ -182,15 +185,18 @@ class MrclamSetting:
             speed_scale=1.0,
             speed_loss_per_yaw_rate=0.0,
             yaw_rate_scale=1.0,
+            yaw_rate_dead_zone=0.0,
             speed_noise_per_speed=0.0,
             speed_noise_floor=0.02,
             yaw_noise_per_yaw_rate=0.0,
             yaw_noise_per_speed=0.0,
             yaw_noise_floor=0.05,
+            yaw_noise_per_command_change_s=0.0,
             range_noise_floor_m=0.15,
             range_noise_per_m=0.0,
             bearing_noise_rad=0.02,
             correction_inflation=1.0,
+            camera_delay_s=0.0,
             linearization=Linearization.STANDARD,
         )
 
@@ -219,6 +225,9 @@ class Controls:
     t: FloatArray
     v: FloatArray
     omega: FloatArray
+    #: |change| of the reported yaw rate at ``t[k]`` (rad/s), for the command-change noise
+    #: (None: no such noise)
+    omega_change: FloatArray | None = None
 
 
 def condition_controls(odometry: Odometry, setting: MrclamSetting) -> Controls:
@@ -233,6 +242,7 @@ def condition_controls(odometry: Odometry, setting: MrclamSetting) -> Controls:
     t = odometry.t.astype(float)
     v = odometry.v.astype(float)
     w = odometry.omega.astype(float)
+    change = np.abs(np.diff(w, prepend=0.0))  # the robot starts from rest
     tau = setting.control_time_constant_s
     if tau > 0.0 and t.size > 1:
         dt = np.diff(t)
@@ -240,7 +250,13 @@ def condition_controls(odometry: Odometry, setting: MrclamSetting) -> Controls:
     t_end = t[-1] + (np.median(np.diff(t)) if t.size > 1 else 0.01)
     bounds = np.append(t, t_end) + setting.odometry_delay_s
     turning = np.maximum(0.0, 1.0 - setting.speed_loss_per_yaw_rate * np.abs(w))
-    return Controls(t=bounds, v=v * setting.speed_scale * turning, omega=w * setting.yaw_rate_scale)
+    turn = np.sign(w) * np.maximum(0.0, np.abs(w) - setting.yaw_rate_dead_zone)
+    return Controls(
+        t=bounds,
+        v=v * setting.speed_scale * turning,
+        omega=turn * setting.yaw_rate_scale,
+        omega_change=change,
+    )
 
 
 def _first_order_lag(u: FloatArray, dt: FloatArray, tau: float) -> FloatArray:
@@ -306,6 +322,26 @@ def _shear(p: FloatArray) -> FloatArray:
     return S
 
 
+def _command_change_variance(
+    controls: Controls, grid: FloatArray, idx: NDArray[np.intp], setting: MrclamSetting
+) -> FloatArray:
+    """Heading variance [rad^2] added to each grid piece (m - 1,) by the command changes.
+
+    A piece that starts where a control starts gets ``(yaw_noise_per_command_change_s *
+    |change of the reported yaw rate|)^2``: the turn realised after a change of command is
+    off by the change times a random timing error of the drive's response.
+    """
+    out = np.zeros(grid.size - 1)
+    sigma = setting.yaw_noise_per_command_change_s
+    if controls.omega_change is None or sigma == 0.0:
+        return out
+    valid = (idx >= 0) & (idx < controls.omega_change.size)
+    k = np.clip(idx, 0, controls.omega_change.size - 1)
+    starts = valid & (grid[:-1] == controls.t[k])
+    out[starts] = (sigma * controls.omega_change[k[starts]]) ** 2
+    return out
+
+
 class Preintegration:
     """Dead reckoning of held controls on a time grid, with increments between grid times.
 
@@ -352,6 +388,7 @@ class Preintegration:
         self.U = np.zeros((m - 1, 2, 2))
         self.U[:, 0, 0] = np.where(dt > 0, sv * sv / safe_dt, 0.0)
         self.U[:, 1, 1] = np.where(dt > 0, sw * sw / safe_dt, 0.0)
+        self.U[:, 1, 1] += _command_change_variance(controls, grid, idx, setting) / safe_dt**2
         # N_k = S(-X_{k+1}) blkdiag(R(theta_k), 1) G_k; C_j = sum_{k<j} N_k U_k N_k^T
         RG = np.empty_like(G)
         RG[:, 0, :] = c0[:, None] * G[:, 0, :] - s0[:, None] * G[:, 1, :]
@@ -531,8 +568,9 @@ def run_robot(
     t_start, t_end = t0, float(max(controls.t[-1], rd.t[-1] if len(rd) else t0))
     if window is not None:
         t_start, t_end = t0 + window[0], min(t_end, t0 + window[1])
-    keep = (rd.t > t_start) & (rd.t <= t_end)
-    r_t, r_id = rd.t[keep], rd.subject[keep]
+    taken = rd.t - setting.camera_delay_s  # when each image was taken
+    keep = (taken > t_start) & (taken <= t_end)
+    r_t, r_id = taken[keep], rd.subject[keep]
     r_range, r_bearing = rd.range_m[keep], rd.bearing_rad[keep]
     in_range = (r_range >= setting.min_range_m) & (r_range <= setting.max_range_m)
     stamps = np.unique(r_t)

@@ -220,8 +220,9 @@ def test_dataset6_goal_with_one_setting(dataset6: MrclamDataset) -> None:
     assert mean["landmark_rmse_aligned_m"] <= 0.08
     assert mean["ate_m"] <= 0.40
     assert 1.0 <= mean["nees_mean"] <= 6.0
-    for r in results:  # no robot is left behind
-        assert r.landmark_rmse_aligned_m < 0.12 and r.ate_m < 0.6 and r.nees_mean < 10
+    for r in results:  # no robot is left behind, and every robot is honest (the goal)
+        assert r.landmark_rmse_aligned_m < 0.12 and r.ate_m < 0.6
+        assert 0.5 <= r.nees_mean <= 6.0, r.robot
 
 
 @pytest.mark.parametrize(
