@@ -80,7 +80,9 @@ class MrclamSetting:
       This minimises the heading error of 2 s odometry windows (0.053 rad RMS with no lag,
       0.035 with it); a pure 0.25 s delay is nearly as good. Fitting a pure delay plus a scale
       instead gives the scales of 0.75..0.85 that made the yaw rate look smaller than reported:
-      the misfit of the timing shrinks the fitted scale.
+      the misfit of the timing shrinks the fitted scale. The lag is relative to the camera too
+      (the images are taken 0.05 s before their stamps, below), so the filter, which only
+      relates odometry to readings, needs it; `benchmarks/mrclam_odometry.py` re-measures it.
     - ``yaw_rate_scale = 1.0``: with the lag, the commonest large command (the 0.398 rad/s
       turn) is realised at 0.98..1.0 on every robot; medium commands (0.1..0.3 rad/s) at
       0.87..0.95, which the yaw noise below covers. A scale of 0.95 worsens the raw map
@@ -89,6 +91,12 @@ class MrclamSetting:
       robots cover 1.035 times the reported distance; while turning they are slower, the wheel
       speed saturating (0.95 of it at 0.05 rad/s, 0.77 at 0.25, 0.59 at 0.41):
       ``v = 1.04 v_cmd max(0, 1 - |omega|)``. This halves the along-track error of 2 s windows.
+    - ``yaw_rate_dead_zone = 0`` [rad/s]: a dead zone on the realised yaw rate (rates under it
+      not turned, larger ones less by it: the small steering corrections of straight driving)
+      lowers the heading error of odometry windows, most at 0.01 rad/s (0.036 -> 0.034 rad in
+      2 s, 0.099 -> 0.088 in 10 s, 0.208 -> 0.181 in 30 s; one robot worse at 30 s), but the
+      filter's maps get worse with it (mean raw map error 0.374 m against 0.330, ATE 0.361
+      against 0.374; with the change noise refitted to 0.06 s): kept off.
     - Process noise, as the std of a white velocity noise over 1 s: speed
       ``0.2 |v| + 0.005`` m/s, yaw rate ``0.1 |omega| + 0.5 |v| + 0.005`` rad/s. Driving
       straight the true yaw rate wanders by 0.024 rad/s at 0.065 m/s (0.37 rad/m); turning
@@ -97,6 +105,17 @@ class MrclamSetting:
       cautious. The floors keep the covariance positive when the robot stands still. (On
       Dataset 6 a well-chosen constant noise, 0.02 m/s and 0.05 rad/s, gives the same figures;
       the speed-dependent form is kept because a robot standing still does not drift.)
+    - ``yaw_noise_per_command_change_s = 0.07``: each change of the reported yaw rate adds a
+      heading error of std 0.07 s times the change (the turn realised after a change is off by
+      a random timing error of the drive's response). Against Vicon, the heading error of
+      odometry windows grows with the sum of squared command changes in them (correlation 0.4..0.65
+      for 10 s windows, against 0.2..0.3 with the amount of turning and none with distance);
+      a least-squares fit of the squared error as continuous noise plus this term gives
+      0.055, 0.064, 0.072 and 0.083 s for windows of 2, 5, 10 and 30 s (the errors are
+      correlated, so longer windows ask for more); 0.07 s is the 10 s figure. With it the mean
+      3-dof NEES of odometry increments is 1.3, 1.3, 1.9, 2.6 for windows of 3, 10, 30, 60 s
+      (1.5, 1.6, 2.3, 3.3 without), the robots 1.0..4.2. It lowers the filter's pose NEES on
+      every robot (robot 2: 6.1 -> 5.2) and changes the maps little.
 
     Readings (range and bearing of a barcode; the camera sits at the robot's centre: a fitted
     offset is 1 cm):
@@ -113,6 +132,11 @@ class MrclamSetting:
       in the map corrects with its noise std inflated sqrt(28) ~ 5 times. The first reading,
       which initialises the landmark, keeps its own noise. Without this the filter trusts the
       map far too much (NEES 67); 3.5 and 7 give nearly the same figures as 5.
+    - ``camera_delay_s = 0``: the images are taken 0.04..0.06 s before their stamps (the
+      Vicon time shift that minimises the bearing error of readings under 4 m while turning,
+      every robot; `benchmarks/mrclam_odometry.py`), and with 0.05 the filter uses each reading
+      at that time. It makes no consistent difference (mean raw map error 0.349 m against 0.330
+      on the whole runs, 0.543 / 0.277 against 0.521 / 0.291 on the two halves): kept off.
     - ``gate_chi2 = 13.8155`` (99.9 %, 2 dof): rejects outliers (ranges off by 0.5..1.5 m:
       3 % of the readings at 4.5..5.5 m, 9..22 % beyond); without a gate two robots' maps
       break; the 99 % gate gives the same figures.
@@ -129,7 +153,14 @@ class MrclamSetting:
     Jacobians keep the covariance honest there. On Dataset 6 it lowers the mean raw map error
     and NEES (0.377 -> 0.338 m, 3.31 -> 2.57) and raises the mean ATE (0.360 -> 0.379 m).
     The filter figures quoted for the other fields above were measured with the textbook
-    linearization; `benchmarks/mrclam_setting.py` measures each idea with the current one.
+    linearization unless said otherwise; `benchmarks/mrclam_setting.py` measures each idea with
+    the current one. With this setting: mean raw / aligned map error 0.330 / 0.065 m, ATE
+    0.374 m, NEES 2.26 (every robot 0.55..5.2). Most of the raw error is the map's rotation
+    about the start, which no later reading observes (`benchmarks/mrclam_error_sources.py`):
+    robots 4 and 5 are 0.09 and -0.11 rad off at their first landmark reading (9 s and 6.5 s,
+    dead reckoning through hard turns: robot 5's two 0.4 rad/s pulses are realised at about
+    half; 0.5 and 0.8 std), robot 2 gains 0.46 rad in a 48 s stretch of short turn pulses
+    without readings; removing only that rotation leaves 0.17 m mean raw error.
     ``merge_predictions``: one prediction per reading time from pre-integrated odometry (see
     `Preintegration`); False predicts once per odometry sample with `UnicycleModel`
     (the same figures to 3 digits, about 5 times slower).
