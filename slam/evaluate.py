@@ -108,11 +108,12 @@ class MrclamSetting:
     - ``yaw_noise_per_command_change_s = 0.07``: each change of the reported yaw rate adds a
       heading error of std 0.07 s times the change (the turn realised after a change is off by
       a random timing error of the drive's response). Against Vicon, the heading error of
-      odometry windows grows with the sum of squared command changes in them (correlation 0.4..0.65
-      for 10 s windows, against 0.2..0.3 with the amount of turning and none with distance);
-      a least-squares fit of the squared error as continuous noise plus this term gives
-      0.055, 0.064, 0.072 and 0.083 s for windows of 2, 5, 10 and 30 s (the errors are
-      correlated, so longer windows ask for more); 0.07 s is the 10 s figure. With it the mean
+      odometry windows grows with the command changes in them (over 10 s windows the squared
+      error correlates 0.36..0.65 with the summed |change| per robot, 0.16..0.33 with the
+      amount of turning, -0.2..0.2 with the distance); a least-squares fit of the squared
+      error as continuous noise plus this term gives 0.055, 0.064, 0.072 and 0.083 s for
+      windows of 2, 5, 10 and 30 s (the errors are correlated, so longer windows ask for
+      more); 0.07 s is the 10 s figure. With it the mean
       3-dof NEES of odometry increments is 1.3, 1.3, 1.9, 2.6 for windows of 3, 10, 30, 60 s
       (1.5, 1.6, 2.3, 3.3 without), the robots 1.0..4.2. It lowers the filter's pose NEES on
       every robot (robot 2: 6.1 -> 5.2) and changes the maps little.
@@ -268,7 +269,9 @@ def condition_controls(odometry: Odometry, setting: MrclamSetting) -> Controls:
     reported (commanded) one through a first-order lag of ``control_time_constant_s`` (applied
     exactly for a held input, then held at its mean over each interval) and a dead time of
     ``odometry_delay_s``; then it is scaled by ``speed_scale`` / ``yaw_rate_scale``, and the speed
-    drops while turning: ``v *= max(0, 1 - speed_loss_per_yaw_rate * |omega|)``.
+    drops while turning: ``v *= max(0, 1 - speed_loss_per_yaw_rate * |omega|)``. The yaw rate
+    loses ``yaw_rate_dead_zone`` (down to zero, before the scale). ``omega_change`` holds the
+    size of each change of the reported yaw rate (for the command-change noise).
     """
     t = odometry.t.astype(float)
     v = odometry.v.astype(float)
@@ -381,7 +384,9 @@ class Preintegration:
     ``times[j]`` (zero before the first control and after the last). The control noise of each
     piece has covariance ``diag(sv^2, sw^2) * (1 s) / dt`` (a white velocity noise of std ``sv``,
     ``sw`` over 1 s), with ``sv = speed_noise_per_speed |v| + speed_noise_floor`` and
-    ``sw = yaw_noise_per_yaw_rate |omega| + yaw_noise_per_speed |v| + yaw_noise_floor``.
+    ``sw = yaw_noise_per_yaw_rate |omega| + yaw_noise_per_speed |v| + yaw_noise_floor``; the
+    first piece of each control also carries the heading variance of its command change
+    (``(yaw_noise_per_command_change_s * |change|)^2``, see `MrclamSetting`).
 
     `increment(i, j)` gives the SE(2) motion from grid time i to grid time j in the frame of the
     pose at i, and its covariance; `yaw_scale_jacobian(i, j)` the derivative of its (dx, dy) with
