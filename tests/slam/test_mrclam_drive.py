@@ -26,7 +26,7 @@ def _stepped_controls() -> Controls:
     """Five held commands (0.4 s each, sampled at 20 ms) with large yaw-rate changes."""
     rates = [0.0, -0.398, 0.19, -0.398, 0.0]
     n = 20
-    t = np.arange(len(rates) * n + 1) * 0.02
+    t = np.arange(len(rates) * n + 1, dtype=float) * 0.02
     w = np.repeat(rates, n)
     change = np.zeros(w.size)
     change[::n] = np.abs(np.diff(np.asarray(rates), prepend=0.0))
@@ -34,7 +34,7 @@ def _stepped_controls() -> Controls:
 
 
 def test_condition_controls_reports_command_changes_and_dead_zone() -> None:
-    t = np.arange(6) * 0.1
+    t = np.arange(6, dtype=float) * 0.1
     w = np.array([0.0, 0.005, -0.2, -0.2, 0.4, 0.4])
     odo = Odometry(t=t, v=np.full(6, 0.07), omega=w)
     s = MrclamSetting(odometry_delay_s=0.0, control_time_constant_s=0.0, yaw_rate_dead_zone=0.01)
