@@ -80,7 +80,9 @@ class MrclamSetting:
       This minimises the heading error of 2 s odometry windows (0.053 rad RMS with no lag,
       0.035 with it); a pure 0.25 s delay is nearly as good. Fitting a pure delay plus a scale
       instead gives the scales of 0.75..0.85 that made the yaw rate look smaller than reported:
-      the misfit of the timing shrinks the fitted scale.
+      the misfit of the timing shrinks the fitted scale. The lag is relative to the camera too
+      (the images are taken 0.05 s before their stamps, below), so the filter, which only
+      relates odometry to readings, needs it; `benchmarks/mrclam_odometry.py` re-measures it.
     - ``yaw_rate_scale = 1.0``: with the lag, the commonest large command (the 0.398 rad/s
       turn) is realised at 0.98..1.0 on every robot; medium commands (0.1..0.3 rad/s) at
       0.87..0.95, which the yaw noise below covers. A scale of 0.95 worsens the raw map
@@ -89,6 +91,12 @@ class MrclamSetting:
       robots cover 1.035 times the reported distance; while turning they are slower, the wheel
       speed saturating (0.95 of it at 0.05 rad/s, 0.77 at 0.25, 0.59 at 0.41):
       ``v = 1.04 v_cmd max(0, 1 - |omega|)``. This halves the along-track error of 2 s windows.
+    - ``yaw_rate_dead_zone = 0`` [rad/s]: a dead zone on the realised yaw rate (rates under it
+      not turned, larger ones less by it: the small steering corrections of straight driving)
+      lowers the heading error of odometry windows, most at 0.01 rad/s (0.036 -> 0.034 rad in
+      2 s, 0.099 -> 0.088 in 10 s, 0.208 -> 0.181 in 30 s; one robot worse at 30 s), but the
+      filter's maps get worse with it (mean raw map error 0.374 m against 0.330, ATE 0.361
+      against 0.374; with the change noise refitted to 0.06 s): kept off.
     - Process noise, as the std of a white velocity noise over 1 s: speed
       ``0.2 |v| + 0.005`` m/s, yaw rate ``0.1 |omega| + 0.5 |v| + 0.005`` rad/s. Driving
       straight the true yaw rate wanders by 0.024 rad/s at 0.065 m/s (0.37 rad/m); turning
@@ -97,6 +105,18 @@ class MrclamSetting:
       cautious. The floors keep the covariance positive when the robot stands still. (On
       Dataset 6 a well-chosen constant noise, 0.02 m/s and 0.05 rad/s, gives the same figures;
       the speed-dependent form is kept because a robot standing still does not drift.)
+    - ``yaw_noise_per_command_change_s = 0.07``: each change of the reported yaw rate adds a
+      heading error of std 0.07 s times the change (the turn realised after a change is off by
+      a random timing error of the drive's response). Against Vicon, the heading error of
+      odometry windows grows with the command changes in them (over 10 s windows the squared
+      error correlates 0.36..0.65 with the summed |change| per robot, 0.16..0.33 with the
+      amount of turning, -0.2..0.2 with the distance); a least-squares fit of the squared
+      error as continuous noise plus this term gives 0.055, 0.064, 0.072 and 0.083 s for
+      windows of 2, 5, 10 and 30 s (the errors are correlated, so longer windows ask for
+      more); 0.07 s is the 10 s figure. With it the mean
+      3-dof NEES of odometry increments is 1.3, 1.3, 1.9, 2.6 for windows of 3, 10, 30, 60 s
+      (1.5, 1.6, 2.3, 3.3 without), the robots 1.0..4.2. It lowers the filter's pose NEES on
+      every robot (robot 2: 6.1 -> 5.2) and changes the maps little.
 
     Readings (range and bearing of a barcode; the camera sits at the robot's centre: a fitted
     offset is 1 cm):
@@ -113,6 +133,11 @@ class MrclamSetting:
       in the map corrects with its noise std inflated sqrt(28) ~ 5 times. The first reading,
       which initialises the landmark, keeps its own noise. Without this the filter trusts the
       map far too much (NEES 67); 3.5 and 7 give nearly the same figures as 5.
+    - ``camera_delay_s = 0``: the images are taken 0.04..0.06 s before their stamps (the
+      Vicon time shift that minimises the bearing error of readings under 4 m while turning,
+      every robot; `benchmarks/mrclam_odometry.py`), and with 0.05 the filter uses each reading
+      at that time. It makes no consistent difference (mean raw map error 0.349 m against 0.330
+      on the whole runs, 0.543 / 0.277 against 0.521 / 0.291 on the two halves): kept off.
     - ``gate_chi2 = 13.8155`` (99.9 %, 2 dof): rejects outliers (ranges off by 0.5..1.5 m:
       3 % of the readings at 4.5..5.5 m, 9..22 % beyond); without a gate two robots' maps
       break; the 99 % gate gives the same figures.
@@ -129,7 +154,14 @@ class MrclamSetting:
     Jacobians keep the covariance honest there. On Dataset 6 it lowers the mean raw map error
     and NEES (0.377 -> 0.338 m, 3.31 -> 2.57) and raises the mean ATE (0.360 -> 0.379 m).
     The filter figures quoted for the other fields above were measured with the textbook
-    linearization; `benchmarks/mrclam_setting.py` measures each idea with the current one.
+    linearization unless said otherwise; `benchmarks/mrclam_setting.py` measures each idea with
+    the current one. With this setting: mean raw / aligned map error 0.330 / 0.065 m, ATE
+    0.374 m, NEES 2.26 (every robot 0.55..5.2). Most of the raw error is the map's rotation
+    about the start, which no later reading observes (`benchmarks/mrclam_error_sources.py`):
+    robots 4 and 5 are 0.09 and -0.11 rad off at their first landmark reading (9 s and 6.5 s,
+    dead reckoning through hard turns: robot 5's two 0.4 rad/s pulses are realised at about
+    half; 0.5 and 0.8 std), robot 2 gains 0.46 rad in a 48 s stretch of short turn pulses
+    without readings; removing only that rotation leaves 0.17 m mean raw error.
     ``merge_predictions``: one prediction per reading time from pre-integrated odometry (see
     `Preintegration`); False predicts once per odometry sample with `UnicycleModel`
     (the same figures to 3 digits, about 5 times slower).
@@ -152,17 +184,20 @@ class MrclamSetting:
     speed_scale: float = 1.04
     speed_loss_per_yaw_rate: float = 1.0
     yaw_rate_scale: float = 1.0
+    yaw_rate_dead_zone: float = 0.0
     # --- process noise: std of a white control noise over 1 s, per |control| plus a floor
     speed_noise_per_speed: float = 0.2
     speed_noise_floor: float = 0.005
     yaw_noise_per_yaw_rate: float = 0.1
     yaw_noise_per_speed: float = 0.5
     yaw_noise_floor: float = 0.005
+    yaw_noise_per_command_change_s: float = 0.07
     # --- the camera's range-bearing readings
     range_noise_floor_m: float = 0.02
     range_noise_per_m: float = 0.05
     bearing_noise_rad: float = 0.012
     correction_inflation: float = 5.0
+    camera_delay_s: float = 0.0
     gate_chi2: float | None = 13.8155
     min_range_m: float = 0.0
     max_range_m: float = math.inf
@@ -182,15 +217,18 @@ class MrclamSetting:
             speed_scale=1.0,
             speed_loss_per_yaw_rate=0.0,
             yaw_rate_scale=1.0,
+            yaw_rate_dead_zone=0.0,
             speed_noise_per_speed=0.0,
             speed_noise_floor=0.02,
             yaw_noise_per_yaw_rate=0.0,
             yaw_noise_per_speed=0.0,
             yaw_noise_floor=0.05,
+            yaw_noise_per_command_change_s=0.0,
             range_noise_floor_m=0.15,
             range_noise_per_m=0.0,
             bearing_noise_rad=0.02,
             correction_inflation=1.0,
+            camera_delay_s=0.0,
             linearization=Linearization.STANDARD,
         )
 
@@ -219,6 +257,9 @@ class Controls:
     t: FloatArray
     v: FloatArray
     omega: FloatArray
+    #: |change| of the reported yaw rate at ``t[k]`` (rad/s), for the command-change noise
+    #: (None: no such noise)
+    omega_change: FloatArray | None = None
 
 
 def condition_controls(odometry: Odometry, setting: MrclamSetting) -> Controls:
@@ -228,11 +269,14 @@ def condition_controls(odometry: Odometry, setting: MrclamSetting) -> Controls:
     reported (commanded) one through a first-order lag of ``control_time_constant_s`` (applied
     exactly for a held input, then held at its mean over each interval) and a dead time of
     ``odometry_delay_s``; then it is scaled by ``speed_scale`` / ``yaw_rate_scale``, and the speed
-    drops while turning: ``v *= max(0, 1 - speed_loss_per_yaw_rate * |omega|)``.
+    drops while turning: ``v *= max(0, 1 - speed_loss_per_yaw_rate * |omega|)``. The yaw rate
+    loses ``yaw_rate_dead_zone`` (down to zero, before the scale). ``omega_change`` holds the
+    size of each change of the reported yaw rate (for the command-change noise).
     """
     t = odometry.t.astype(float)
     v = odometry.v.astype(float)
     w = odometry.omega.astype(float)
+    change = np.abs(np.diff(w, prepend=0.0))  # the robot starts from rest
     tau = setting.control_time_constant_s
     if tau > 0.0 and t.size > 1:
         dt = np.diff(t)
@@ -240,7 +284,13 @@ def condition_controls(odometry: Odometry, setting: MrclamSetting) -> Controls:
     t_end = t[-1] + (np.median(np.diff(t)) if t.size > 1 else 0.01)
     bounds = np.append(t, t_end) + setting.odometry_delay_s
     turning = np.maximum(0.0, 1.0 - setting.speed_loss_per_yaw_rate * np.abs(w))
-    return Controls(t=bounds, v=v * setting.speed_scale * turning, omega=w * setting.yaw_rate_scale)
+    turn = np.sign(w) * np.maximum(0.0, np.abs(w) - setting.yaw_rate_dead_zone)
+    return Controls(
+        t=bounds,
+        v=v * setting.speed_scale * turning,
+        omega=turn * setting.yaw_rate_scale,
+        omega_change=change,
+    )
 
 
 def _first_order_lag(u: FloatArray, dt: FloatArray, tau: float) -> FloatArray:
@@ -306,6 +356,26 @@ def _shear(p: FloatArray) -> FloatArray:
     return S
 
 
+def _command_change_variance(
+    controls: Controls, grid: FloatArray, idx: NDArray[np.intp], setting: MrclamSetting
+) -> FloatArray:
+    """Heading variance [rad^2] added to each grid piece (m - 1,) by the command changes.
+
+    A piece that starts where a control starts gets ``(yaw_noise_per_command_change_s *
+    |change of the reported yaw rate|)^2``: the turn realised after a change of command is
+    off by the change times a random timing error of the drive's response.
+    """
+    out = np.zeros(grid.size - 1)
+    sigma = setting.yaw_noise_per_command_change_s
+    if controls.omega_change is None or sigma == 0.0:
+        return out
+    valid = (idx >= 0) & (idx < controls.omega_change.size)
+    k = np.clip(idx, 0, controls.omega_change.size - 1)
+    starts = valid & (grid[:-1] == controls.t[k])
+    out[starts] = (sigma * controls.omega_change[k[starts]]) ** 2
+    return out
+
+
 class Preintegration:
     """Dead reckoning of held controls on a time grid, with increments between grid times.
 
@@ -314,7 +384,9 @@ class Preintegration:
     ``times[j]`` (zero before the first control and after the last). The control noise of each
     piece has covariance ``diag(sv^2, sw^2) * (1 s) / dt`` (a white velocity noise of std ``sv``,
     ``sw`` over 1 s), with ``sv = speed_noise_per_speed |v| + speed_noise_floor`` and
-    ``sw = yaw_noise_per_yaw_rate |omega| + yaw_noise_per_speed |v| + yaw_noise_floor``.
+    ``sw = yaw_noise_per_yaw_rate |omega| + yaw_noise_per_speed |v| + yaw_noise_floor``; the
+    first piece of each control also carries the heading variance of its command change
+    (``(yaw_noise_per_command_change_s * |change|)^2``, see `MrclamSetting`).
 
     `increment(i, j)` gives the SE(2) motion from grid time i to grid time j in the frame of the
     pose at i, and its covariance; `yaw_scale_jacobian(i, j)` the derivative of its (dx, dy) with
@@ -352,6 +424,7 @@ class Preintegration:
         self.U = np.zeros((m - 1, 2, 2))
         self.U[:, 0, 0] = np.where(dt > 0, sv * sv / safe_dt, 0.0)
         self.U[:, 1, 1] = np.where(dt > 0, sw * sw / safe_dt, 0.0)
+        self.U[:, 1, 1] += _command_change_variance(controls, grid, idx, setting) / safe_dt**2
         # N_k = S(-X_{k+1}) blkdiag(R(theta_k), 1) G_k; C_j = sum_{k<j} N_k U_k N_k^T
         RG = np.empty_like(G)
         RG[:, 0, :] = c0[:, None] * G[:, 0, :] - s0[:, None] * G[:, 1, :]
@@ -531,8 +604,9 @@ def run_robot(
     t_start, t_end = t0, float(max(controls.t[-1], rd.t[-1] if len(rd) else t0))
     if window is not None:
         t_start, t_end = t0 + window[0], min(t_end, t0 + window[1])
-    keep = (rd.t > t_start) & (rd.t <= t_end)
-    r_t, r_id = rd.t[keep], rd.subject[keep]
+    taken = rd.t - setting.camera_delay_s  # when each image was taken
+    keep = (taken > t_start) & (taken <= t_end)
+    r_t, r_id = taken[keep], rd.subject[keep]
     r_range, r_bearing = rd.range_m[keep], rd.bearing_rad[keep]
     in_range = (r_range >= setting.min_range_m) & (r_range <= setting.max_range_m)
     stamps = np.unique(r_t)
