@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import json
 import math
 import os
@@ -222,7 +223,16 @@ async def run(args: argparse.Namespace) -> dict[str, Any]:
                 final = map_sample(state1 := (await client.get("/api/state")).json())
         finally:
             stop_service(proc)
+            _say_holds_and_faults(log)
     return summarise(args, cfg, share, status0, status1, state1, final, watch, api, viewers)
+
+
+def _say_holds_and_faults(log: Path) -> None:
+    """The service's CPU holds and faults as its log has them (stderr): what held the car."""
+    with contextlib.suppress(OSError):
+        for line in log.read_text(errors="replace").splitlines():
+            if "cpu: " in line or "fault: " in line:
+                print(f"service: {line.strip()}", file=sys.stderr)
 
 
 def _step_cpu_ms(watch: Watch, run_steps: list[dict[str, float]]) -> tuple[list[float], str]:
