@@ -20,7 +20,8 @@
   (:func:`navigation.maneuver.choose_maneuver`: drive the path to its end, k-point turns,
   staging poses on the goal's axis).
 
-The goal is reached when the pose is within ``position_tolerance`` and ``heading_tolerance``.
+The goal is reached when the pose is within ``position_tolerance`` and ``heading_tolerance``
+(a goal started with ``any_heading``: within ``position_tolerance``, whatever the heading).
 Every other end is ``"failed"`` with a reason, and commands a stop: ``stalled`` (commanded to
 move, the car did not), ``no_progress`` (recoveries used up), ``no_maneuver`` (nothing simulated
 reaches the goal), ``blocked`` (no way to follow the path that keeps clear), ``timeout``,
@@ -180,15 +181,20 @@ class PathFollower:
         self._tracker: PathTracker | None = None
         self._path: NDArray[np.float64] | None = None
         self._goal = np.zeros(3)
+        self._heading_tol = self.config.heading_tolerance
         self._state: FollowState = "failed"
         self._reason: str | None = "not_started"
         self.last_speed = 0.0
         self.last_steering = 0.0
 
     # ------------------------------------------------------------------ set up
-    def start(self, path: Path, goal_heading: float | None = None) -> None:
+    def start(
+        self, path: Path, goal_heading: float | None = None, *, any_heading: bool = False
+    ) -> None:
         """Follow ``path`` to its last waypoint, ending with ``goal_heading`` (rad; default the
-        last waypoint's heading). Cheap: nothing is planned until the next :meth:`step`."""
+        last waypoint's heading). ``any_heading``: a goal that asks for a position only - it is
+        reached at the position whatever the heading (the approach still aims along the path's
+        end, the natural way in). Cheap: nothing is planned until the next :meth:`step`."""
         wp = np.asarray(path.waypoints, dtype=float)
         if wp.ndim != 2 or wp.shape[0] < 1 or wp.shape[1] < 2 or not np.all(np.isfinite(wp)):
             raise ValueError(f"path waypoints must be a finite (M, 3) array; got shape {wp.shape}")
@@ -205,6 +211,7 @@ class PathFollower:
         self._line = Polyline(self._path)
         self._goal = np.array([wp[-1, 0], wp[-1, 1], wrap_angle(heading)])
         c = self.config
+        self._heading_tol = math.pi if any_heading else c.heading_tolerance
         length = self._line.length
         self._time_limit = (
             c.time_limit if c.time_limit is not None else 40.0 + length / (0.5 * c.cruise_speed)
@@ -252,6 +259,16 @@ class PathFollower:
     def state(self) -> FollowState:
         return self._state
 
+    @property
+    def phase(self) -> str:
+        """What the follower is doing, for the log: its mode, with the manoeuvre's name when
+        it runs one (``track``, ``align:turn_fwd50``, ``final:arrive+polar``...)."""
+        mode = self._mode_name()
+        m = self._maneuver
+        if m is None or mode not in ("align", "final", "maneuver"):
+            return mode
+        return f"{mode}:{m.name}"
+
     # ------------------------------------------------------------------ the step
     def step(self, pose: ArrayLike, t: float) -> FollowStatus:
         """The command for the car at ``pose`` (map frame) at clock time ``t`` (s)."""
@@ -274,7 +291,7 @@ class PathFollower:
             self._period = dt
         self._last_t = t
 
-        if within(p, self._goal, c.position_tolerance, c.heading_tolerance):
+        if within(p, self._goal, c.position_tolerance, self._heading_tol):
             self._finish("reached", None)
             return self._status_stopped("final")
         if t - self._t0 > self._time_limit:
@@ -655,7 +672,7 @@ class PathFollower:
             self._polar,
             c.maneuver,
             position_tol=c.position_tolerance,
-            heading_tol=c.heading_tolerance,
+            heading_tol=self._heading_tol,
             last_speed=self.last_speed,
             dt=self._prediction_dt(),
             horizon_s=c.prediction_horizon,
@@ -752,6 +769,9 @@ class PathFollower:
         return float(math.hypot(p[0] - self._goal[0], p[1] - self._goal[1]))
 
     def _heading_error(self, p: NDArray[np.float64]) -> float:
+        """The heading error that counts (0 for a goal that takes any heading)."""
+        if self._heading_tol >= math.pi:
+            return 0.0
         return abs(float(wrap_angle(p[2] - self._goal[2])))
 
     def _heading_error_deg(self, p: NDArray[np.float64]) -> float:

@@ -611,7 +611,9 @@ def choose_maneuver(
     return the quickest that reaches the goal without leaving free space."""
     model = model or BicycleModel(controller.limits.wheelbase)
     # tighter in simulation than live, so that a small model mismatch still ends within tolerance
-    p_tol, h_tol = 0.85 * position_tol, 0.85 * heading_tol
+    # (a goal that takes any heading, heading_tol = pi, keeps it)
+    p_tol = 0.85 * position_tol
+    h_tol = heading_tol if heading_tol >= math.pi else 0.85 * heading_tol
     g = np.asarray(goal, dtype=float)
     best: tuple[float, Callable[[], Maneuver]] | None = None
     tried: list[tuple[str, str]] = []

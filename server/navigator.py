@@ -177,6 +177,7 @@ class Navigator:
         self._guard_stops = 0  # steps in a row the guard stopped the goal's command
         self._replan_due: str | None = None  # the guard's reason, when a new path is due
         self._blocked_by: str | None = None  # what the guard last stopped the goal's car for
+        self._phase = ""  # what the follower did at the last step (logged when it changes)
 
     # -- planning -----------------------------------------------------------------------------
     def world(self, m: MapView) -> PlanningWorld:
@@ -304,7 +305,9 @@ class Navigator:
         self._waypoint = 0
         self._guard_stops = 0
         self._replan_due = None
-        self.follower.start(path, self.route.goals[self.route.leg].heading)
+        g = self.route.goals[self.route.leg]
+        self.follower.start(path, g.heading, any_heading=g.heading is None)
+        self._phase = ""
 
     def _replan_leg(self, pose: NDArray[np.float64], m: MapView) -> None:
         assert self.route is not None
@@ -403,12 +406,20 @@ class Navigator:
             if status.state == "failed":  # the new path fails at once: another next step
                 return STOP
         self._waypoint = status.waypoint_index
+        self._log_phase()
         assert self.path is not None
         remaining = float(math.hypot(*(self.path.waypoints[-1, :2] - pose[:2])))
         self.route = replace(self.route, distance_remaining_m=remaining)
         if status.state == "reached":
             return self._next_leg(pose, t, m, world)
         return status.command
+
+    def _log_phase(self) -> None:
+        """Log each change of what the follower does (where a goal's time goes)."""
+        phase = self.follower.phase
+        if phase != self._phase and self.route is not None:
+            log.info("goal %d: %s", self.route.leg + 1, phase)
+            self._phase = phase
 
     def _next_leg(
         self, pose: NDArray[np.float64], t: float, m: MapView, world: PlanningWorld
