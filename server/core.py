@@ -9,9 +9,11 @@ should do goes out as a :class:`StepResult`. The real-time shell (:mod:`server.l
   action takes effect at once;
 - :meth:`RobotCore.step` once per period with the step's perception and control history: predict
   with the control pieces up to each reading's time (in time order) and correct/initialise
-  there, predict on to ``now``, then the navigator's command, checked by the collision guard in
-  every mode (:meth:`server.navigator.Navigator.guard`); the guard's verdict is published in
-  the health (``guard``) and, when it acts, its reason is the state's message;
+  there, predict on to ``now``, then the navigator's command for the pose dead-reckoned on to
+  when the command reaches the motors (``StepInputs.actuation_delay_s``: a goal is judged
+  reached where the car will stand), checked from there by the collision guard in every mode
+  (:meth:`server.navigator.Navigator.guard`); the guard's verdict is published in the health
+  (``guard``) and, when it acts, its reason is the state's message;
 - :meth:`RobotCore.state` to publish.
 
 A drive (circle, route) on a map with no landmark yet starts with the anchored start's hold
@@ -78,6 +80,7 @@ log = logging.getLogger(__name__)
 # an overrun streak this many times the limit faults even while perception says it can shed
 OVERRUN_CEILING = 4
 OVERRUN_FIX = "lower loop.frames_per_step or raise loop.period_s"
+MAX_ACTUATION_DELAY_S = 2.0  # a longer delay from a step's time to its command is refused
 MANUAL_PATH_POINTS = 9  # of the arc a manual command drives, drawn as the path on the map
 
 Control = tuple[float, float]  # (speed m/s, steering rad) as applied to the motors
@@ -200,6 +203,17 @@ class StepInputs:
     requests: Sequence[Request] = ()
     overrun_streak: int = 0
     extras: StateExtras = field(default_factory=StateExtras)
+    # how long after the step's time its command reaches the motors (s; the shell's perception
+    # and core stages): the command is computed for the pose the car will be at then
+    actuation_delay_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        d = self.actuation_delay_s
+        if not (math.isfinite(d) and 0.0 <= d <= MAX_ACTUATION_DELAY_S):
+            raise ValueError(
+                f"actuation_delay_s must be in [0, {MAX_ACTUATION_DELAY_S}] s; got {d!r} "
+                "(a step whose command comes later than that is an overrun, not a delay)"
+            )
 
 
 @dataclass(frozen=True)
@@ -223,6 +237,25 @@ def control_pieces(history: ControlHistory, t0: float, t1: float) -> list[tuple[
         if hi > lo:
             pieces.append((hi - lo, u))
     return pieces
+
+
+def pose_ahead(
+    pose: NDArray[np.float64],
+    controls: ControlHistory,
+    t0: float,
+    delay_s: float,
+    wheelbase: float,
+) -> NDArray[np.float64]:
+    """``pose`` (at clock time ``t0``) dead-reckoned ``delay_s`` on with the applied controls:
+    the control in force at ``t0`` (and any change after it) holds until the new command
+    reaches the motors."""
+    if delay_s <= 0.0:
+        return pose
+    model = BicycleModel(wheelbase)
+    out = np.asarray(pose, dtype=float)
+    for dt, u in control_pieces(controls, t0, t0 + delay_s):
+        out = model.move(out, u, dt)
+    return out
 
 
 def figures_of(p: Perceived) -> PerceptionFigures:
@@ -455,7 +488,7 @@ class RobotCore:
                 entered = fault
                 self.apply(EnterFault(fault))
             if not self._holding(now, fused):
-                command = self._command(now)
+                command = self._command(now, inputs.controls, inputs.actuation_delay_s)
         except Exception as exc:  # any failure of a step stops the car, with the reason
             log.exception("step %d failed", self.steps)
             entered = f"{type(exc).__name__} in the control step: {exc}"
@@ -468,17 +501,20 @@ class RobotCore:
         state = self.state(now, (command.speed, command.steering), inputs.extras)
         return StepResult(command, state, records, entered)
 
-    def _command(self, now: float) -> DriveCommand:
-        """The navigator's command for this step, through the collision guard."""
+    def _command(self, now: float, controls: ControlHistory, delay_s: float) -> DriveCommand:
+        """The navigator's command for this step, through the collision guard: both judge the
+        pose the car will be at when the command reaches the motors (:func:`pose_ahead`), so
+        a goal is reached - and the car stopped - where it will stand, not where it was."""
         nav = self.navigator
         snap = self.ekf.snapshot(now)
         view = map_view(snap, self.ekf.cov)
+        pose = pose_ahead(snap.pose, controls, now, delay_s, self.wheelbase)
         mode = nav.mode
         if mode == "manual":
             command = STOP if self.expire_manual(now) else self._manual_command()
         else:
-            command = nav.step(snap.pose, now, view)
-        verdict = nav.guard(snap.pose, snap.pose_cov, view, command)
+            command = nav.step(pose, now + delay_s, view)
+        verdict = nav.guard(pose, snap.pose_cov, view, command)
         if verdict.action is not self.guard_verdict.action:
             log.info("guard: %s", verdict.reason or "clear")
         self.guard_verdict = verdict

@@ -45,6 +45,7 @@ from navigation.command import DriveCommand
 from navigation.guard import GuardVerdict
 from navigation.path import Path
 from server.core import (
+    MAX_ACTUATION_DELAY_S,
     ClearFault,
     Control,
     CoreSettings,
@@ -472,7 +473,7 @@ class ControlLoop:
         records: tuple[FilterRecord, ...] = ()
         try:
             with self._stage("core", index, stages), self._lock:
-                result = self.core.step(self._inputs(perceived), now)
+                result = self.core.step(self._inputs(perceived, now), now)
             records = result.records
             self._forget_controls_before(self.core.t_last)
             with self._stage("actuation", index, stages):
@@ -518,10 +519,20 @@ class ControlLoop:
             else:
                 self.core.message = notice
 
-    def _inputs(self, perceived: Perceived) -> StepInputs:
+    def _inputs(self, perceived: Perceived, now: float) -> StepInputs:
+        """The core's inputs; the actuation delay is the time this step has taken so far (its
+        perception) and what the last step's core stage took."""
         with self._drive_lock:
             controls = tuple(self._controls)
-        return StepInputs(perceived, controls, overrun_streak=self.health.overrun_streak)
+        recent = self.health.recent
+        core_s = recent[-1].stage_s.get("core", 0.0) if recent else 0.0
+        delay = min(max(self.car.clock.now() - now + core_s, 0.0), MAX_ACTUATION_DELAY_S)
+        return StepInputs(
+            perceived,
+            controls,
+            overrun_streak=self.health.overrun_streak,
+            actuation_delay_s=delay,
+        )
 
     def _actuate(self, speed: float, steering: float, epoch: int) -> Control:
         with self._drive_lock:

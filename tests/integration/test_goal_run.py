@@ -31,7 +31,7 @@ from tests.simparts import sim_clock, sim_truth
 
 PERIOD = 0.5
 DELAY = 0.2  # s from the readings to the motors: a loaded Pi-class step
-MAP_STEPS = 80  # 40 s: more than a lap of the circle
+MAP_STEPS = 160  # 80 s: two laps of the circle (the map the live benchmark drives on is settled)
 TOL_M, TOL_DEG = 0.05, 10.0  # what the dashboard promises, against the true pose
 
 
@@ -68,7 +68,8 @@ class Run:
         clock.advance(PERIOD - DELAY)
         now = clock.now()
         perceived = Perceived(self.sensor.observe(now), newest_stamp=now)
-        result = self.core.step(StepInputs(perceived, self.controls), now)
+        inputs = StepInputs(perceived, self.controls, actuation_delay_s=DELAY)
+        result = self.core.step(inputs, now)
         assert result.fault is None, result.fault
         assert sim_truth(self.car).contact is None, sim_truth(self.car).contact
         clock.advance(DELAY)  # the command reaches the motors a step's time later

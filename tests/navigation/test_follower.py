@@ -236,3 +236,25 @@ def test_circle_config_needs_a_stop_condition():
         CircleConfig(laps=None, duration=None)
     with pytest.raises(ValueError, match="speed"):
         CircleConfig(speed=0.0)
+
+
+def test_a_goal_that_takes_any_heading_is_reached_at_the_position_and_sooner():
+    """``any_heading``: reached within the position tolerance whatever the heading; a goal
+    whose heading the approach would have to turn the car round for takes longer."""
+    path = make_path([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0]])
+    f = PathFollower(LIMITS)
+    f.start(path, any_heading=True)
+    st = f.step([1.0, 1.01, 0.0], 0.0)  # at the goal, 90 deg off the path's end direction
+    assert st.state == "reached" and st.command.speed == 0.0
+    f.start(path)
+    assert f.step([1.0, 1.01, 0.0], 0.0).state == "driving"  # the heading counts
+    times = {}
+    for any_heading in (True, False):
+        f.start(
+            make_path([[0.0, 0.0], [0.8, 0.0]], goal_heading=math.pi / 2), any_heading=any_heading
+        )
+        pose, log = drive(f, [0.0, 0.0, 0.0], dt=0.5)
+        assert log[-1][2].state == "reached", log[-1][2].reason
+        assert math.hypot(pose[0] - 0.8, pose[1]) <= 0.05
+        times[any_heading] = log[-1][0]
+    assert times[True] < times[False]

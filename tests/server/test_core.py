@@ -29,6 +29,7 @@ from server.core import (
     StepInputs,
     Stop,
     overrun_verdict,
+    pose_ahead,
 )
 from server.health import PerceptionFigures
 from server.mapfile import map_json
@@ -372,3 +373,42 @@ def test_a_circle_that_cannot_keep_clear_is_refused_with_the_reason() -> None:
     assert core.navigator.mode == "idle" and core.fault is None
     assert core.message is not None and core.message.startswith("circle refused")
     assert isinstance(CircleRefusedError("x"), LoopFaultError)  # the API answers 409
+
+
+# -- the command for the pose at the motors ----------------------------------------------------
+def test_a_goal_is_judged_where_the_car_will_be_when_the_command_reaches_the_motors() -> None:
+    """At 0.2 m/s the car is 0.06 m short of the goal at the step's time (outside the 0.05 m
+    tolerance) and 0.02 m short when the step's command reaches the motors 0.2 s later: the
+    core stops it there - without the delay it would drive on and stop past the goal."""
+    moving = [(0.0, (0.2, 0.0))]
+    for delay, reached in ((0.2, True), (0.0, False)):
+        core = make_core()
+        goals = (GoalPose(0.3, 0.0),)
+        pose, view = core.plan_view()
+        core.apply(
+            StartRoute(
+                goals,
+                "visibility",
+                tuple(core.navigator.plan_route(pose, goals, "visibility", view)),
+            )
+        )
+        r = core.step(StepInputs(Perceived([]), moving, actuation_delay_s=delay), 1.2)
+        assert np.allclose(r.state.pose, [0.24, 0.0, 0.0])  # the estimate at the step's time
+        route = core.navigator.route
+        assert route is not None and (route.state == "reached") is reached, (delay, route)
+        assert (r.command.speed == 0.0) is reached
+
+
+def test_pose_ahead_dead_reckons_the_applied_controls_over_the_delay() -> None:
+    history = [(0.0, (0.2, 0.0)), (1.3, (0.1, 0.3))]  # a new command reaches the motors at 1.3
+    pose = np.array([0.5, -0.2, 0.4])
+    model = BicycleModel(WHEELBASE)
+    expect = model.move(model.move(pose, (0.2, 0.0), 0.1), (0.1, 0.3), 0.2)
+    assert np.allclose(pose_ahead(pose, history, 1.2, 0.3, WHEELBASE), expect)
+    assert pose_ahead(pose, history, 1.2, 0.0, WHEELBASE) is pose
+
+
+@pytest.mark.parametrize("delay", [-0.1, float("nan"), 5.0])
+def test_an_actuation_delay_out_of_range_is_refused_saying_which(delay: float) -> None:
+    with pytest.raises(ValueError, match="actuation_delay_s"):
+        StepInputs(Perceived([]), [(0.0, (0.0, 0.0))], actuation_delay_s=delay)

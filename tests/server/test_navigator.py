@@ -207,3 +207,20 @@ def test_a_circle_the_map_closes_in_on_ends_with_a_sentence_for_the_dashboard() 
     text = nav.circle_end or ""
     assert text.startswith("The circle ended: landmark 1's stand is in the way"), text
     assert wording_problems(text) == []
+
+
+def test_a_goal_without_a_heading_is_reached_at_its_position_whatever_the_heading() -> None:
+    """The dashboard's goal without a heading asks for a position: the car there, facing
+    across the path's end direction, has reached it (no manoeuvre for a heading nobody asked
+    for); the same goal with the path's heading asked for is not reached yet."""
+    empty = MapView(np.zeros((0, 2)), np.zeros((0, 2, 2)))
+    start = np.array([-1.0, 0.0, 0.0])
+    at_goal = np.array([0.01, 0.005, 1.2])  # within 0.03 m, 69 deg off the path's direction
+    for heading, reached in ((None, True), (0.0, False)):
+        nav = _navigator()
+        goals = [GoalPose(0.0, 0.0, heading)]
+        nav.start_route(goals, "visibility", nav.plan_route(start, goals, "visibility", empty)[0])
+        cmd = nav.step(at_goal, 0.0, empty)
+        assert nav.route is not None
+        assert (nav.route.state == "reached") is reached, (heading, nav.route)
+        assert (cmd.speed == 0.0) is reached
