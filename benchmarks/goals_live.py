@@ -42,12 +42,16 @@ with a user-facing reason; the whole run under 15 minutes.
 from __future__ import annotations
 
 import argparse
+import itertools
 import math
 import os
+import re
+import shutil
 import signal
 import sys
 import tempfile
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -70,7 +74,15 @@ MAP_SETTLE_S = 30.0  # the map has formed: every true landmark mapped, then this
 DRAWS = 200  # candidate goals tried before giving up on one
 FAULT_RESENDS = 3  # a goal cut short by a fault that is no contact (overruns) is sent again
 FAULT_WAIT_S = 90.0  # how long a fault may last before the next request is sent all the same
-NOT_READY = "not ready yet"  # a perception fault that cannot be cleared yet
+SETTLE_STEPS = 2  # the true pose is read this many steps after the route ended (car standing)
+SETTLE_S = 3.0  # waiting for those steps at most this long
+NOT_READY = "not ready yet"
+# the navigator's log line for each change of what the follower does (server.navigator)
+PHASE_LINE = re.compile(
+    r"^(?P<when>\d{4}-\d\d-\d\d \d\d:\d\d:\d\d),(?P<ms>\d{3}) INFO server\.navigator: "
+    r"goal \d+: (?P<phase>(track|align|final|maneuver|idle)\S*)$",
+    re.M,
+)  # a perception fault that cannot be cleared yet
 
 
 @dataclass(frozen=True)
@@ -83,6 +95,7 @@ class GoalResult:
     true_heading_error_deg: float | None
     reached: bool
     estimate_error_m: float | None = None  # the estimate's distance from the truth at the end
+    span: tuple[float, float] = (0.0, 0.0)  # wall clock (time.time()) of the request and the end
 
 
 @dataclass
@@ -99,6 +112,7 @@ class Run:
     resends: int = 0  # goals sent again after such a fault
     map_formed_s: float | None = None
     landmarks_mapped: int = 0
+    phase_s: dict[str, float] = field(default_factory=dict)  # seconds per follower phase
 
 
 class Client:
@@ -191,7 +205,7 @@ def drive_goal(
 ) -> None:
     """Send the goal and wait for its route to end (sent again after a fault not a contact)."""
     body = {"x": goal[0], "y": goal[1], "heading": goal[2]}
-    t0 = time.monotonic()
+    t0, wall0 = time.monotonic(), time.time()
     for attempt in range(FAULT_RESENDS + 1):
         c.wait_no_fault(run.contacts)
         r = c.http.post("/api/goal", json=body)
@@ -209,14 +223,30 @@ def drive_goal(
         if len(run.faults) == faults or len(run.contacts) > contacts or attempt == FAULT_RESENDS:
             break
         run.resends += 1
-    seconds = time.monotonic() - t0
+    seconds, span = time.monotonic() - t0, (wall0, time.time())
     route = s.get("route") or {}
     state = str(route.get("state", "none")) if s["mode"] != "goal" else "benchmark timeout"
+    reason = route.get("reason") or (s.get("fault") and f"fault: {s['fault']}")
+    s = standing(c, run, s)
     d, dh = true_errors(s, goal)
     ok = state == "reached" and d <= POSITION_TOL_M and dh <= math.degrees(HEADING_TOL_RAD)
-    reason = route.get("reason") or (s.get("fault") and f"fault: {s['fault']}")
     est = math.hypot(s["pose"]["x"] - s["truth"]["pose"][0], s["pose"]["y"] - s["truth"]["pose"][1])
-    run.results.append(GoalResult(goal, state, reason, seconds, d, dh, ok, est))
+    run.results.append(GoalResult(goal, state, reason, seconds, d, dh, ok, est, span))
+
+
+def standing(c: Client, run: Run, ended: dict[str, Any]) -> dict[str, Any]:
+    """The first state of a step after ``ended`` (the step whose route ended) begun with the
+    car standing: in the ending step the car still moves until the stop reaches the motors and
+    the published truth is taken later than the estimate, so the true pose and the estimate's
+    error are read once the car stands (at most ``SETTLE_S`` later)."""
+    end = time.monotonic() + SETTLE_S
+    s = ended
+    while time.monotonic() < end:
+        if s["step"] >= ended["step"] + SETTLE_STEPS and s["command"] == [0.0, 0.0]:
+            return s
+        time.sleep(0.1)
+        s = c.state(run.contacts)
+    return s
 
 
 def wait_route(c: Client, run: Run, until: float) -> dict[str, Any]:
@@ -303,7 +333,34 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
             status = httpx.get(f"{base}/api/status", timeout=30.0).json()
         finally:
             stop_service(proc)
+            if args.log is not None:
+                shutil.copyfile(log, args.log)
+        run.phase_s = phase_seconds(log.read_text(), run.results)
     return summarise(args, run, share, status, time.monotonic() - t_start)
+
+
+def phase_lines(text: str) -> list[tuple[float, str]]:
+    """(wall clock, phase) of each line where the navigator logs what the follower does."""
+    out = []
+    for m in PHASE_LINE.finditer(text):
+        t = time.mktime(time.strptime(m["when"], "%Y-%m-%d %H:%M:%S")) + int(m["ms"]) / 1e3
+        out.append((t, m["phase"].split(":")[0]))
+    return out
+
+
+def phase_seconds(text: str, results: Sequence[GoalResult]) -> dict[str, float]:
+    """Seconds of all goals spent in each phase of the follower (``track``, ``align``,
+    ``final``, ``maneuver``; ``start``: from the request to the first step's phase, planning
+    and the waits before it), from the service's log and each goal's wall-clock span."""
+    lines = phase_lines(text)
+    total: dict[str, float] = {}
+    for r in results:
+        t0, t1 = r.span
+        inside = [(t, p) for t, p in lines if t0 <= t <= t1]
+        marks = [(t0, "start"), *inside, (t1, "")]
+        for (ta, pa), (tb, _) in itertools.pairwise(marks):
+            total[pa] = total.get(pa, 0.0) + max(0.0, tb - ta)
+    return total
 
 
 def wait_config(base: str, proc: Any, log: Path) -> dict[str, Any]:
@@ -351,6 +408,7 @@ def summarise(
         "_overruns": status["health"].get("overruns"),
         "_steps": status.get("step"),
         "_loadavg": os.getloadavg(),
+        "_phase_s": run.phase_s,
     }
 
 
@@ -393,6 +451,14 @@ def table(r: dict[str, Any]) -> str:
             f"{_f(x.true_heading_error_deg, '.1f'):>6}{_f(x.estimate_error_m):>8}"
             + ("" if x.reached else "  NOT REACHED")
         )
+    spent = sum(r["_phase_s"].values()) or 1.0
+    lines.append(
+        "time of all goals by phase (service log): "
+        + ", ".join(
+            f"{k} {v:.0f} s ({100 * v / spent:.0f} %)"
+            for k, v in sorted(r["_phase_s"].items(), key=lambda kv: -kv[1])
+        )
+    )
     lines += [f"contact: {c}" for c in r["_contact_list"]]
     lines += [f"said: {w}" for w in r["_worded"]]
     lines += [f"developer words in: {w} ({wording_problems(w)})" for w in r["_developer_worded"]]
@@ -418,6 +484,7 @@ def main() -> int:
     ap.add_argument("--cpu", type=int, default=None, help="the core pi-core pins to")
     ap.add_argument("--pi-core", type=Path, default=PI_CORE, help="the pi-core tool")
     ap.add_argument("--json", action="store_true", help="print one JSON object (table on stderr)")
+    ap.add_argument("--log", type=Path, default=None, help="keep the service's log there")
     args = ap.parse_args()
     if not (0 <= args.goals <= 200 and 0 <= args.circle_runs <= args.goals):
         ap.error("keep it bounded: goals 0..200, circle runs 0..goals (each starts after a goal)")
