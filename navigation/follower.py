@@ -225,6 +225,7 @@ class PathFollower:
         self._resume: tuple[float, int] | None = None
         self._maneuver_ok_until: float | None = None
         self._guard_ok_until: float | None = None
+        self._spare = 0.0  # clearance turns and manoeuvres keep beyond the margin (refuse())
         self._allowance = c.clearance_allowance  # into the margin, for the turn being driven
         self._period = c.control_period
         self._t0: float | None = None
@@ -331,8 +332,8 @@ class PathFollower:
     def _desired(self, p: NDArray[np.float64]) -> DriveCommand:
         if self._mode == "begin":
             self._begin(p)
-        if self._allowance > self.config.clearance_allowance and self._out_of_margin(p):
-            self._allowance = self.config.clearance_allowance  # out of the tight spot
+        if self._allowance > self._base_allowance() and self._out_of_margin(p):
+            self._allowance = self._base_allowance()  # out of the tight spot
         if self._mode == "align" and not self._maneuver_keeps_clear(p):
             # the car has drifted from the simulated turn (model error): choose again from here
             self._turn_onto_path(p, "the turn onto the path would now enter an obstacle")
@@ -469,7 +470,30 @@ class PathFollower:
             last_speed=last_speed,
             model=self._model,
         )
-        return keeps_clear(traj, self.clearance, self._allowance)
+        # a spare asked for by refuse() is for the turns and manoeuvres: never for the path itself
+        return keeps_clear(
+            traj, self.clearance, max(self._allowance, self.config.clearance_allowance)
+        )
+
+    def _base_allowance(self) -> float:
+        """How far into the margin a turn or manoeuvre may go (less any spare refuse() set)."""
+        return self.config.clearance_allowance - self._spare
+
+    def refuse(self, pose: ArrayLike, spare: float) -> bool:
+        """The collision guard stopped the command: its model of the body and the pose's
+        uncertainty put the running turn onto the path or final manoeuvre too close. Choose it
+        again from ``pose``, keeping ``spare`` m clear beyond the margin (for the rest of the
+        leg). False when there was none to choose again (tracking the path) or no other fits
+        (then the status is failed with the reason, as any turn or manoeuvre that does not fit)."""
+        if self._path is None or self._state != "driving" or self._mode not in ("align", "final"):
+            return False
+        p = np.asarray(pose, dtype=float).reshape(-1)
+        self._spare = max(self._spare, float(spare))
+        if self._mode == "align":
+            self._turn_onto_path(p, "the collision guard stopped the turn onto the path")
+        else:
+            self._recover(p, "the collision guard stopped the manoeuvre")
+        return self._state == "driving"
 
     def _turn_onto_path(self, p: NDArray[np.float64], why: str, *, start: bool = False) -> None:
         """Stop and turn onto the path (in place, or at the corner ahead), checked by
@@ -619,14 +643,14 @@ class PathFollower:
         keeps clear too (both simulated); only when none does, the turns after backing out; and
         when none of those either, all of them again with ``tight_allowance``."""
         c = self.config
-        self._allowance = c.clearance_allowance
+        self._allowance = self._base_allowance()
         turns, outs = self._turn_candidates(), self._back_out_candidates(p)
         choice = self._quickest_turn(p, turns) or self._quickest_turn(p, outs)
         if choice is None and c.tight_allowance > c.clearance_allowance:
-            self._allowance = c.tight_allowance
+            self._allowance = c.tight_allowance - self._spare
             choice = self._quickest_turn(p, turns + outs)
             if choice is None:
-                self._allowance = c.clearance_allowance
+                self._allowance = self._base_allowance()
             else:
                 log.info(
                     "a tight spot: turning onto the path %.3f m into the margin", self._allowance
@@ -677,7 +701,7 @@ class PathFollower:
             dt=self._prediction_dt(),
             horizon_s=c.prediction_horizon,
             clearance=self.clearance,
-            allowance=c.clearance_allowance,
+            allowance=self._base_allowance(),
             model=self._model,
             arrive=self._arrive_factory(),
         )

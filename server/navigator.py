@@ -63,6 +63,9 @@ log = logging.getLogger(__name__)
 STOP = DriveCommand(0.0, 0.0)
 MAX_REPLANS = 3  # new paths one goal may take when its way is blocked, before it ends
 GUARD_STOPS_TO_REPLAN = 2  # steps in a row the guard stops a goal's command: a new path
+# a turn or manoeuvre the guard stopped is chosen again this much clearer (m), besides the pose's
+# uncertainty: the guard holds a command longer than a step and brakes after it
+GUARD_LOOK_AHEAD_SPARE_M = 0.03
 # the follower's failures a new path from where the car is may cure
 RETRY_CODES = frozenset({"blocked", "stalled", "no_maneuver", "no_progress"})
 # where the follower stops: the dashboard promises the goal within 0.05 m and 10 deg of the
@@ -467,7 +470,7 @@ class Navigator:
         scene = self.scene(m, pose_cov)
         verdict = guard_command(pose, command, scene, self.body, self.guard_config)
         if self.mode == "goal":
-            self._guarded_goal(pose, command, verdict, scene)
+            self._guarded_goal(pose, command, verdict, self._spare(pose_cov), scene)
         if self.mode != "circle" or verdict.action is GuardAction.CLEAR:
             return verdict
         try:
@@ -492,15 +495,26 @@ class Navigator:
         body = body_centres(np.asarray(pose, dtype=float)[None, :3], self.body.offset)
         return label(scene, int(scene_clearance(scene, body)[1][0]))
 
+    def _spare(self, pose_cov: NDArray[np.float64] | None) -> float:
+        """The clearance (m) a turn or manoeuvre the guard stopped is chosen again with: the
+        guard's growth of the body by the pose's uncertainty, and its longer look ahead."""
+        sigma = 0.0
+        if pose_cov is not None:
+            sigma = math.sqrt(max(float(np.linalg.eigvalsh(np.asarray(pose_cov)[:2, :2])[-1]), 0))
+        return self.guard_config.k_sigma * sigma + GUARD_LOOK_AHEAD_SPARE_M
+
     def _guarded_goal(
         self,
         pose: NDArray[np.float64],
         command: DriveCommand,
         verdict: GuardVerdict,
+        spare: float,
         scene: GuardScene,
     ) -> None:
         """The follower learns the speed the guard let through (its ramps and simulations start
-        from it); a stop held :data:`GUARD_STOPS_TO_REPLAN` steps asks for a new path."""
+        from it). A stop makes the follower choose its turn or manoeuvre again keeping
+        ``spare`` m more clear (the guard's model of the body is stricter than the planner's
+        disc); a stop held :data:`GUARD_STOPS_TO_REPLAN` steps asks for a new path."""
         if verdict.command.speed != command.speed:
             self.follower.last_speed = verdict.command.speed
         if verdict.action is not GuardAction.STOPPED:
@@ -508,6 +522,12 @@ class Navigator:
             return
         self._blocked_by = self._nearest(pose, scene)
         self._guard_stops += 1
+        if self._guard_stops == 1 and self.follower.refuse(pose, spare):
+            log.info(
+                "the guard stopped the car: %s (chosen again, %.3f m spare)",
+                self.follower.phase,
+                spare,
+            )
         if self._guard_stops >= GUARD_STOPS_TO_REPLAN:
             self._guard_stops = 0
             self._replan_due = verdict.reason or "the guard stopped the car"

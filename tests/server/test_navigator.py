@@ -5,12 +5,16 @@ from __future__ import annotations
 
 import numpy as np
 
+from hardware.sim.world import default_world
 from navigation.command import DriveCommand
 from navigation.controller import CarLimits
 from navigation.follower import FollowerConfig, PathFollower
+from navigation.guard import CarBody, GuardAction
 from navigation.world import Disc, ObstacleConfig, PlanningWorld
-from server.navigator import MapView, Navigator, escape_point, plan_from
+from server.config import NavigationSection
+from server.navigator import MapView, Navigator, escape_point, follower_config, plan_from
 from server.state import GoalPose
+from slam.motion import BicycleModel
 
 
 def test_a_start_inside_a_grown_obstacle_backs_straight_out() -> None:
@@ -224,3 +228,37 @@ def test_a_goal_without_a_heading_is_reached_at_its_position_whatever_the_headin
         assert nav.route is not None
         assert (nav.route.state == "reached") is reached, (heading, nav.route)
         assert (cmd.speed == 0.0) is reached
+
+
+def test_a_turn_the_guard_stops_at_a_wall_is_chosen_again_not_replanned() -> None:
+    """The live miss of goal (0.44, -0.28): the car left facing the arena wall turns onto the
+    path forward first - clear of the planner's disc, but the guard (the body grown by the
+    pose's uncertainty, a longer look ahead) stops it. The follower chooses the turn again
+    with the guard's spare (backing off the wall first) instead of the leg taking new paths
+    that choose the same turn; the goal is reached, the guard stopping the car once."""
+    world, cfg = default_world(), NavigationSection()
+    limits = CarLimits(wheelbase=0.14, max_steering=0.6, max_speed=0.3)
+    nav = Navigator(
+        bounds=world.bounds,
+        obstacles=ObstacleConfig(world.stand_radius, 0.15 + 0.07, cfg.margin, cfg.k_sigma),
+        follower=PathFollower(limits, follower_config(0.5, cfg.cruise_speed, cfg.margin)),
+        circle=DriveCommand(cfg.circle_speed, cfg.circle_steering),
+        body=CarBody(0.15, 0.07, limits.wheelbase, limits.max_steering),
+    )
+    centres = np.array([lm.xy for lm in world.landmarks])
+    m = MapView(centres, np.tile(np.eye(2) * 1e-5, (len(centres), 1, 1)))
+    pose_cov = np.diag([0.02**2, 0.02**2, 0.02**2])
+    pose, model = np.array([-0.34, -1.14, np.radians(-86.0)]), BicycleModel(limits.wheelbase)
+    goals = [GoalPose(0.44, -0.28)]
+    nav.start_route(goals, "voronoi", nav.plan_route(pose, goals, "voronoi", m)[0])
+    stops, notes = 0, set()
+    for k in range(120):
+        verdict = nav.guard(pose, pose_cov, m, nav.step(pose, 0.5 * k, m))
+        stops += verdict.action is GuardAction.STOPPED
+        notes.add(nav.note)
+        pose = model.move(pose, (verdict.command.speed, verdict.command.steering), 0.5)
+        assert nav.route is not None
+        if nav.route.state != "driving":
+            break
+    assert nav.route.state == "reached", nav.route.reason
+    assert stops == 1 and not any(n and "new path" in n for n in notes), (stops, notes)
