@@ -690,6 +690,8 @@ class PathFollower:
 
     def _choose(self, p: NDArray[np.float64]) -> None:
         c = self.config
+        if self._heading_tol >= math.pi:  # any heading: come in straight from where the car is
+            self._goal[2] = self._straight_in(p)
         choice = choose_maneuver(
             p,
             self._goal,
@@ -717,6 +719,17 @@ class PathFollower:
         self._maneuver_checked()
         self._polar.reset()
         self._best_cost = math.inf
+
+    def _straight_in(self, p: NDArray[np.float64]) -> float:
+        """The heading a goal that takes any heading is approached with from ``p``: along the
+        line from the car to it, forwards - or backwards when the goal is behind the car."""
+        dx, dy = float(self._goal[0] - p[0]), float(self._goal[1] - p[1])
+        if math.hypot(dx, dy) < 1e-6:
+            return float(p[2])
+        bearing = math.atan2(dy, dx)
+        if abs(float(wrap_angle(bearing - p[2]))) > math.pi / 2:
+            bearing += math.pi
+        return float(wrap_angle(bearing))
 
     def _recover(self, p: NDArray[np.float64], why: str) -> None:
         self._recoveries += 1

@@ -8,8 +8,10 @@ since), a new circle is picked from where the car is, and the circle ends when n
 
 A route is planned whole when it is set (so a bad goal is refused at once, with the reason); each
 leg is planned again from the car's pose when it starts, and the path is checked against the
-latest map every step and replanned when a landmark (or its grown uncertainty) blocks it. When
-the way turns out blocked while driving - the guard stops the car :data:`GUARD_STOPS_TO_REPLAN`
+latest map every step and replanned when a landmark (or its grown uncertainty) blocks it. A turn
+onto the path or final manoeuvre the guard stops is first chosen again by the follower, keeping
+the guard's spare (:meth:`navigation.follower.PathFollower.refuse`). When the way turns out
+blocked while driving - the guard stops the car :data:`GUARD_STOPS_TO_REPLAN`
 steps in a row, or the follower gives up on a turn, a stall or the final manoeuvre
 (:data:`RETRY_CODES`) - the leg gets a new path from the current estimate, at most
 :data:`MAX_REPLANS` times (the route's planner and the other one in turn), and then ends. Every
