@@ -25,15 +25,19 @@ Figures (keys of ``--json``):
 - ``median_s_to_goal``: median wall time from the goal request to ``reached`` (reached goals);
 - ``circle_runs``: circle runs started (a refused circle is no run; its reason is kept).
 
-The table gives each goal's true errors and the estimate's own error there (``est m``): a goal
-the car reached by its estimate but missed in truth is the estimator's miss, not the driver's.
+The table gives each goal's true errors and the estimate's own error there (``est m``), both
+read once the car stands (:data:`SETTLE_STEPS` steps after the route ended: in the ending step
+the car still moves until the stop reaches the motors): a goal the car reached by its estimate
+but missed in truth is the estimator's miss, not the driver's. It also gives the time of all
+goals by what the follower did (``track``, ``align``, ``final``, ``maneuver``; ``start``: the
+request to the first step), from the phase lines of the service's log (``--log`` keeps it).
 
 Every refusal and every goal that ended otherwise must carry a reason for the person at the
 dashboard (:func:`server.goal_reasons.wording_problems` finds none of the developer's words in
 it); the table lists them.
 
     .venv/bin/python benchmarks/goals_live.py [--goals 20] [--circle-runs 5] [--circle-s 60]
-        [--seed 1] [--share K] [--cpu N] [--json]
+        [--seed 1] [--share K] [--cpu N] [--log FILE] [--json]
 
 Goals (issue 12): >= 19/20 goals reached, 0 contacts in goals and circle runs, every refusal
 with a user-facing reason; the whole run under 15 minutes.
