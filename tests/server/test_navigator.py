@@ -260,5 +260,6 @@ def test_a_turn_the_guard_stops_at_a_wall_is_chosen_again_not_replanned() -> Non
         assert nav.route is not None
         if nav.route.state != "driving":
             break
-    assert nav.route.state == "reached", nav.route.reason
+    route = nav.route
+    assert route is not None and route.state == "reached", route
     assert stops == 1 and not any(n and "new path" in n for n in notes), (stops, notes)
