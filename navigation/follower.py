@@ -481,18 +481,17 @@ class PathFollower:
 
     def refuse(self, pose: ArrayLike, spare: float) -> bool:
         """The collision guard stopped the command: its model of the body and the pose's
-        uncertainty put the running turn onto the path or final manoeuvre too close. Choose it
-        again from ``pose``, keeping ``spare`` m clear beyond the margin (for the rest of the
-        leg). False when there was none to choose again (tracking the path) or no other fits
-        (then the status is failed with the reason, as any turn or manoeuvre that does not fit)."""
-        if self._path is None or self._state != "driving" or self._mode not in ("align", "final"):
+        uncertainty put the running turn onto the path too close. Choose it again from
+        ``pose``, keeping ``spare`` m clear beyond the margin (for the rest of the leg). False
+        when the car was not turning onto the path, or no other turn fits (then the status is
+        failed with the reason, as any turn that does not fit). Not for the final manoeuvre:
+        next to the goal the spare leaves none that fits (measured live: three new paths in two
+        seconds, then the goal ended), and a new path does better there."""
+        if self._path is None or self._state != "driving" or self._mode != "align":
             return False
         p = np.asarray(pose, dtype=float).reshape(-1)
         self._spare = max(self._spare, float(spare))
-        if self._mode == "align":
-            self._turn_onto_path(p, "the collision guard stopped the turn onto the path")
-        else:
-            self._recover(p, "the collision guard stopped the manoeuvre")
+        self._turn_onto_path(p, "the collision guard stopped the turn onto the path")
         return self._state == "driving"
 
     def _turn_onto_path(self, p: NDArray[np.float64], why: str, *, start: bool = False) -> None:

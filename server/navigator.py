@@ -9,14 +9,13 @@ since), a new circle is picked from where the car is, and the circle ends when n
 A route is planned whole when it is set (so a bad goal is refused at once, with the reason); each
 leg is planned again from the car's pose when it starts, and the path is checked against the
 latest map every step and replanned when a landmark (or its grown uncertainty) blocks it. A turn
-onto the path or final manoeuvre the guard stops is first chosen again by the follower, keeping
-the guard's spare (:meth:`navigation.follower.PathFollower.refuse`). When the way turns out
-blocked while driving - the guard stops the car :data:`GUARD_STOPS_TO_REPLAN`
-steps in a row, or the follower gives up on a turn, a stall or the final manoeuvre
-(:data:`RETRY_CODES`) - the leg gets a new path from the current estimate, at most
-:data:`MAX_REPLANS` times (the route's planner and the other one in turn), and then ends. Every
-refusal and every end says, for the person at the dashboard, what happened and what to do
-(:mod:`server.goal_reasons`).
+onto the path the guard stops is first chosen again by the follower, keeping the guard's spare
+(:meth:`navigation.follower.PathFollower.refuse`). When the way turns out blocked while driving
+- the guard stops the car :data:`GUARD_STOPS_TO_REPLAN` steps in a row, or the follower gives up
+on a turn, a stall or the final manoeuvre (:data:`RETRY_CODES`) - the leg gets a new path from
+the current estimate, at most :data:`MAX_REPLANS` times (the route's planner and the other one
+in turn), and then ends. Every refusal and every end says, for the person at the dashboard, what
+happened and what to do (:mod:`server.goal_reasons`).
 """
 
 from __future__ import annotations
@@ -65,7 +64,7 @@ log = logging.getLogger(__name__)
 STOP = DriveCommand(0.0, 0.0)
 MAX_REPLANS = 3  # new paths one goal may take when its way is blocked, before it ends
 GUARD_STOPS_TO_REPLAN = 2  # steps in a row the guard stops a goal's command: a new path
-# a turn or manoeuvre the guard stopped is chosen again this much clearer (m), besides the pose's
+# a turn onto the path the guard stopped is chosen again this much clearer (m), besides the pose's
 # uncertainty: the guard holds a command longer than a step and brakes after it
 GUARD_LOOK_AHEAD_SPARE_M = 0.03
 # the follower's failures a new path from where the car is may cure
@@ -498,7 +497,7 @@ class Navigator:
         return label(scene, int(scene_clearance(scene, body)[1][0]))
 
     def _spare(self, pose_cov: NDArray[np.float64] | None) -> float:
-        """The clearance (m) a turn or manoeuvre the guard stopped is chosen again with: the
+        """The clearance (m) a turn onto the path the guard stopped is chosen again with: the
         guard's growth of the body by the pose's uncertainty, and its longer look ahead."""
         sigma = 0.0
         if pose_cov is not None:
@@ -514,7 +513,7 @@ class Navigator:
         scene: GuardScene,
     ) -> None:
         """The follower learns the speed the guard let through (its ramps and simulations start
-        from it). A stop makes the follower choose its turn or manoeuvre again keeping
+        from it). A stop makes the follower choose its turn onto the path again keeping
         ``spare`` m more clear (the guard's model of the body is stricter than the planner's
         disc); a stop held :data:`GUARD_STOPS_TO_REPLAN` steps asks for a new path."""
         if verdict.command.speed != command.speed:
