@@ -20,7 +20,8 @@
   (:func:`navigation.maneuver.choose_maneuver`: drive the path to its end, k-point turns,
   staging poses on the goal's axis).
 
-The goal is reached when the pose is within ``position_tolerance`` and ``heading_tolerance``.
+The goal is reached when the pose is within ``position_tolerance`` and ``heading_tolerance``
+(a goal started with ``any_heading``: within ``position_tolerance``, whatever the heading).
 Every other end is ``"failed"`` with a reason, and commands a stop: ``stalled`` (commanded to
 move, the car did not), ``no_progress`` (recoveries used up), ``no_maneuver`` (nothing simulated
 reaches the goal), ``blocked`` (no way to follow the path that keeps clear), ``timeout``,
@@ -180,15 +181,20 @@ class PathFollower:
         self._tracker: PathTracker | None = None
         self._path: NDArray[np.float64] | None = None
         self._goal = np.zeros(3)
+        self._heading_tol = self.config.heading_tolerance
         self._state: FollowState = "failed"
         self._reason: str | None = "not_started"
         self.last_speed = 0.0
         self.last_steering = 0.0
 
     # ------------------------------------------------------------------ set up
-    def start(self, path: Path, goal_heading: float | None = None) -> None:
+    def start(
+        self, path: Path, goal_heading: float | None = None, *, any_heading: bool = False
+    ) -> None:
         """Follow ``path`` to its last waypoint, ending with ``goal_heading`` (rad; default the
-        last waypoint's heading). Cheap: nothing is planned until the next :meth:`step`."""
+        last waypoint's heading). ``any_heading``: a goal that asks for a position only - it is
+        reached at the position whatever the heading (the approach still aims along the path's
+        end, the natural way in). Cheap: nothing is planned until the next :meth:`step`."""
         wp = np.asarray(path.waypoints, dtype=float)
         if wp.ndim != 2 or wp.shape[0] < 1 or wp.shape[1] < 2 or not np.all(np.isfinite(wp)):
             raise ValueError(f"path waypoints must be a finite (M, 3) array; got shape {wp.shape}")
@@ -205,6 +211,7 @@ class PathFollower:
         self._line = Polyline(self._path)
         self._goal = np.array([wp[-1, 0], wp[-1, 1], wrap_angle(heading)])
         c = self.config
+        self._heading_tol = math.pi if any_heading else c.heading_tolerance
         length = self._line.length
         self._time_limit = (
             c.time_limit if c.time_limit is not None else 40.0 + length / (0.5 * c.cruise_speed)
@@ -218,6 +225,7 @@ class PathFollower:
         self._resume: tuple[float, int] | None = None
         self._maneuver_ok_until: float | None = None
         self._guard_ok_until: float | None = None
+        self._spare = 0.0  # clearance turns and manoeuvres keep beyond the margin (refuse())
         self._allowance = c.clearance_allowance  # into the margin, for the turn being driven
         self._period = c.control_period
         self._t0: float | None = None
@@ -252,6 +260,16 @@ class PathFollower:
     def state(self) -> FollowState:
         return self._state
 
+    @property
+    def phase(self) -> str:
+        """What the follower is doing, for the log: its mode, with the manoeuvre's name when
+        it runs one (``track``, ``align:turn_fwd50``, ``final:arrive+polar``...)."""
+        mode = self._mode_name()
+        m = self._maneuver
+        if m is None or mode not in ("align", "final", "maneuver"):
+            return mode
+        return f"{mode}:{m.name}"
+
     # ------------------------------------------------------------------ the step
     def step(self, pose: ArrayLike, t: float) -> FollowStatus:
         """The command for the car at ``pose`` (map frame) at clock time ``t`` (s)."""
@@ -274,7 +292,7 @@ class PathFollower:
             self._period = dt
         self._last_t = t
 
-        if within(p, self._goal, c.position_tolerance, c.heading_tolerance):
+        if within(p, self._goal, c.position_tolerance, self._heading_tol):
             self._finish("reached", None)
             return self._status_stopped("final")
         if t - self._t0 > self._time_limit:
@@ -314,8 +332,8 @@ class PathFollower:
     def _desired(self, p: NDArray[np.float64]) -> DriveCommand:
         if self._mode == "begin":
             self._begin(p)
-        if self._allowance > self.config.clearance_allowance and self._out_of_margin(p):
-            self._allowance = self.config.clearance_allowance  # out of the tight spot
+        if self._allowance > self._base_allowance() and self._out_of_margin(p):
+            self._allowance = self._base_allowance()  # out of the tight spot
         if self._mode == "align" and not self._maneuver_keeps_clear(p):
             # the car has drifted from the simulated turn (model error): choose again from here
             self._turn_onto_path(p, "the turn onto the path would now enter an obstacle")
@@ -452,7 +470,29 @@ class PathFollower:
             last_speed=last_speed,
             model=self._model,
         )
-        return keeps_clear(traj, self.clearance, self._allowance)
+        # a spare asked for by refuse() is for the turns and manoeuvres: never for the path itself
+        return keeps_clear(
+            traj, self.clearance, max(self._allowance, self.config.clearance_allowance)
+        )
+
+    def _base_allowance(self) -> float:
+        """How far into the margin a turn or manoeuvre may go (less any spare refuse() set)."""
+        return self.config.clearance_allowance - self._spare
+
+    def refuse(self, pose: ArrayLike, spare: float) -> bool:
+        """The collision guard stopped the command: its model of the body and the pose's
+        uncertainty put the running turn onto the path too close. Choose it again from
+        ``pose``, keeping ``spare`` m clear beyond the margin (for the rest of the leg). False
+        when the car was not turning onto the path, or no other turn fits (then the status is
+        failed with the reason, as any turn that does not fit). Not for the final manoeuvre:
+        next to the goal the spare leaves none that fits (measured live: three new paths in two
+        seconds, then the goal ended), and a new path does better there."""
+        if self._path is None or self._state != "driving" or self._mode != "align":
+            return False
+        p = np.asarray(pose, dtype=float).reshape(-1)
+        self._spare = max(self._spare, float(spare))
+        self._turn_onto_path(p, "the collision guard stopped the turn onto the path")
+        return self._state == "driving"
 
     def _turn_onto_path(self, p: NDArray[np.float64], why: str, *, start: bool = False) -> None:
         """Stop and turn onto the path (in place, or at the corner ahead), checked by
@@ -602,14 +642,14 @@ class PathFollower:
         keeps clear too (both simulated); only when none does, the turns after backing out; and
         when none of those either, all of them again with ``tight_allowance``."""
         c = self.config
-        self._allowance = c.clearance_allowance
+        self._allowance = self._base_allowance()
         turns, outs = self._turn_candidates(), self._back_out_candidates(p)
         choice = self._quickest_turn(p, turns) or self._quickest_turn(p, outs)
         if choice is None and c.tight_allowance > c.clearance_allowance:
-            self._allowance = c.tight_allowance
+            self._allowance = c.tight_allowance - self._spare
             choice = self._quickest_turn(p, turns + outs)
             if choice is None:
-                self._allowance = c.clearance_allowance
+                self._allowance = self._base_allowance()
             else:
                 log.info(
                     "a tight spot: turning onto the path %.3f m into the margin", self._allowance
@@ -649,18 +689,20 @@ class PathFollower:
 
     def _choose(self, p: NDArray[np.float64]) -> None:
         c = self.config
+        if self._heading_tol >= math.pi:  # any heading: come in straight from where the car is
+            self._goal[2] = self._straight_in(p)
         choice = choose_maneuver(
             p,
             self._goal,
             self._polar,
             c.maneuver,
             position_tol=c.position_tolerance,
-            heading_tol=c.heading_tolerance,
+            heading_tol=self._heading_tol,
             last_speed=self.last_speed,
             dt=self._prediction_dt(),
             horizon_s=c.prediction_horizon,
             clearance=self.clearance,
-            allowance=c.clearance_allowance,
+            allowance=self._base_allowance(),
             model=self._model,
             arrive=self._arrive_factory(),
         )
@@ -676,6 +718,17 @@ class PathFollower:
         self._maneuver_checked()
         self._polar.reset()
         self._best_cost = math.inf
+
+    def _straight_in(self, p: NDArray[np.float64]) -> float:
+        """The heading a goal that takes any heading is approached with from ``p``: along the
+        line from the car to it, forwards - or backwards when the goal is behind the car."""
+        dx, dy = float(self._goal[0] - p[0]), float(self._goal[1] - p[1])
+        if math.hypot(dx, dy) < 1e-6:
+            return float(p[2])
+        bearing = math.atan2(dy, dx)
+        if abs(float(wrap_angle(bearing - p[2]))) > math.pi / 2:
+            bearing += math.pi
+        return float(wrap_angle(bearing))
 
     def _recover(self, p: NDArray[np.float64], why: str) -> None:
         self._recoveries += 1
@@ -752,6 +805,9 @@ class PathFollower:
         return float(math.hypot(p[0] - self._goal[0], p[1] - self._goal[1]))
 
     def _heading_error(self, p: NDArray[np.float64]) -> float:
+        """The heading error that counts (0 for a goal that takes any heading)."""
+        if self._heading_tol >= math.pi:
+            return 0.0
         return abs(float(wrap_angle(p[2] - self._goal[2])))
 
     def _heading_error_deg(self, p: NDArray[np.float64]) -> float:

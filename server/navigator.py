@@ -8,13 +8,14 @@ since), a new circle is picked from where the car is, and the circle ends when n
 
 A route is planned whole when it is set (so a bad goal is refused at once, with the reason); each
 leg is planned again from the car's pose when it starts, and the path is checked against the
-latest map every step and replanned when a landmark (or its grown uncertainty) blocks it. When
-the way turns out blocked while driving - the guard stops the car :data:`GUARD_STOPS_TO_REPLAN`
-steps in a row, or the follower gives up on a turn, a stall or the final manoeuvre
-(:data:`RETRY_CODES`) - the leg gets a new path from the current estimate, at most
-:data:`MAX_REPLANS` times (the route's planner and the other one in turn), and then ends. Every
-refusal and every end says, for the person at the dashboard, what happened and what to do
-(:mod:`server.goal_reasons`).
+latest map every step and replanned when a landmark (or its grown uncertainty) blocks it. A turn
+onto the path the guard stops is first chosen again by the follower, keeping the guard's spare
+(:meth:`navigation.follower.PathFollower.refuse`). When the way turns out blocked while driving
+- the guard stops the car :data:`GUARD_STOPS_TO_REPLAN` steps in a row, or the follower gives up
+on a turn, a stall or the final manoeuvre (:data:`RETRY_CODES`) - the leg gets a new path from
+the current estimate, at most :data:`MAX_REPLANS` times (the route's planner and the other one
+in turn), and then ends. Every refusal and every end says, for the person at the dashboard, what
+happened and what to do (:mod:`server.goal_reasons`).
 """
 
 from __future__ import annotations
@@ -63,6 +64,9 @@ log = logging.getLogger(__name__)
 STOP = DriveCommand(0.0, 0.0)
 MAX_REPLANS = 3  # new paths one goal may take when its way is blocked, before it ends
 GUARD_STOPS_TO_REPLAN = 2  # steps in a row the guard stops a goal's command: a new path
+# a turn onto the path the guard stopped is chosen again this much clearer (m), besides the pose's
+# uncertainty: the guard holds a command longer than a step and brakes after it
+GUARD_LOOK_AHEAD_SPARE_M = 0.03
 # the follower's failures a new path from where the car is may cure
 RETRY_CODES = frozenset({"blocked", "stalled", "no_maneuver", "no_progress"})
 # where the follower stops: the dashboard promises the goal within 0.05 m and 10 deg of the
@@ -177,6 +181,7 @@ class Navigator:
         self._guard_stops = 0  # steps in a row the guard stopped the goal's command
         self._replan_due: str | None = None  # the guard's reason, when a new path is due
         self._blocked_by: str | None = None  # what the guard last stopped the goal's car for
+        self._phase = ""  # what the follower did at the last step (logged when it changes)
 
     # -- planning -----------------------------------------------------------------------------
     def world(self, m: MapView) -> PlanningWorld:
@@ -304,7 +309,9 @@ class Navigator:
         self._waypoint = 0
         self._guard_stops = 0
         self._replan_due = None
-        self.follower.start(path, self.route.goals[self.route.leg].heading)
+        g = self.route.goals[self.route.leg]
+        self.follower.start(path, g.heading, any_heading=g.heading is None)
+        self._phase = ""
 
     def _replan_leg(self, pose: NDArray[np.float64], m: MapView) -> None:
         assert self.route is not None
@@ -403,12 +410,20 @@ class Navigator:
             if status.state == "failed":  # the new path fails at once: another next step
                 return STOP
         self._waypoint = status.waypoint_index
+        self._log_phase()
         assert self.path is not None
         remaining = float(math.hypot(*(self.path.waypoints[-1, :2] - pose[:2])))
         self.route = replace(self.route, distance_remaining_m=remaining)
         if status.state == "reached":
             return self._next_leg(pose, t, m, world)
         return status.command
+
+    def _log_phase(self) -> None:
+        """Log each change of what the follower does (where a goal's time goes)."""
+        phase = self.follower.phase
+        if phase != self._phase and self.route is not None:
+            log.info("goal %d: %s", self.route.leg + 1, phase)
+            self._phase = phase
 
     def _next_leg(
         self, pose: NDArray[np.float64], t: float, m: MapView, world: PlanningWorld
@@ -456,7 +471,7 @@ class Navigator:
         scene = self.scene(m, pose_cov)
         verdict = guard_command(pose, command, scene, self.body, self.guard_config)
         if self.mode == "goal":
-            self._guarded_goal(pose, command, verdict, scene)
+            self._guarded_goal(pose, command, verdict, self._spare(pose_cov), scene)
         if self.mode != "circle" or verdict.action is GuardAction.CLEAR:
             return verdict
         try:
@@ -481,15 +496,26 @@ class Navigator:
         body = body_centres(np.asarray(pose, dtype=float)[None, :3], self.body.offset)
         return label(scene, int(scene_clearance(scene, body)[1][0]))
 
+    def _spare(self, pose_cov: NDArray[np.float64] | None) -> float:
+        """The clearance (m) a turn onto the path the guard stopped is chosen again with: the
+        guard's growth of the body by the pose's uncertainty, and its longer look ahead."""
+        sigma = 0.0
+        if pose_cov is not None:
+            sigma = math.sqrt(max(float(np.linalg.eigvalsh(np.asarray(pose_cov)[:2, :2])[-1]), 0))
+        return self.guard_config.k_sigma * sigma + GUARD_LOOK_AHEAD_SPARE_M
+
     def _guarded_goal(
         self,
         pose: NDArray[np.float64],
         command: DriveCommand,
         verdict: GuardVerdict,
+        spare: float,
         scene: GuardScene,
     ) -> None:
         """The follower learns the speed the guard let through (its ramps and simulations start
-        from it); a stop held :data:`GUARD_STOPS_TO_REPLAN` steps asks for a new path."""
+        from it). A stop makes the follower choose its turn onto the path again keeping
+        ``spare`` m more clear (the guard's model of the body is stricter than the planner's
+        disc); a stop held :data:`GUARD_STOPS_TO_REPLAN` steps asks for a new path."""
         if verdict.command.speed != command.speed:
             self.follower.last_speed = verdict.command.speed
         if verdict.action is not GuardAction.STOPPED:
@@ -497,6 +523,12 @@ class Navigator:
             return
         self._blocked_by = self._nearest(pose, scene)
         self._guard_stops += 1
+        if self._guard_stops == 1 and self.follower.refuse(pose, spare):
+            log.info(
+                "the guard stopped the car: %s (chosen again, %.3f m spare)",
+                self.follower.phase,
+                spare,
+            )
         if self._guard_stops >= GUARD_STOPS_TO_REPLAN:
             self._guard_stops = 0
             self._replan_due = verdict.reason or "the guard stopped the car"
