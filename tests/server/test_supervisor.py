@@ -299,6 +299,19 @@ def test_without_a_tick_limit_the_spacing_of_calls_is_not_judged() -> None:
     assert held == []
 
 
+def _state_watch(
+    clock: FakeClock,
+    stat: FakeSchedstat,
+    held: list[str | None],
+    threads: list[Watched],
+    runnable: Callable[[int, int], bool | None],
+) -> StarvationWatch:
+    """A watch that also reads each thread's state (``runnable``, faked)."""
+    return StarvationWatch(
+        lambda: threads, read=stat, clock=clock, hold=held.append, runnable=runnable
+    )
+
+
 def test_a_thread_runnable_at_every_look_that_hardly_runs_holds_before_its_wait_is_counted() -> (
     None
 ):
@@ -308,13 +321,7 @@ def test_a_thread_runnable_at_every_look_that_hardly_runs_holds_before_its_wait_
     held: list[str | None] = []
     runnable = [True]
     stat.start(KEY)
-    watch = StarvationWatch(
-        lambda: [Watched(*STEP)],
-        read=stat,
-        clock=clock,
-        hold=held.append,
-        runnable=lambda pid, tid: runnable[0],
-    )
+    watch = _state_watch(clock, stat, held, [Watched(*STEP)], lambda pid, tid: runnable[0])
     _ticks(watch, clock, stat, 0.05, lambda: False, 10)  # runnable and running: fed
     assert held == []
     ticks, _ = _ticks(watch, clock, stat, None, lambda: bool(held), 20)  # runnable, not running
@@ -327,13 +334,7 @@ def test_a_thread_asleep_between_looks_is_not_judged_by_its_state() -> None:
     held: list[str | None] = []
     seen = iter([True, False] * 100)  # runnable at every other look: asleep between
     stat.start(KEY)
-    watch = StarvationWatch(
-        lambda: [Watched(*STEP)],
-        read=stat,
-        clock=clock,
-        hold=held.append,
-        runnable=lambda pid, tid: next(seen),
-    )
+    watch = _state_watch(clock, stat, held, [Watched(*STEP)], lambda pid, tid: next(seen))
     _ticks(watch, clock, stat, None, lambda: False, 50)
     assert held == []
 
@@ -347,13 +348,8 @@ def test_a_probe_starved_between_steps_holds_and_does_not_hold_up_the_release() 
     runnable = {beat: False}
     stat.start(KEY)
     stat.start(beat)
-    watch = StarvationWatch(
-        lambda: [Watched(*STEP), Watched("vision worker", *beat, probe=True)],
-        read=stat,
-        clock=clock,
-        hold=held.append,
-        runnable=lambda pid, tid: runnable.get((pid, tid), False),
-    )
+    threads = [Watched(*STEP), Watched("vision worker", *beat, probe=True)]
+    watch = _state_watch(clock, stat, held, threads, lambda p, t: runnable.get((p, t), False))
     _ticks(watch, clock, stat, None, lambda: False, 10)  # all asleep
     runnable[beat] = True  # the beat's timer fired; it gets no CPU
     ticks, _ = _ticks(watch, clock, stat, None, lambda: bool(held), 20)
