@@ -74,7 +74,7 @@ from server.perception import (
     heartbeat_tid,
 )
 from server.records import FilterRecord, StepRecord
-from server.starvation import LATE_TICK_S, StarvationWatch, Watched, is_runnable
+from server.starvation import LATE_TICK_S, StarvationWatch, Watched, run_state
 from server.state import GoalPose, LoopState, Truth
 from server.supervisor import STAGE_GRACE_S, Supervisor, Watch
 from slam.ekf import EkfSlam
@@ -207,7 +207,7 @@ class ControlLoop:
             hold=self._hold_for_cpu,
             late_s=self._late_s,
             tick_limit_s=LATE_TICK_S,
-            runnable=is_runnable,
+            runnable=run_state,
         )
         watches.append(self._starvation)
         self.supervisor = Supervisor(

@@ -6,8 +6,9 @@ it wanted the CPU (run + wait) is starved, well before its stage misses its dead
 
 The kernel adds a wait to the count when the waiting thread gets the CPU, so the count comes in
 lumps: a thread kept off the CPU for half a second shows that half second at once when it runs
-again (and nothing before). A thread seen runnable (state R in ``/proc/PID/task/TID/stat``) at
-every look for a while that ran hardly at all meanwhile is starved now, without that lump.
+again (and nothing before). A thread seen runnable (state R in ``/proc/PID/task/TID/status``)
+at every look for a while, that did not go to sleep meanwhile and hardly ran, is starved now,
+without that lump.
 
 The share is of the thread's *demand*, not of the wall time: a thread asleep (between steps,
 waiting for the worker) neither runs nor waits, so it dilutes nothing, and a loop whose step
@@ -74,6 +75,8 @@ LATE_TICK_S = 0.1
 Hold = Callable[[str | None], None]
 # a thread's schedstat: (seconds run, seconds waited for a CPU) so far
 Schedstat = tuple[float, float]
+# a thread's state: (runnable now, times it went to sleep so far)
+RunState = tuple[bool, int]
 
 
 @dataclass(frozen=True)
@@ -110,21 +113,26 @@ def _read_proc(path: str) -> bytes | None:
     except OSError:
         return None
     try:
-        return os.read(fd, 1024)
+        return os.read(fd, 8192)
     except OSError:
         return None
     finally:
         os.close(fd)
 
 
-def is_runnable(pid: int, tid: int) -> bool | None:
-    """Whether thread ``tid`` of process ``pid`` is running or waiting for a CPU now (state R
-    in ``/proc/PID/task/TID/stat``; None: gone, or no such file on this system)."""
-    raw = _read_proc(f"/proc/{pid}/task/{tid}/stat")
+def run_state(pid: int, tid: int) -> RunState | None:
+    """Whether thread ``tid`` of process ``pid`` is running or waiting for a CPU now (state R),
+    and how often it has gone to sleep so far (its voluntary context switches), from
+    ``/proc/PID/task/TID/status`` (None: gone, or no such file on this system)."""
+    raw = _read_proc(f"/proc/{pid}/task/{tid}/status")
     if raw is None:
         return None
-    after = raw.rpartition(b")")[2].split(maxsplit=1)
-    return after[0] == b"R" if after else None
+    state = raw.partition(b"\nState:")[2].split(maxsplit=1)
+    switches = raw.partition(b"\nvoluntary_ctxt_switches:")[2].split(maxsplit=1)
+    try:
+        return state[0] == b"R", int(switches[0])
+    except (IndexError, ValueError):
+        return None
 
 
 @dataclass(frozen=True)
@@ -193,13 +201,18 @@ class StarvationWatch:
     # the longest gap between two calls (the supervisor's ticks) that is not a hold (None: the
     # calls' spacing is not judged, e.g. a watch asked by hand)
     tick_limit_s: float | None = None
-    # whether a thread is runnable now (None: not known): a thread seen runnable at every look
-    # over ``hold_demand_s`` that ran less than ``1 - share`` of it is starved now, before the
-    # kernel counts its wait (which it does only once the thread runs again)
-    runnable: Callable[[int, int], bool | None] | None = None
+    # a thread's state now (None: not known; see run_state): a thread seen runnable at every
+    # look over ``hold_demand_s`` that never went to sleep meanwhile and ran less than
+    # ``1 - share`` of it is starved now, before the kernel counts its wait (which it does only
+    # once the thread runs again). A thread that sleeps and wakes in step with the looks is
+    # runnable at every look too, but it goes to sleep in between: not starved
+    runnable: Callable[[int, int], RunState | None] | None = None
     _last_call: float | None = None
-    # per thread, while every look saw it runnable: (time, run seconds) of those looks
-    _runnable_since: dict[tuple[int, int], deque[tuple[float, float]]] = field(default_factory=dict)
+    # per thread, while every look saw it runnable and awake: (time, run seconds) of those looks,
+    # and its count of sleeps then
+    _runnable_since: dict[tuple[int, int], tuple[deque[tuple[float, float]], int]] = field(
+        default_factory=dict
+    )
     _samples: dict[tuple[int, int], deque[tuple[float, float, float]]] = field(default_factory=dict)
     _holding: bool = False
 
@@ -250,24 +263,30 @@ class StarvationWatch:
     def _probe(self, w: Watched, now: float) -> _Demand | None:
         """A probe's demand if it is starved now (see :meth:`_kept_waiting`)."""
         key = (w.pid, w.tid)
-        if self.runnable is None or not self.runnable(*key):
+        state = self.runnable(*key) if self.runnable is not None else None
+        if state is None or not state[0]:
             self._runnable_since.pop(key, None)
             return None
         stat = self.read(*key)
-        return None if stat is None else self._kept_waiting(key, now, stat[0], True)
+        return None if stat is None else self._kept_waiting(key, now, stat[0], state)
 
     def _kept_waiting(
-        self, key: tuple[int, int], now: float, run: float, runnable: bool | None = None
+        self, key: tuple[int, int], now: float, run: float, state: RunState | None = None
     ) -> _Demand | None:
         """The demand over the last ``hold_demand_s`` (at least) of a thread runnable at every
-        look there, if it was starved (its wait taken as the time it did not run: the kernel
-        has not counted it yet); None otherwise. ``runnable``: its state, if read already."""
-        if runnable is None:
-            runnable = self.runnable(*key) if self.runnable is not None else None
-        if not runnable:
+        look there and never asleep between, if it was starved (its wait taken as the time it
+        did not run: the kernel has not counted it yet); None otherwise. ``state``: its state,
+        if read already."""
+        if state is None and self.runnable is not None:
+            state = self.runnable(*key)
+        if state is None or not state[0]:
             self._runnable_since.pop(key, None)
             return None
-        looks = self._runnable_since.setdefault(key, deque())
+        kept = self._runnable_since.get(key)
+        if kept is None or kept[1] != state[1]:  # it slept since: a new stretch awake
+            kept = (deque(), state[1])
+            self._runnable_since[key] = kept
+        looks = kept[0]
         looks.append((now, run))
         while len(looks) > 2 and now - looks[1][0] >= self.hold_demand_s:
             looks.popleft()  # the oldest kept is the newest at least hold_demand_s old

@@ -5,6 +5,7 @@ CPU starvation watch, on a fake schedstat."""
 from __future__ import annotations
 
 import logging
+import os
 import threading
 import time
 from collections.abc import Callable
@@ -15,8 +16,10 @@ from server.starvation import (
     HOLD_DEMAND_S,
     HOLD_WINDOW_S,
     LATE_TICK_S,
+    RunState,
     StarvationWatch,
     Watched,
+    run_state,
 )
 from server.supervisor import Supervisor
 
@@ -304,9 +307,10 @@ def _state_watch(
     stat: FakeSchedstat,
     held: list[str | None],
     threads: list[Watched],
-    runnable: Callable[[int, int], bool | None],
+    runnable: Callable[[int, int], RunState | None],
 ) -> StarvationWatch:
-    """A watch that also reads each thread's state (``runnable``, faked)."""
+    """A watch that also reads each thread's state (``runnable``, faked: runnable now, sleeps
+    so far)."""
     return StarvationWatch(
         lambda: threads, read=stat, clock=clock, hold=held.append, runnable=runnable
     )
@@ -321,7 +325,7 @@ def test_a_thread_runnable_at_every_look_that_hardly_runs_holds_before_its_wait_
     held: list[str | None] = []
     runnable = [True]
     stat.start(KEY)
-    watch = _state_watch(clock, stat, held, [Watched(*STEP)], lambda pid, tid: runnable[0])
+    watch = _state_watch(clock, stat, held, [Watched(*STEP)], lambda p, t: (runnable[0], 7))
     _ticks(watch, clock, stat, 0.05, lambda: False, 10)  # runnable and running: fed
     assert held == []
     ticks, _ = _ticks(watch, clock, stat, None, lambda: bool(held), 20)  # runnable, not running
@@ -332,7 +336,7 @@ def test_a_thread_runnable_at_every_look_that_hardly_runs_holds_before_its_wait_
 def test_a_thread_asleep_between_looks_is_not_judged_by_its_state() -> None:
     clock, stat = FakeClock(), FakeSchedstat()
     held: list[str | None] = []
-    seen = iter([True, False] * 100)  # runnable at every other look: asleep between
+    seen = iter([(True, 1), (False, 2)] * 100)  # runnable at every other look: asleep between
     stat.start(KEY)
     watch = _state_watch(clock, stat, held, [Watched(*STEP)], lambda pid, tid: next(seen))
     _ticks(watch, clock, stat, None, lambda: False, 50)
@@ -349,7 +353,7 @@ def test_a_probe_starved_between_steps_holds_and_does_not_hold_up_the_release() 
     stat.start(KEY)
     stat.start(beat)
     threads = [Watched(*STEP), Watched("vision worker", *beat, probe=True)]
-    watch = _state_watch(clock, stat, held, threads, lambda p, t: runnable.get((p, t), False))
+    watch = _state_watch(clock, stat, held, threads, lambda p, t: (runnable.get((p, t), False), 3))
     _ticks(watch, clock, stat, None, lambda: False, 10)  # all asleep
     runnable[beat] = True  # the beat's timer fired; it gets no CPU
     ticks, _ = _ticks(watch, clock, stat, None, lambda: bool(held), 20)
@@ -359,3 +363,42 @@ def test_a_probe_starved_between_steps_holds_and_does_not_hold_up_the_release() 
     stat.stat[beat] = (stat.stat[beat][0] + 0.0001, stat.stat[beat][1] + 0.12)
     _ticks(watch, clock, stat, 0.05, lambda: len(held) == 2, 30)
     assert held[1:] == [None], "released on the step thread's share, not the probe's"
+
+
+def test_a_thread_that_sleeps_and_wakes_in_step_with_the_looks_is_not_starved() -> None:
+    """A thread woken at each of the supervisor's ticks (a poll of the same period) is
+    runnable at every look and runs a little each period, but it goes to sleep in between:
+    measured live (a 20 ms poll in the service's event loop held the car again and again)."""
+    clock, stat = FakeClock(), FakeSchedstat()
+    held: list[str | None] = []
+    sleeps = [0]
+
+    def state(pid: int, tid: int) -> RunState:
+        sleeps[0] += 1  # it slept since the last look
+        return True, sleeps[0]
+
+    stat.start(KEY)
+    watch = _state_watch(clock, stat, held, [Watched("service thread", *KEY, probe=True)], state)
+    for _ in range(50):
+        clock.t += TICK
+        stat.want(KEY, 0.0002, 0.0)  # 0.2 ms of work a period, then asleep
+        watch()
+    assert held == []
+
+
+def test_run_state_reads_this_threads_state_and_its_sleeps() -> None:
+    pid = os.getpid()
+    me = run_state(pid, threading.get_native_id())
+    assert me is not None and me[0], "this thread is running as it reads"
+    done = threading.Event()
+    other = threading.Thread(target=done.wait)
+    other.start()
+    try:
+        time.sleep(0.05)
+        assert other.native_id is not None
+        first = run_state(pid, other.native_id)
+        assert first is not None and not first[0], "asleep on the event"
+    finally:
+        done.set()
+        other.join()
+    assert run_state(pid, 2**22 + 7) is None, "no such thread"
