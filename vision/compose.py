@@ -230,10 +230,8 @@ def _compose_whole(
     """Every stage on the whole canvas and frame (the lens's path)."""
     W, H = canvas.width, canvas.height
     img = _crop(_texture(H, W, offset is not None, grey), offset, W, H).copy()
-    for card in cards:
-        box = card.box(W, H)
-        if box is not None:
-            card.draw(img, 0, 0, box)
+    for card, box in _boxed(cards, W, H):
+        card.draw(img, 0, 0, box)
     if canvas.map1 is not None and canvas.map2 is not None:
         img = np.asarray(
             cv2.remap(
@@ -269,14 +267,10 @@ def _compose_regions(
         base = source
     img = base.copy()
     if r > 0:
-        _redraw_edges(img, source, blur_sigma)
-    boxes: list[Box] = []
-    drawn: list[Card] = []
-    for card in cards:
-        box = card.box(W, H)
-        if box is not None:
-            boxes.append(box)
-            drawn.append(card)
+        _redraw_edges(img, source, blur_sigma, r)
+    boxed = _boxed(cards, W, H)
+    drawn = [card for card, _ in boxed]
+    boxes = [box for _, box in boxed]
     for members in _regions(boxes, 2 * r):
         group = [boxes[i] for i in members]
         write = _grow(_union(group), r, W, H)
@@ -284,13 +278,24 @@ def _compose_regions(
     return img
 
 
-def _redraw_edges(img: NDArray[np.uint8], source: NDArray[np.uint8], blur_sigma: float) -> None:
+def _boxed(cards: Sequence[Card], W: int, H: int) -> list[tuple[Card, Box]]:
+    """The cards that reach into the frame, with their boxes."""
+    out: list[tuple[Card, Box]] = []
+    for card in cards:
+        box = card.box(W, H)
+        if box is not None:
+            out.append((card, box))
+    return out
+
+
+def _redraw_edges(
+    img: NDArray[np.uint8], source: NDArray[np.uint8], blur_sigma: float, r: int
+) -> None:
     """The pixels within the blur's radius ``r`` of the frame's edge, where the blur reflects at
     the border: the top and bottom bands (``2 r`` rows each, stacked) in one blur, the left and
     right ones (transposed, stacked) in another; the rows or columns of a band that meet the
-    stack's seam are not kept."""
+    stack's seam are not kept (``r``: :func:`blur_radius` of ``blur_sigma``)."""
     H, W = img.shape[:2]
-    r = blur_radius(blur_sigma)
     if min(H, W) < 4 * r:  # a tiny frame: redraw it whole
         _redraw(img, source, [], [], (0, 0, W, H), blur_sigma)
         return
