@@ -354,12 +354,15 @@ def _scene(tags: tuple[TagPlacement, ...]) -> _Scene:
 @dataclass(frozen=True)
 class _Placed:
     """A card in view: the tag's index in the scene, its mean depth (m), its canvas quad, how
-    it is drawn."""
+    it is drawn; the quad's bounding box and float32 copy (for the hiding test)."""
 
     index: int
     depth: float
     quad: NDArray[np.float64]
     mode: _Mode
+    lo: NDArray[np.float64]
+    hi: NDArray[np.float64]
+    quad32: NDArray[np.float32]
 
 
 _COS_EDGE_ON = math.cos(math.radians(EDGE_ON_DEG))
@@ -391,11 +394,12 @@ def _place(
     )
     depth = card_o[..., 2].mean(axis=1).tolist()
     cos_list = cos_view.tolist()
+    quads32 = quads.astype(np.float32)
     items = []
     for i in np.flatnonzero(shown).tolist():
         c = cos_list[i]
         mode = _Mode.BACK if c <= 0.0 else _Mode.BLANK if c < _COS_EDGE_ON else _Mode.CODE
-        items.append(_Placed(i, depth[i], quads[i], mode))
+        items.append(_Placed(i, depth[i], quads[i], mode, lo[i], hi[i], quads32[i]))
     items.sort(key=lambda item: -item.depth)
     return items
 
@@ -468,9 +472,8 @@ def _hidden(code_quad: NDArray[np.float64], depth: float, items: Sequence[_Place
     for other in items:
         if other.depth >= depth:
             continue
-        q = other.quad
-        if np.any(q.max(axis=0) < lo) or np.any(q.min(axis=0) > hi):
+        if np.any(other.hi < lo) or np.any(other.lo > hi):
             continue  # the boxes are apart: no overlap
-        if cv2.intersectConvexConvex(quad32, q.astype(np.float32))[0] > 0:
+        if cv2.intersectConvexConvex(quad32, other.quad32)[0] > 0:
             return True
     return False
