@@ -71,7 +71,6 @@ from server.perception import (
     Perceived,
     Perception,
     PerceptionFault,
-    heartbeat_tid,
 )
 from server.records import FilterRecord, StepRecord
 from server.starvation import LATE_TICK_S, StarvationWatch, Watched, run_state
@@ -105,6 +104,8 @@ class WatchedPerception(Protocol):
 
     @property
     def worker_pids(self) -> list[int]: ...
+
+    def heartbeat_thread(self, pid: int) -> int | None: ...
 
 
 # On a simulated clock that is not real time (tests, offline runs) a step has no wall-clock
@@ -192,7 +193,6 @@ class ControlLoop:
         self._deadline_s = settings.perception_deadline(self._real_time)
         self._pending_fault: str | None = None  # found by the supervisor while a step held the lock
         self._step_tid: int | None = None  # the step thread's id (for the CPU starvation watch)
-        self._beat_tids: dict[int, int | None] = {}  # worker pid -> its heartbeat thread's id
         watches: list[Watch] = [self._watch_camera, self._watch_drive]
         # the supervisor asks for these every tick: the protocol check and the pid once here
         self._watched = perception if isinstance(perception, WatchedPerception) else None
@@ -613,7 +613,7 @@ class ControlLoop:
         if self._watched is not None:
             for pid in self._watched.worker_pids:
                 out.append(Watched("vision worker", pid, pid))
-                beat = self._heartbeat_tid(pid)
+                beat = self._watched.heartbeat_thread(pid)
                 if beat is not None:  # wakes every 50 ms: shows a starvation between steps
                     out.append(Watched("vision worker", pid, beat, probe=True))
         return out
@@ -628,12 +628,6 @@ class ControlLoop:
             return []
         mine = {self._step_tid, self.supervisor.native_id}
         return [Watched("service thread", self._pid, t, probe=True) for t in tids if t not in mine]
-
-    def _heartbeat_tid(self, pid: int) -> int | None:
-        """The heartbeat thread of worker ``pid``, looked up once it is found."""
-        if self._beat_tids.get(pid) is None:
-            self._beat_tids = {pid: heartbeat_tid(pid)}  # one worker at a time: drop the old
-        return self._beat_tids[pid]
 
     def _watch_drive(self) -> str | None:
         fault = self.car.drive.state.fault

@@ -169,6 +169,7 @@ class CameraPerception:
         self._sensor: LandmarkSensor | None = None
         self._pool: ProcessPoolExecutor | None = None
         self._beat: _Beat | None = None  # the current worker's heartbeat (time.monotonic)
+        self._beat_tids: dict[int, int | None] = {}  # worker pid -> its heartbeat thread's id
         self._killed: ProcessPoolExecutor | None = None  # a pool the supervisor's watch killed
         self._killed_why = ""
         self.heartbeat_timeout_s = heartbeat_timeout_s
@@ -188,6 +189,13 @@ class CameraPerception:
         """The vision worker's process id (none in a thread)."""
         pool = self._pool
         return list(pool._processes or ()) if pool is not None else []  # noqa: SLF001
+
+    def heartbeat_thread(self, pid: int) -> int | None:
+        """The thread id of worker ``pid``'s heartbeat thread (:func:`heartbeat_tid`), looked
+        up once it is found (the CPU watch asks every tick)."""
+        if self._beat_tids.get(pid) is None:
+            self._beat_tids = {pid: heartbeat_tid(pid)}  # one worker at a time: drop the old
+        return self._beat_tids[pid]
 
     def perceive(
         self, since: float, pan: float, tilt: float, deadline_s: float | None = None
@@ -242,11 +250,11 @@ class CameraPerception:
         silent = time.monotonic() - beat.value
         if silent <= self.heartbeat_timeout_s:
             return None
-        pids = list(pool._processes or ())  # noqa: SLF001 - no public way to reach the worker
+        pids = self.worker_pids
         state = _process_state(pids[0]) if pids else None
         if state == "R":  # running: a decode that holds the GIL silences the beat; the call's
             return None  # deadline judges a busy worker, this watch a stopped or dead one
-        beat_tid = heartbeat_tid(pids[0]) if pids and state is not None else None
+        beat_tid = self.heartbeat_thread(pids[0]) if pids and state is not None else None
         if beat_tid is not None and _process_state(pids[0], beat_tid) == "R":
             return None  # the beat waits for a CPU: starved, not hung (the CPU watch holds)
         what = {"T": "is stopped", "t": "is stopped", "Z": "died", None: "died"}.get(state, "hangs")
